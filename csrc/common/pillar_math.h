@@ -1,0 +1,105 @@
+// Voxel-grid math shared by the CPU and CUDA pillar kernels: one source of truth, so that both
+// backends (and the pure-torch reference, which follows the same formulas) agree to the bit.
+#pragma once
+
+#include <c10/macros/Macros.h>
+#include <cmath>
+#include <cstdint>
+
+namespace livip3d {
+
+// Products whose rounding must not depend on the compiler: nvcc contracts a*b+c into one FMA
+// by default, gcc on x86-64 does not, and the pure-torch reference never does.
+C10_HOST_DEVICE inline float mul_rn(float a, float b) {
+#ifdef __CUDA_ARCH__
+  return __fmul_rn(a, b);
+#else
+  return a * b;
+#endif
+}
+C10_HOST_DEVICE inline double mul_rn(double a, double b) {
+#ifdef __CUDA_ARCH__
+  return __dmul_rn(a, b);
+#else
+  return a * b;
+#endif
+}
+
+// The voxel grid in the precision used for coordinates (float for float/half/bfloat16 points,
+// double for double points).
+template <typename acc_t>
+struct VoxelGrid {
+  acc_t lo[3];
+  acc_t hi[3];
+  acc_t size[3];
+  acc_t centre_offset[2];  // size / 2 + lo for x and y, rounded once from double on the host
+  int32_t dims[3];         // (nx, ny, nz)
+
+  // Linear cell index ((z * ny) + y) * nx + x of a point, or -1 when the point lies outside the
+  // half-open box [lo, hi) or is NaN/inf. floor((p - lo) / size) can round up to dims for a point
+  // just below hi; such a point belongs to the last cell.
+  C10_HOST_DEVICE inline int64_t cell_of(acc_t px, acc_t py, acc_t pz) const {
+    const acc_t p[3] = {px, py, pz};
+    int64_t c[3];
+#pragma unroll
+    for (int d = 0; d < 3; ++d) {
+      if (!(p[d] >= lo[d] && p[d] < hi[d])) return -1;  // false for NaN as well
+      int64_t q = static_cast<int64_t>(::floor((p[d] - lo[d]) / size[d]));
+      c[d] = q < dims[d] ? q : dims[d] - 1;
+    }
+    return (c[2] * dims[1] + c[1]) * dims[0] + c[0];
+  }
+
+  C10_HOST_DEVICE inline int64_t num_cells() const {
+    return static_cast<int64_t>(dims[0]) * dims[1] * dims[2];
+  }
+
+  // Centre of column x (axis 0) or row y (axis 1): index * size + (size / 2 + lo), grouped as
+  // mmdet3d's PillarFeatureNet groups it.
+  C10_HOST_DEVICE inline acc_t centre(int axis, int64_t index) const {
+    return mul_rn(static_cast<acc_t>(index), size[axis]) + centre_offset[axis];
+  }
+};
+
+// Mean x, y, z of a voxel's first n points, summed in slot order (so that every backend and the
+// reference round alike); zeros for an empty voxel. slot(k) points at the k-th point's channels.
+template <typename acc_t, typename SlotPtr>
+C10_HOST_DEVICE inline void voxel_mean(SlotPtr slot, int n, acc_t mean[3]) {
+  acc_t sum[3] = {0, 0, 0};
+  for (int k = 0; k < n; ++k) {
+    const auto* p = slot(k);
+#pragma unroll
+    for (int d = 0; d < 3; ++d) sum[d] += static_cast<acc_t>(p[d]);
+  }
+#pragma unroll
+  for (int d = 0; d < 3; ++d) mean[d] = n > 0 ? sum[d] / static_cast<acc_t>(n) : acc_t(0);
+}
+
+// The C + 5 decorated channels of one point, in mmdet3d's order: the C raw channels, xyz minus
+// the voxel mean (f_cluster), xy minus the pillar centre (f_center). emit(channel, value).
+template <typename acc_t, typename scalar_t, typename Emit>
+C10_HOST_DEVICE inline void decorate_point(const scalar_t* point, int channels, const acc_t mean[3],
+                                           acc_t centre_x, acc_t centre_y, Emit emit) {
+  for (int c = 0; c < channels; ++c) emit(c, static_cast<acc_t>(point[c]));
+#pragma unroll
+  for (int d = 0; d < 3; ++d) emit(channels + d, static_cast<acc_t>(point[d]) - mean[d]);
+  emit(channels + 3, static_cast<acc_t>(point[0]) - centre_x);
+  emit(channels + 4, static_cast<acc_t>(point[1]) - centre_y);
+}
+
+// One output channel of the Pillar Feature Net with BatchNorm folded into (w, b): the max over
+// the voxel's slots of ReLU(w . feature + b). Padded slots hold zero features and so give ReLU(b);
+// they take part in the max as in mmdet3d. features is count x width, row-major.
+template <typename acc_t, typename W>
+C10_HOST_DEVICE inline acc_t pfn_channel(const acc_t* features, int count, int width, bool padded,
+                                         W w, acc_t b) {
+  acc_t best = padded && b > acc_t(0) ? b : acc_t(0);  // ReLU output is never below 0
+  for (int k = 0; k < count; ++k) {
+    acc_t y = b;
+    for (int f = 0; f < width; ++f) y += static_cast<acc_t>(w(f)) * features[k * width + f];
+    best = y > best ? y : best;
+  }
+  return best;
+}
+
+}  // namespace livip3d

@@ -1,0 +1,74 @@
+// hard_voxelize on the CPU: one sequential first-come pass over the points (cell indices and the
+// copy into voxels run in parallel around it).
+#include <torch/library.h>
+
+#include "voxel_assign.h"
+
+namespace livip3d {
+namespace {
+
+// Fills voxels (rows, max_points, C), coors and num_points for `rows` rows (>= a.num_rows; the
+// rest is padding).
+void fill_outputs(const at::Tensor& points, const cpu::VoxelAssignment& a, const VoxelizeProblem& problem,
+                  at::Tensor& voxels, at::Tensor& coors, at::Tensor& num_points) {
+  const int64_t channels = points.size(1);
+  const int64_t max_points = problem.max_points;
+  const int64_t rows = voxels.size(0);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "hard_voxelize_cpu", [&] {
+    const scalar_t* p = points.const_data_ptr<scalar_t>();
+    scalar_t* v = voxels.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, a.num_rows, 256, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        for (int64_t s = 0; s < a.row_count[r]; ++s) {
+          const scalar_t* src = p + static_cast<int64_t>(a.slot_point[r * max_points + s]) * channels;
+          std::copy(src, src + channels, v + (r * max_points + s) * channels);
+        }
+      }
+    });
+  });
+  int32_t* n = num_points.mutable_data_ptr<int32_t>();
+  for (int64_t r = 0; r < rows; ++r) n[r] = r < a.num_rows ? a.row_count[r] : 0;
+  cpu::write_coors(a, problem.grid, problem.batched, coors.mutable_data_ptr<int32_t>(), rows);
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> allocate(const at::Tensor& points,
+                                                         const VoxelizeProblem& problem, int64_t rows) {
+  auto i32 = points.options().dtype(at::kInt);
+  return {at::zeros({rows, problem.max_points, points.size(1)}, points.options()),
+          at::empty({rows, problem.coor_columns()}, i32), at::empty({rows}, i32)};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> hard_voxelize_cpu(
+    const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
+    at::ArrayRef<double> point_cloud_range, int64_t max_points, int64_t max_voxels) {
+  const auto problem =
+      check_hard_voxelize(points_in, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels);
+  const at::Tensor points = points_in.contiguous();
+  const auto a = cpu::assign_voxels(points, problem);
+  auto [voxels, coors, num_points] = allocate(points, problem, a.num_rows);
+  fill_outputs(points, a, problem, voxels, coors, num_points);
+  return {voxels, coors, num_points};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> hard_voxelize_static_cpu(
+    const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
+    at::ArrayRef<double> point_cloud_range, int64_t max_points, int64_t max_voxels) {
+  const auto problem =
+      check_hard_voxelize(points_in, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels);
+  const at::Tensor points = points_in.contiguous();
+  const auto a = cpu::assign_voxels(points, problem);
+  auto [voxels, coors, num_points] = allocate(points, problem, problem.capacity());
+  fill_outputs(points, a, problem, voxels, coors, num_points);
+  at::Tensor num_voxels = at::empty({problem.num_samples()}, points.options().dtype(at::kInt));
+  std::copy(a.sample_voxels.begin(), a.sample_voxels.end(), num_voxels.mutable_data_ptr<int32_t>());
+  return {voxels, coors, num_points, num_voxels};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(livip3d, CPU, m) {
+  m.impl("hard_voxelize", &hard_voxelize_cpu);
+  m.impl("hard_voxelize_static", &hard_voxelize_static_cpu);
+}
+
+}  // namespace livip3d

@@ -1,0 +1,135 @@
+// First-come voxel assignment on the CPU, shared by hard_voxelize and the fused pillar encoder.
+#pragma once
+
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/OpMathType.h>
+#include <ATen/Parallel.h>
+
+#include <vector>
+
+#include "../hard_voxelize.h"
+
+namespace livip3d {
+namespace cpu {
+
+// Where each kept point went. Rows are numbered sample by sample, and inside a sample in the
+// order the voxels' first points appear; slots in the order of the points.
+struct VoxelAssignment {
+  int64_t num_rows = 0;
+  std::vector<int32_t> slot_point;    // num_rows * max_points, point index or -1
+  std::vector<int32_t> row_count;     // kept points per row
+  std::vector<int64_t> row_cell;      // cell index of each row
+  std::vector<int64_t> row_sample;    // sample of each row
+  std::vector<int32_t> sample_voxels; // rows per sample
+};
+
+// Open addressing over the cells that received a voxel; at most max_voxels per sample, so the
+// table never grows.
+class CellTable {
+ public:
+  explicit CellTable(int64_t max_entries) {
+    int64_t capacity = 16;
+    while (capacity < 2 * max_entries) capacity <<= 1;
+    keys_.assign(capacity, -1);
+    rows_.assign(capacity, 0);
+    mask_ = static_cast<uint64_t>(capacity - 1);
+  }
+  void clear() { std::fill(keys_.begin(), keys_.end(), int64_t{-1}); }
+  // The row of `cell`, or -1 when the cell has none.
+  int64_t find(int64_t cell, uint64_t* slot) const {
+    uint64_t h = (static_cast<uint64_t>(cell) * 0x9E3779B97F4A7C15ull) >> 20 & mask_;
+    while (keys_[h] != -1 && keys_[h] != cell) h = (h + 1) & mask_;
+    *slot = h;
+    return keys_[h] == cell ? rows_[h] : -1;
+  }
+  void insert_at(uint64_t slot, int64_t cell, int64_t row) {
+    keys_[slot] = cell;
+    rows_[slot] = row;
+  }
+
+ private:
+  std::vector<int64_t> keys_;
+  std::vector<int64_t> rows_;
+  uint64_t mask_;
+};
+
+inline VoxelAssignment assign_voxels(const at::Tensor& points, const VoxelizeProblem& problem) {
+  const int64_t n = points.size(0);
+  const int64_t channels = points.size(1);
+  const int64_t max_points = problem.max_points;
+  std::vector<int64_t> cell(n);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "assign_voxels", [&] {
+    using acc_t = at::opmath_type<scalar_t>;
+    const auto grid = problem.grid.as<acc_t>();
+    const scalar_t* p = points.const_data_ptr<scalar_t>();
+    at::parallel_for(0, n, 4096, [&](int64_t begin, int64_t end) {
+      for (int64_t i = begin; i < end; ++i) {
+        const scalar_t* q = p + i * channels;
+        cell[i] = grid.cell_of(static_cast<acc_t>(q[0]), static_cast<acc_t>(q[1]),
+                               static_cast<acc_t>(q[2]));
+      }
+    });
+  });
+
+  VoxelAssignment a;
+  const int64_t capacity = std::min<int64_t>(problem.capacity(), n);
+  a.slot_point.reserve(capacity * max_points);
+  a.row_count.reserve(capacity);
+  a.row_cell.reserve(capacity);
+  a.row_sample.reserve(capacity);
+  int64_t largest_sample = 0;
+  for (int64_t b = 0; b < problem.num_samples(); ++b)
+    largest_sample = std::max(largest_sample, problem.offsets[b + 1] - problem.offsets[b]);
+  CellTable table(std::min(largest_sample, problem.max_voxels));
+  for (int64_t b = 0; b < problem.num_samples(); ++b) {
+    if (b > 0) table.clear();
+    const int64_t first_row = a.num_rows;
+    int64_t last_cell = -1, last_row = -1;  // LiDAR points come in runs through one cell
+    for (int64_t i = problem.offsets[b]; i < problem.offsets[b + 1]; ++i) {
+      const int64_t c = cell[i];
+      if (c < 0) continue;
+      int64_t row = last_row;
+      if (c != last_cell) {
+        uint64_t slot;
+        row = table.find(c, &slot);
+        if (row < 0) {
+          if (a.num_rows - first_row >= problem.max_voxels) continue;  // voxel dropped
+          row = a.num_rows++;
+          table.insert_at(slot, c, row);
+          a.slot_point.resize(a.slot_point.size() + max_points, -1);
+          a.row_count.push_back(0);
+          a.row_cell.push_back(c);
+          a.row_sample.push_back(b);
+        }
+        last_cell = c;
+        last_row = row;
+      }
+      int32_t& count = a.row_count[row];
+      if (count < max_points) a.slot_point[row * max_points + count++] = static_cast<int32_t>(i);
+    }
+    a.sample_voxels.push_back(static_cast<int32_t>(a.num_rows - first_row));
+  }
+  return a;
+}
+
+// (b,) z, y, x of each row; rows from num_rows to coors.size(0) are padding (-1).
+inline void write_coors(const VoxelAssignment& a, const GridSpec& grid, bool batched, int32_t* coors,
+                        int64_t total_rows) {
+  const int64_t columns = batched ? 4 : 3;
+  for (int64_t r = 0; r < total_rows; ++r) {
+    int32_t* out = coors + r * columns;
+    if (r >= a.num_rows) {
+      std::fill(out, out + columns, kPaddingCoor);
+      continue;
+    }
+    const int64_t c = a.row_cell[r];
+    if (batched) *out++ = static_cast<int32_t>(a.row_sample[r]);
+    out[0] = static_cast<int32_t>(c / (grid.dims[0] * grid.dims[1]));
+    out[1] = static_cast<int32_t>(c / grid.dims[0] % grid.dims[1]);
+    out[2] = static_cast<int32_t>(c % grid.dims[0]);
+  }
+}
+
+}  // namespace cpu
+}  // namespace livip3d

@@ -1,0 +1,38 @@
+// Schema of pillar_features and the checks both backends share.
+#include "pillar_features.h"
+
+#include <torch/library.h>
+
+namespace livip3d {
+
+GridSpec check_pillar_features(const at::Tensor& voxels, const at::Tensor& num_points,
+                               const at::Tensor& coors, at::ArrayRef<double> voxel_size,
+                               at::ArrayRef<double> point_cloud_range) {
+  TORCH_CHECK_VALUE(voxels.dim() == 3, "voxels must be a 3-D tensor (M, max_points, C), got shape ",
+                    voxels.sizes());
+  TORCH_CHECK_VALUE(voxels.size(2) >= 3, "voxels must have at least 3 channels (x, y, z), got ",
+                    voxels.size(2));
+  TORCH_CHECK_TYPE(at::isFloatingType(voxels.scalar_type()),
+                   "voxels must have a floating dtype, got ", voxels.scalar_type());
+  const int64_t m = voxels.size(0);
+  TORCH_CHECK_VALUE(num_points.dim() == 1 && num_points.size(0) == m,
+                    "num_points must have shape (", m, ",) to match voxels, got ", num_points.sizes());
+  TORCH_CHECK_TYPE(num_points.scalar_type() == at::kInt, "num_points must be int32, got ",
+                   num_points.scalar_type());
+  TORCH_CHECK_VALUE(coors.dim() == 2 && coors.size(0) == m && (coors.size(1) == 3 || coors.size(1) == 4),
+                    "coors must have shape (", m, ", 3) or (", m, ", 4) to match voxels, got ",
+                    coors.sizes());
+  TORCH_CHECK_TYPE(coors.scalar_type() == at::kInt, "coors must be int32, got ", coors.scalar_type());
+  TORCH_CHECK_VALUE(num_points.device() == voxels.device() && coors.device() == voxels.device(),
+                    "voxels (", voxels.device(), "), num_points (", num_points.device(), ") and coors (",
+                    coors.device(), ") must be on one device");
+  return make_grid_spec(voxel_size, point_cloud_range);
+}
+
+TORCH_LIBRARY_FRAGMENT(livip3d, m) {
+  m.def(
+      "pillar_features(Tensor voxels, Tensor num_points, Tensor coors, float[] voxel_size, "
+      "float[] point_cloud_range) -> Tensor");
+}
+
+}  // namespace livip3d

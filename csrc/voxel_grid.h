@@ -1,0 +1,66 @@
+// Host-side parsing and validation of (voxel_size, point_cloud_range), shared by every pillar op
+// and both backends.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <cmath>
+
+#include "common/pillar_math.h"
+
+namespace livip3d {
+
+struct GridSpec {
+  double lo[3];
+  double hi[3];
+  double size[3];
+  int64_t dims[3];  // (nx, ny, nz)
+
+  int64_t num_cells() const { return dims[0] * dims[1] * dims[2]; }
+
+  template <typename acc_t>
+  VoxelGrid<acc_t> as() const {
+    VoxelGrid<acc_t> g;
+    for (int d = 0; d < 3; ++d) {
+      g.lo[d] = static_cast<acc_t>(lo[d]);
+      g.hi[d] = static_cast<acc_t>(hi[d]);
+      g.size[d] = static_cast<acc_t>(size[d]);
+      g.dims[d] = static_cast<int32_t>(dims[d]);
+    }
+    for (int d = 0; d < 2; ++d) g.centre_offset[d] = static_cast<acc_t>(size[d] / 2 + lo[d]);
+    return g;
+  }
+};
+
+// The grid must tile the range exactly (up to rounding of the inputs), as every PointPillars and
+// SECOND configuration does; otherwise the last partial cell would be ambiguous.
+inline GridSpec make_grid_spec(at::ArrayRef<double> voxel_size, at::ArrayRef<double> point_cloud_range) {
+  TORCH_CHECK_VALUE(voxel_size.size() == 3, "voxel_size must have 3 values (x, y, z), got ",
+                    voxel_size.size());
+  TORCH_CHECK_VALUE(point_cloud_range.size() == 6,
+                    "point_cloud_range must have 6 values (x_min, y_min, z_min, x_max, y_max, z_max), got ",
+                    point_cloud_range.size());
+  GridSpec g;
+  const char* axis = "xyz";
+  for (int d = 0; d < 3; ++d) {
+    g.lo[d] = point_cloud_range[d];
+    g.hi[d] = point_cloud_range[d + 3];
+    g.size[d] = voxel_size[d];
+    TORCH_CHECK_VALUE(std::isfinite(g.lo[d]) && std::isfinite(g.hi[d]) && g.lo[d] < g.hi[d],
+                      "point_cloud_range: the ", axis[d], " low end (", g.lo[d],
+                      ") must be finite and below the high end (", g.hi[d], ")");
+    TORCH_CHECK_VALUE(std::isfinite(g.size[d]) && g.size[d] > 0, "voxel_size: the ", axis[d],
+                      " size must be positive and finite, got ", g.size[d]);
+    const double cells = (g.hi[d] - g.lo[d]) / g.size[d];
+    const double rounded = std::round(cells);
+    TORCH_CHECK_VALUE(rounded >= 1 && std::abs(cells - rounded) <= 1e-3 * std::max(1.0, rounded) &&
+                          rounded < 2147483647.0,
+                      "voxel_size: the ", axis[d], " extent of point_cloud_range (", g.hi[d] - g.lo[d],
+                      ") must be a whole multiple of the voxel size (", g.size[d], "), got ", cells,
+                      " cells");
+    g.dims[d] = static_cast<int64_t>(rounded);
+  }
+  return g;
+}
+
+}  // namespace livip3d

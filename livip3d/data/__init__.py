@@ -1,0 +1,2 @@
+"""Synthetic data sources for tests and benchmarks."""
+from .synthetic import synthetic_lidar

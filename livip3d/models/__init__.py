@@ -1,0 +1,1 @@
+"""Li-ViP3D++ modules written on livip3d.ops."""

@@ -1,0 +1,97 @@
+"""Deterministic first-come hard voxelization (SPEC §3), CPU and CUDA."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims
+
+
+def hard_voxelize(
+    points: Clouds,
+    voxel_size: Sequence[float],
+    point_cloud_range: Sequence[float],
+    max_points: int = 32,
+    max_voxels: int = 20000,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Groups points into voxels, first come first served.
+
+    Voxels are numbered in the order their first point appears; inside a voxel the first
+    `max_points` points (in input order) take the slots; voxels past `max_voxels` are dropped, as
+    are points outside the half-open box ``[lo, hi)`` of `point_cloud_range` and points with NaN or
+    infinite coordinates. CPU and CUDA give the same bits.
+
+    Args:
+        points: (N, C) tensor, C >= 3, channels ``x, y, z, ...`` in metres, any floating dtype; or a
+            list of such clouds (same C, dtype and device) voxelized as a batch, `max_voxels` per
+            cloud, voxels ordered cloud by cloud.
+        voxel_size: (x, y, z) cell size in metres; it must tile the range exactly.
+        point_cloud_range: (x_min, y_min, z_min, x_max, y_max, z_max) in metres.
+        max_points: slots per voxel (>= 1).
+        max_voxels: voxels kept per cloud (>= 1).
+
+    Returns:
+        voxels: (M, max_points, C), dtype of points, unused slots zero.
+        coors: (M, 3) int32 cell indices (z, y, x), or (M, 4) (batch, z, y, x) for a list.
+        num_points: (M,) int32, points held by each voxel (1..max_points).
+
+    The CUDA version synchronizes once, to learn M; `hard_voxelize_static` does not.
+    """
+    flat, sample_sizes = flatten_clouds(points)
+    return torch.ops.livip3d.hard_voxelize(
+        flat, sample_sizes, float_list(voxel_size, "voxel_size", 3),
+        float_list(point_cloud_range, "point_cloud_range", 6), int(max_points), int(max_voxels),
+    )
+
+
+def hard_voxelize_static(
+    points: Clouds,
+    voxel_size: Sequence[float],
+    point_cloud_range: Sequence[float],
+    max_points: int = 32,
+    max_voxels: int = 20000,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """`hard_voxelize` with outputs of fixed size and no host synchronization.
+
+    Same voxels in the same order as `hard_voxelize`, written into B * max_voxels rows (B = 1 for a
+    single tensor, else the number of clouds), so the call can be captured in a CUDA graph.
+
+    Returns:
+        voxels: (B * max_voxels, max_points, C); rows past the voxel count are zero.
+        coors: (B * max_voxels, 3 or 4) int32; rows past the voxel count are -1.
+        num_points: (B * max_voxels,) int32; rows past the voxel count are 0.
+        num_voxels: (B,) int32 voxels of each cloud, on the device of points; the voxels of cloud b
+            are rows ``sum(num_voxels[:b])`` to ``sum(num_voxels[:b + 1])``.
+    """
+    flat, sample_sizes = flatten_clouds(points)
+    return torch.ops.livip3d.hard_voxelize_static(
+        flat, sample_sizes, float_list(voxel_size, "voxel_size", 3),
+        float_list(point_cloud_range, "point_cloud_range", 6), int(max_points), int(max_voxels),
+    )
+
+
+def _check(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels) -> int:
+    check_points(points)
+    check_limits(max_points, max_voxels)
+    grid_dims(voxel_size, point_cloud_range)
+    return 4 if len(sample_sizes) else 3
+
+
+@torch.library.register_fake("livip3d::hard_voxelize")
+def _hard_voxelize_fake(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels):
+    columns = _check(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels)
+    rows = torch.library.get_ctx().new_dynamic_size()
+    int32 = dict(dtype=torch.int32)
+    return (points.new_empty(rows, max_points, points.shape[1]), points.new_empty(rows, columns, **int32),
+            points.new_empty(rows, **int32))
+
+
+@torch.library.register_fake("livip3d::hard_voxelize_static")
+def _hard_voxelize_static_fake(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels):
+    columns = _check(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels)
+    samples = max(len(sample_sizes), 1)
+    rows = samples * max_voxels
+    int32 = dict(dtype=torch.int32)
+    return (points.new_empty(rows, max_points, points.shape[1]), points.new_empty(rows, columns, **int32),
+            points.new_empty(rows, **int32), points.new_empty(samples, **int32))

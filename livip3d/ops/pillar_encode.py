@@ -1,0 +1,51 @@
+"""The fused PointPillars front end for inference (SPEC §3), CPU and CUDA."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims
+
+
+def pillar_encode(
+    points: Clouds,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    voxel_size: Sequence[float],
+    point_cloud_range: Sequence[float],
+    max_points: int = 32,
+    max_voxels: int = 20000,
+) -> torch.Tensor:
+    """Points to BEV canvas in one pass: `hard_voxelize`, `pillar_features`, the Pillar Feature
+    Net ``ReLU(weight @ feature + bias)`` max-pooled over each voxel's max_points slots (padded slots
+    included, as in mmdet3d), then `pillar_scatter`, without materializing the (M, P, C + 5) features.
+
+    Args:
+        points: (N, C) tensor or a list of clouds, as for `hard_voxelize`.
+        weight: (F, C + 5) PFN weight with the BatchNorm folded in (dtype and device of points).
+        bias: (F,) folded BatchNorm shift.
+        voxel_size, point_cloud_range: a pillar grid (one z cell), in metres.
+        max_points, max_voxels: as for `hard_voxelize`.
+
+    Returns:
+        (B, F, ny, nx) canvas, B = 1 for a tensor, else the number of clouds. Not differentiable:
+        train with `livip3d.models.PillarEncoder`, which uses the differentiable ops.
+    """
+    flat, sample_sizes = flatten_clouds(points)
+    return torch.ops.livip3d.pillar_encode(
+        flat, sample_sizes, float_list(voxel_size, "voxel_size", 3),
+        float_list(point_cloud_range, "point_cloud_range", 6), int(max_points), int(max_voxels), weight, bias,
+    )
+
+
+@torch.library.register_fake("livip3d::pillar_encode")
+def _pillar_encode_fake(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels, weight, bias):
+    check_points(points)
+    check_limits(max_points, max_voxels)
+    nx, ny, nz = grid_dims(voxel_size, point_cloud_range)
+    if nz != 1:
+        raise ValueError(f"pillar_encode needs a pillar grid (one z cell), got {nz} z cells")
+    if weight.dim() != 2 or weight.shape[1] != points.shape[1] + 5:
+        raise ValueError(f"weight must have shape (F, {points.shape[1] + 5}), got {tuple(weight.shape)}")
+    return points.new_empty(max(len(sample_sizes), 1), weight.shape[0], ny, nx)

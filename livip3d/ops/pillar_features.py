@@ -1,0 +1,50 @@
+"""PointPillars point decoration (SPEC §3), CPU and CUDA."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from ._common import float_list, grid_dims
+
+
+def pillar_features(
+    voxels: torch.Tensor,
+    num_points: torch.Tensor,
+    coors: torch.Tensor,
+    voxel_size: Sequence[float],
+    point_cloud_range: Sequence[float],
+) -> torch.Tensor:
+    """Decorates each voxel's points to C + 5 channels, as PointPillars' feature net expects.
+
+    Per point, in this order: the C raw channels; ``f_cluster`` = x, y, z minus the mean x, y, z of
+    the voxel's points (its first ``num_points`` slots, summed in slot order); ``f_center`` = x, y
+    minus the pillar centre ``index * size + size / 2 + lo``. Slots from ``num_points`` on are zero.
+
+    Args:
+        voxels: (M, P, C), C >= 3, as from `hard_voxelize`.
+        num_points: (M,) int32 points per voxel; values are clamped to [0, P].
+        coors: (M, 3) (z, y, x) or (M, 4) (batch, z, y, x) int32.
+        voxel_size, point_cloud_range: the grid `hard_voxelize` used, in metres.
+
+    Returns:
+        (M, P, C + 5), dtype of voxels (computed in float32, or float64 for float64).
+
+    Not differentiable: the decoration is data preparation; the PFN after it trains.
+    """
+    return torch.ops.livip3d.pillar_features(
+        voxels, num_points, coors, float_list(voxel_size, "voxel_size", 3),
+        float_list(point_cloud_range, "point_cloud_range", 6),
+    )
+
+
+@torch.library.register_fake("livip3d::pillar_features")
+def _pillar_features_fake(voxels, num_points, coors, voxel_size, point_cloud_range):
+    if voxels.dim() != 3 or voxels.shape[2] < 3:
+        raise ValueError(f"voxels must be a 3-D tensor (M, max_points, C >= 3), got shape {tuple(voxels.shape)}")
+    if num_points.shape != voxels.shape[:1] or num_points.dtype != torch.int32:
+        raise ValueError(f"num_points must be int32 of shape ({voxels.shape[0]},), got {tuple(num_points.shape)}")
+    if coors.dim() != 2 or coors.shape[0] != voxels.shape[0] or coors.shape[1] not in (3, 4):
+        raise ValueError(f"coors must have shape ({voxels.shape[0]}, 3) or ({voxels.shape[0]}, 4), got {tuple(coors.shape)}")
+    grid_dims(voxel_size, point_cloud_range)
+    return voxels.new_empty(voxels.shape[0], voxels.shape[1], voxels.shape[2] + 5)

@@ -1,0 +1,68 @@
+"""Pillar features into a dense BEV canvas (SPEC §3), CPU and CUDA, differentiable."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+
+def pillar_scatter(
+    pillar_features: torch.Tensor,
+    coors: torch.Tensor,
+    grid_size: Sequence[int],
+    batch_size: int = 1,
+) -> torch.Tensor:
+    """Writes each pillar's features into its BEV cell; other cells are zero.
+
+    Args:
+        pillar_features: (M, F), any floating dtype.
+        coors: (M, 3) (z, y, x) or (M, 4) (batch, z, y, x) int32; z is not used. Rows whose cell
+            lies outside the canvas (the -1 padding rows of `hard_voxelize_static`) are skipped.
+            Cells should be unique; where two rows share one, the later row wins on every backend.
+        grid_size: (ny, nx) canvas size in cells.
+        batch_size: B; 3-column coors put every pillar in batch 0.
+
+    Returns:
+        (B, F, ny, nx) canvas, dtype of pillar_features. Gradients flow to pillar_features.
+    """
+    ny, nx = (int(v) for v in grid_size)
+    canvas, _ = torch.ops.livip3d.pillar_scatter(pillar_features, coors, ny, nx, int(batch_size))
+    return canvas
+
+
+def _check(pillar_features, coors, ny, nx, batch_size):
+    if pillar_features.dim() != 2:
+        raise ValueError(f"pillar_features must be a 2-D tensor (M, F), got shape {tuple(pillar_features.shape)}")
+    if coors.dim() != 2 or coors.shape[0] != pillar_features.shape[0] or coors.shape[1] not in (3, 4):
+        raise ValueError(f"coors must have shape ({pillar_features.shape[0]}, 3) or ({pillar_features.shape[0]}, 4), "
+                         f"got {tuple(coors.shape)}")
+    if ny < 1 or nx < 1 or batch_size < 1:
+        raise ValueError(f"grid_size ({ny}, {nx}) and batch_size ({batch_size}) must be positive")
+
+
+@torch.library.register_fake("livip3d::pillar_scatter")
+def _pillar_scatter_fake(pillar_features, coors, ny, nx, batch_size):
+    _check(pillar_features, coors, ny, nx, batch_size)
+    canvas = pillar_features.new_empty(batch_size, pillar_features.shape[1], ny, nx)
+    return canvas, coors.new_empty(batch_size, ny, nx)
+
+
+@torch.library.register_fake("livip3d::_pillar_scatter_backward")
+def _pillar_scatter_backward_fake(grad_canvas, coors, cell_rows, num_pillars):
+    return grad_canvas.new_empty(num_pillars, grad_canvas.shape[1])
+
+
+def _setup_context(ctx, inputs, output):
+    _, coors, _, _, _ = inputs
+    _, cell_rows = output
+    ctx.save_for_backward(coors, cell_rows)
+    ctx.num_pillars = inputs[0].shape[0]
+
+
+def _backward(ctx, grad_canvas, _grad_cell_rows):
+    coors, cell_rows = ctx.saved_tensors
+    grad = torch.ops.livip3d._pillar_scatter_backward(grad_canvas, coors, cell_rows, ctx.num_pillars)
+    return grad, None, None, None, None
+
+
+torch.library.register_autograd("livip3d::pillar_scatter", _backward, setup_context=_setup_context)
