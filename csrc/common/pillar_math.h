@@ -6,6 +6,13 @@
 #include <cmath>
 #include <cstdint>
 
+// Loop unrolling for nvcc; host compilers unroll these short loops themselves.
+#if defined(__CUDACC__)
+#define LIVIP3D_UNROLL _Pragma("unroll")
+#else
+#define LIVIP3D_UNROLL
+#endif
+
 namespace livip3d {
 
 // Products whose rounding must not depend on the compiler: nvcc contracts a*b+c into one FMA
@@ -41,7 +48,7 @@ struct VoxelGrid {
   C10_HOST_DEVICE inline int64_t cell_of(acc_t px, acc_t py, acc_t pz) const {
     const acc_t p[3] = {px, py, pz};
     int64_t c[3];
-#pragma unroll
+LIVIP3D_UNROLL
     for (int d = 0; d < 3; ++d) {
       if (!(p[d] >= lo[d] && p[d] < hi[d])) return -1;  // false for NaN as well
       int64_t q = static_cast<int64_t>(::floor((p[d] - lo[d]) / size[d]));
@@ -68,10 +75,10 @@ C10_HOST_DEVICE inline void voxel_mean(SlotPtr slot, int n, acc_t mean[3]) {
   acc_t sum[3] = {0, 0, 0};
   for (int k = 0; k < n; ++k) {
     const auto* p = slot(k);
-#pragma unroll
+LIVIP3D_UNROLL
     for (int d = 0; d < 3; ++d) sum[d] += static_cast<acc_t>(p[d]);
   }
-#pragma unroll
+LIVIP3D_UNROLL
   for (int d = 0; d < 3; ++d) mean[d] = n > 0 ? sum[d] / static_cast<acc_t>(n) : acc_t(0);
 }
 
@@ -81,7 +88,7 @@ template <typename acc_t, typename scalar_t, typename Emit>
 C10_HOST_DEVICE inline void decorate_point(const scalar_t* point, int channels, const acc_t mean[3],
                                            acc_t centre_x, acc_t centre_y, Emit emit) {
   for (int c = 0; c < channels; ++c) emit(c, static_cast<acc_t>(point[c]));
-#pragma unroll
+LIVIP3D_UNROLL
   for (int d = 0; d < 3; ++d) emit(channels + d, static_cast<acc_t>(point[d]) - mean[d]);
   emit(channels + 3, static_cast<acc_t>(point[0]) - centre_x);
   emit(channels + 4, static_cast<acc_t>(point[1]) - centre_y);

@@ -1,0 +1,123 @@
+// pillar_encode on the GPU: the first-come order of voxel_assign.cuh, then one warp per voxel
+// decorates its points into shared memory and reduces them through the folded PFN (weights staged
+// once per block), then the canvas is gathered cell by cell. No host synchronization.
+#include <ATen/Dispatch.h>
+#include <ATen/OpMathType.h>
+#include <ATen/cuda/CUDAContext.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <torch/library.h>
+
+#include "../common/pillar_math.h"
+#include "../pillar_encode.h"
+#include "canvas_gather.cuh"
+#include "cuda_helpers.cuh"
+#include "voxel_assign.cuh"
+
+namespace livip3d {
+namespace cuda {
+namespace {
+
+constexpr int kWarpsPerBlock = 4;
+
+struct PfnShape {
+  int channels, width, out_channels, max_points;
+  int64_t nx, num_cells;
+};
+
+template <typename scalar_t>
+__global__ void __launch_bounds__(kWarpsPerBlock * 32)
+    encode_pillars(const scalar_t* __restrict__ points, const uint32_t* __restrict__ sorted_keys,
+                   const int32_t* __restrict__ sorted_index, int64_t n, const int32_t* __restrict__ row_start,
+                   const int32_t* __restrict__ total_rows, VoxelGrid<at::opmath_type<scalar_t>> grid, PfnShape shape,
+                   const scalar_t* __restrict__ weight, const scalar_t* __restrict__ bias,
+                   scalar_t* __restrict__ pillars) {
+  using acc_t = at::opmath_type<scalar_t>;
+  extern __shared__ unsigned char shared_bytes[];
+  acc_t* w = reinterpret_cast<acc_t*>(shared_bytes);
+  acc_t* b = w + shape.out_channels * shape.width;
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
+  acc_t* features = b + shape.out_channels + warp * shape.max_points * shape.width;
+  for (int i = threadIdx.x; i < shape.out_channels * shape.width; i += blockDim.x) w[i] = weight[i];
+  for (int i = threadIdx.x; i < shape.out_channels; i += blockDim.x) b[i] = bias[i];
+  __syncthreads();
+
+  const int64_t used = *total_rows;
+  for (int64_t r = blockIdx.x * static_cast<int64_t>(kWarpsPerBlock) + warp; r < used;
+       r += static_cast<int64_t>(gridDim.x) * kWarpsPerBlock) {
+    const int32_t start = row_start[r];
+    const int count = voxel_slots(reinterpret_cast<const int32_t*>(sorted_keys), n, start, shape.max_points);
+    auto slot = [&](int k) { return points + static_cast<int64_t>(sorted_index[start + k]) * shape.channels; };
+    acc_t mean[3];
+    voxel_mean<acc_t>(slot, count, mean);  // every lane sums in slot order: same bits as the CPU
+    const int64_t cell = sorted_keys[start] % shape.num_cells;  // one z cell: y * nx + x
+    const acc_t cx = grid.centre(0, cell % shape.nx), cy = grid.centre(1, cell / shape.nx);
+    for (int k = lane; k < count; k += 32) {
+      acc_t* row = features + k * shape.width;
+      decorate_point<acc_t>(slot(k), shape.channels, mean, cx, cy, [&](int c, acc_t value) { row[c] = value; });
+    }
+    __syncwarp();
+    for (int o = lane; o < shape.out_channels; o += 32) {
+      const acc_t* wo = w + o * shape.width;
+      pillars[r * shape.out_channels + o] = static_cast<scalar_t>(pfn_channel<acc_t>(
+          features, count, shape.width, count < shape.max_points, [&](int f) { return wo[f]; }, b[o]));
+    }
+    __syncwarp();
+  }
+}
+
+at::Tensor pillar_encode_cuda(const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes,
+                              at::ArrayRef<double> voxel_size, at::ArrayRef<double> point_cloud_range,
+                              int64_t max_points, int64_t max_voxels, const at::Tensor& weight_in,
+                              const at::Tensor& bias_in) {
+  TORCH_CHECK_VALUE(points_in.is_cuda(), "points must be a CUDA tensor here, got ", points_in.device());
+  const auto problem = check_pillar_encode(points_in, sample_sizes, voxel_size, point_cloud_range, max_points,
+                                           max_voxels, weight_in, bias_in);
+  const c10::cuda::CUDAGuard guard(points_in.device());
+  const at::Tensor points = points_in.contiguous();
+  const at::Tensor weight = weight_in.contiguous();
+  const at::Tensor bias = bias_in.contiguous();
+  const int64_t nx = problem.grid.dims[0], ny = problem.grid.dims[1];
+  const int64_t out_channels = weight.size(0), rows = problem.capacity();
+  at::Tensor canvas = at::empty({problem.num_samples(), out_channels, ny, nx}, points.options());
+  if (canvas.numel() == 0) return canvas;
+  cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+  const auto i32 = points.options().dtype(at::kInt);
+
+  const VoxelOrder order = order_voxels(points, problem);
+  at::Tensor row_start = at::empty({rows}, i32), row_key = at::empty({rows}, i32);
+  at::Tensor cell_rows = at::empty({problem.num_samples(), ny, nx}, i32);
+  C10_CUDA_CHECK(cudaMemsetAsync(cell_rows.data_ptr(), 0xFF, cell_rows.nbytes(), stream));  // -1: empty
+  build_rows(order, problem, row_start, row_key, &cell_rows);
+
+  at::Tensor pillars = at::empty({rows, out_channels}, points.options());
+  const PfnShape shape{static_cast<int>(points.size(1)), static_cast<int>(points.size(1) + 5),
+                       static_cast<int>(out_channels), static_cast<int>(max_points), nx, problem.grid.num_cells()};
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "pillar_encode_cuda", [&] {
+    using acc_t = at::opmath_type<scalar_t>;
+    const size_t shared = sizeof(acc_t) * (shape.out_channels * (shape.width + 1) +
+                                           static_cast<size_t>(kWarpsPerBlock) * shape.max_points * shape.width);
+    TORCH_CHECK_VALUE(shared <= 48 * 1024, "pillar_encode: max_points (", max_points, ") x ", shape.width,
+                      " features and ", out_channels, " output channels need ", shared,
+                      " bytes of shared memory per block, more than 48 KiB");
+    if (points.size(0) > 0) {
+      const unsigned int blocks = blocks_for(rows, kWarpsPerBlock);
+      encode_pillars<scalar_t><<<blocks, kWarpsPerBlock * 32, shared, stream>>>(
+          points.const_data_ptr<scalar_t>(),
+          reinterpret_cast<const uint32_t*>(order.sorted_keys.const_data_ptr<int32_t>()),
+          order.sorted_index.const_data_ptr<int32_t>(), points.size(0), row_start.const_data_ptr<int32_t>(),
+          order.sample_rows.const_data_ptr<int32_t>() + problem.num_samples(),
+          problem.grid.as<acc_t>(), shape, weight.const_data_ptr<scalar_t>(), bias.const_data_ptr<scalar_t>(),
+          pillars.mutable_data_ptr<scalar_t>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+  });
+  launch_gather_canvas(pillars, cell_rows, canvas);
+  return canvas;
+}
+
+}  // namespace
+}  // namespace cuda
+
+TORCH_LIBRARY_IMPL(livip3d, CUDA, m) { m.impl("pillar_encode", &cuda::pillar_encode_cuda); }
+
+}  // namespace livip3d

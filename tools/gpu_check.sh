@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# On a GPU machine without a package index (torch with CUDA, nvcc, ninja, pytest already there):
+# builds livip3d with its CUDA kernels, runs the whole test suite (CUDA tests included) and the
+# benchmarks, and writes logs and JSON to $OUT (default ./gpu-out). A few minutes on an H100.
+#
+#   tools/gpu_check.sh              build, tests, benchmarks
+#   tools/gpu_check.sh --sanitize   also the CUDA tests under compute-sanitizer (memcheck, racecheck)
+#   tools/gpu_check.sh --no-bench   skip the benchmarks
+#
+# Peers for the benchmarks (spconv) are used when .peers/activate.sh exists (see
+# ../shared/tools/pack-peers.sh). Exit status: non-zero when the build or a test step failed.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+out=${OUT:-$PWD/gpu-out}
+mkdir -p "$out"
+sanitize=0 bench=1
+for arg in "$@"; do
+  case $arg in
+    --sanitize) sanitize=1 ;;
+    --no-bench) bench=0 ;;
+    *) echo "unknown argument: $arg" >&2; exit 2 ;;
+  esac
+done
+export FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-$(nproc)}
+export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
+status=0
+step() { echo "== $(date -u +%H:%M:%S) $*"; }
+
+{
+  date -u; nvidia-smi; nvcc --version | tail -1
+  python -c 'import torch; print("torch", torch.__version__, "cuda", torch.version.cuda, torch.cuda.get_device_name())'
+} > "$out/env.txt" 2>&1
+
+step "build (sm ${TORCH_CUDA_ARCH_LIST}, ${MAX_JOBS} jobs)"
+start=$SECONDS
+if ! python setup.py build_ext --inplace -j "$MAX_JOBS" > "$out/build.log" 2>&1; then
+  tail -40 "$out/build.log"; echo "BUILD FAILED"; exit 1
+fi
+echo "built in $((SECONDS - start)) s"
+python -c 'import livip3d; assert livip3d.ops.cuda_available(), "CUDA kernels missing"; print("cuda kernels: ok")' || exit 1
+
+step "tests"
+python -m pytest tests -q -rs -p no:cacheprovider --junitxml="$out/tests.xml" 2>&1 | tee "$out/tests.log" | tail -25
+[ "${PIPESTATUS[0]}" = 0 ] || status=1
+
+if [ "$bench" = 1 ]; then
+  step "benchmarks"
+  [ -f .peers/activate.sh ] && source .peers/activate.sh
+  python -m benchmarks --json "$out/bench.json" 2>&1 | tee "$out/bench.log"
+  [ "${PIPESTATUS[0]}" = 0 ] || status=1
+fi
+
+if [ "$sanitize" = 1 ]; then
+  for tool in memcheck racecheck; do
+    step "compute-sanitizer $tool"
+    compute-sanitizer --tool "$tool" --error-exitcode 99 --target-processes all \
+      python -m pytest tests -q -x -p no:cacheprovider -m "cuda and not slow" > "$out/sanitizer-$tool.log" 2>&1
+    rc=$?
+    tail -5 "$out/sanitizer-$tool.log"
+    [ "$rc" = 0 ] || { echo "compute-sanitizer $tool: exit $rc"; status=1; }
+  done
+fi
+step "done (status $status)"
+exit $status
