@@ -53,7 +53,8 @@ inline GridSpec make_grid_spec(at::ArrayRef<double> voxel_size, at::ArrayRef<dou
                       " size must be positive and finite, got ", g.size[d]);
     const double cells = (g.hi[d] - g.lo[d]) / g.size[d];
     const double rounded = std::round(cells);
-    TORCH_CHECK_VALUE(rounded >= 1 && std::abs(cells - rounded) <= 1e-3 * std::max(1.0, rounded) &&
+    // The tolerance covers the rounding of the inputs (float32 sizes too), not a partial cell.
+    TORCH_CHECK_VALUE(rounded >= 1 && std::abs(cells - rounded) <= 1e-6 * std::max(1.0, rounded) &&
                           rounded < 2147483647.0,
                       "voxel_size: the ", axis[d], " extent of point_cloud_range (", g.hi[d] - g.lo[d],
                       ") must be a whole multiple of the voxel size (", g.size[d], "), got ", cells,

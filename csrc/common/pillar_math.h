@@ -94,13 +94,20 @@ LIVIP3D_UNROLL
   emit(channels + 4, static_cast<acc_t>(point[1]) - centre_y);
 }
 
-// One output channel of the Pillar Feature Net with BatchNorm folded into (w, b): the max over
-// the voxel's slots of ReLU(w . feature + b). Padded slots hold zero features and so give ReLU(b);
-// they take part in the max as in mmdet3d. features is count x width, row-major.
+// The Pillar Feature Net with BatchNorm folded into (w, b): per output channel, the max over the
+// voxel's slots of ReLU(b + sum_f w_f * feature_f), summed in f order. Padded slots hold zero
+// features and so give ReLU(b); they take part in the max as in mmdet3d. This is where the max
+// starts: ReLU output is never below 0.
+template <typename acc_t>
+C10_HOST_DEVICE inline acc_t pfn_start(acc_t b, bool padded) {
+  return padded && b > acc_t(0) ? b : acc_t(0);
+}
+
+// One output channel over `count` slots; features is count x width, row-major; w(f) the weights.
 template <typename acc_t, typename W>
 C10_HOST_DEVICE inline acc_t pfn_channel(const acc_t* features, int count, int width, bool padded,
                                          W w, acc_t b) {
-  acc_t best = padded && b > acc_t(0) ? b : acc_t(0);  // ReLU output is never below 0
+  acc_t best = pfn_start(b, padded);
   for (int k = 0; k < count; ++k) {
     acc_t y = b;
     for (int f = 0; f < width; ++f) y += static_cast<acc_t>(w(f)) * features[k * width + f];

@@ -13,7 +13,10 @@ def float_list(value: Sequence[float] | torch.Tensor, name: str, length: int) ->
     """`value` as a list of `length` Python floats, or a ValueError naming `name`."""
     if isinstance(value, torch.Tensor):
         value = value.tolist()
-    values = [float(v) for v in value]
+    try:
+        values = [float(v) for v in value]
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name} must be a sequence of {length} numbers, got {value!r}") from error
     if len(values) != length:
         raise ValueError(f"{name} must have {length} values, got {len(values)}")
     return values
@@ -30,7 +33,8 @@ def grid_dims(voxel_size: Sequence[float], point_cloud_range: Sequence[float]) -
             raise ValueError(f"voxel_size: the {'xyz'[axis]} size must be positive and finite, got {size}")
         cells = (hi - lo) / size
         rounded = round(cells)
-        if rounded < 1 or abs(cells - rounded) > 1e-3 * max(1.0, rounded):
+        # The tolerance covers the rounding of the inputs (float32 sizes too), not a partial cell.
+        if rounded < 1 or abs(cells - rounded) > 1e-6 * max(1.0, rounded):
             raise ValueError(
                 f"voxel_size: the {'xyz'[axis]} extent of point_cloud_range ({hi - lo}) must be a whole "
                 f"multiple of the voxel size ({size}), got {cells} cells"
@@ -67,6 +71,15 @@ def check_points(points: torch.Tensor, name: str = "points") -> None:
         raise ValueError(f"{name} must have at least 3 channels (x, y, z), got {points.shape[1]}")
     if not points.dtype.is_floating_point:
         raise TypeError(f"{name} must have a floating dtype, got {points.dtype}")
+
+
+def not_differentiable(op: str, hint: str):
+    """An autograd backward that refuses, naming `op`: its outputs are data, not functions to train."""
+
+    def backward(ctx, *grads):
+        raise RuntimeError(f"livip3d.ops.{op} is not differentiable; {hint}")
+
+    return backward
 
 
 def check_limits(max_points: int, max_voxels: int) -> None:

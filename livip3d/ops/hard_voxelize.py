@@ -5,7 +5,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims
+from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, not_differentiable
 
 
 def hard_voxelize(
@@ -95,3 +95,8 @@ def _hard_voxelize_static_fake(points, sample_sizes, voxel_size, point_cloud_ran
     int32 = dict(dtype=torch.int32)
     return (points.new_empty(rows, max_points, points.shape[1]), points.new_empty(rows, columns, **int32),
             points.new_empty(rows, **int32), points.new_empty(samples, **int32))
+
+
+_HINT = "voxelize detached points (points.detach())"
+torch.library.register_autograd("livip3d::hard_voxelize", not_differentiable("hard_voxelize", _HINT))
+torch.library.register_autograd("livip3d::hard_voxelize_static", not_differentiable("hard_voxelize_static", _HINT))

@@ -5,7 +5,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims
+from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, not_differentiable
 
 
 def pillar_encode(
@@ -48,4 +48,17 @@ def _pillar_encode_fake(points, sample_sizes, voxel_size, point_cloud_range, max
         raise ValueError(f"pillar_encode needs a pillar grid (one z cell), got {nz} z cells")
     if weight.dim() != 2 or weight.shape[1] != points.shape[1] + 5:
         raise ValueError(f"weight must have shape (F, {points.shape[1] + 5}), got {tuple(weight.shape)}")
+    if bias.dim() != 1 or bias.shape[0] != weight.shape[0]:
+        raise ValueError(f"bias must have shape ({weight.shape[0]},), got {tuple(bias.shape)}")
+    for name, tensor in (("weight", weight), ("bias", bias)):
+        if tensor.dtype != points.dtype:
+            raise TypeError(f"{name} ({tensor.dtype}) must have the dtype of points ({points.dtype})")
+        if tensor.device != points.device:
+            raise ValueError(f"{name} ({tensor.device}) must be on the device of points ({points.device})")
     return points.new_empty(max(len(sample_sizes), 1), weight.shape[0], ny, nx)
+
+
+torch.library.register_autograd(
+    "livip3d::pillar_encode",
+    not_differentiable("pillar_encode", "train with livip3d.models.PillarEncoder, whose training path is differentiable"),
+)

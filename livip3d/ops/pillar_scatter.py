@@ -25,7 +25,10 @@ def pillar_scatter(
     Returns:
         (B, F, ny, nx) canvas, dtype of pillar_features. Gradients flow to pillar_features.
     """
-    ny, nx = (int(v) for v in grid_size)
+    grid = list(grid_size)
+    if len(grid) != 2:
+        raise ValueError(f"grid_size must be (ny, nx), got {grid_size!r}")
+    ny, nx = (int(v) for v in grid)
     canvas, _ = torch.ops.livip3d.pillar_scatter(pillar_features, coors, ny, nx, int(batch_size))
     return canvas
 
@@ -36,6 +39,10 @@ def _check(pillar_features, coors, ny, nx, batch_size):
     if coors.dim() != 2 or coors.shape[0] != pillar_features.shape[0] or coors.shape[1] not in (3, 4):
         raise ValueError(f"coors must have shape ({pillar_features.shape[0]}, 3) or ({pillar_features.shape[0]}, 4), "
                          f"got {tuple(coors.shape)}")
+    if coors.dtype != torch.int32:
+        raise TypeError(f"coors must be int32, got {coors.dtype}")
+    if not pillar_features.dtype.is_floating_point:
+        raise TypeError(f"pillar_features must have a floating dtype, got {pillar_features.dtype}")
     if ny < 1 or nx < 1 or batch_size < 1:
         raise ValueError(f"grid_size ({ny}, {nx}) and batch_size ({batch_size}) must be positive")
 
@@ -66,3 +73,21 @@ def _backward(ctx, grad_canvas, _grad_cell_rows):
 
 
 torch.library.register_autograd("livip3d::pillar_scatter", _backward, setup_context=_setup_context)
+
+
+def _setup_backward_context(ctx, inputs, output):
+    _, coors, cell_rows, _ = inputs
+    ctx.save_for_backward(coors, cell_rows)
+
+
+def _double_backward(ctx, grad_grad):
+    # The backward is a gather of the cells' winners; its adjoint is the scatter of those rows.
+    coors, cell_rows = ctx.saved_tensors
+    batch_size, ny, nx = cell_rows.shape
+    canvas, _ = torch.ops.livip3d.pillar_scatter(grad_grad, coors, ny, nx, batch_size)
+    return canvas, None, None, None
+
+
+torch.library.register_autograd(
+    "livip3d::_pillar_scatter_backward", _double_backward, setup_context=_setup_backward_context
+)
