@@ -17,12 +17,17 @@ void fill_outputs(const at::Tensor& points, const cpu::VoxelAssignment& a, const
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "hard_voxelize_cpu", [&] {
     const scalar_t* p = points.const_data_ptr<scalar_t>();
     scalar_t* v = voxels.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, a.num_rows, 256, [&](int64_t begin, int64_t end) {
+    // Every row is written once, its empty slots and the padding rows zeroed here rather than by
+    // a separate pass over the whole tensor.
+    at::parallel_for(0, rows, 256, [&](int64_t begin, int64_t end) {
       for (int64_t r = begin; r < end; ++r) {
-        for (int64_t s = 0; s < a.row_count[r]; ++s) {
+        const int64_t count = r < a.num_rows ? a.row_count[r] : 0;
+        scalar_t* dst = v + r * max_points * channels;
+        for (int64_t s = 0; s < count; ++s) {
           const scalar_t* src = p + static_cast<int64_t>(a.slot_point[r * max_points + s]) * channels;
-          std::copy(src, src + channels, v + (r * max_points + s) * channels);
+          std::copy(src, src + channels, dst + s * channels);
         }
+        std::fill(dst + count * channels, dst + max_points * channels, scalar_t(0));
       }
     });
   });
@@ -34,7 +39,7 @@ void fill_outputs(const at::Tensor& points, const cpu::VoxelAssignment& a, const
 std::tuple<at::Tensor, at::Tensor, at::Tensor> allocate(const at::Tensor& points,
                                                          const VoxelizeProblem& problem, int64_t rows) {
   auto i32 = points.options().dtype(at::kInt);
-  return {at::zeros({rows, problem.max_points, points.size(1)}, points.options()),
+  return {at::empty({rows, problem.max_points, points.size(1)}, points.options()),
           at::empty({rows, problem.coor_columns()}, i32), at::empty({rows}, i32)};
 }
 

@@ -1,12 +1,25 @@
 // pillar_encode on the CPU: the first-come assignment, then each voxel decorated point by point
-// and reduced through the PFN, written straight into its canvas cell.
+// and reduced through the PFN, then the pillars scattered into the canvas plane by plane.
 #include <torch/library.h>
 
+#include <cstring>
+
 #include "../pillar_encode.h"
+#include "canvas_scatter.h"
 #include "voxel_assign.h"
 
 namespace livip3d {
 namespace {
+
+// 16 output channels as 4 SIMD vectors (the gcc/clang vector extension): gcc does not vectorize
+// the PFN's accumulation loop by itself.
+constexpr int kVectors = 4;
+constexpr int64_t kBlock = 16;
+template <typename T>
+struct Block {
+  typedef T Vec __attribute__((vector_size(4 * sizeof(T))));
+  Vec v[kVectors];
+};
 
 at::Tensor pillar_encode_cpu(const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes,
                              at::ArrayRef<double> voxel_size, at::ArrayRef<double> point_cloud_range,
@@ -24,18 +37,20 @@ at::Tensor pillar_encode_cpu(const at::Tensor& points_in, c10::SymIntArrayRef sa
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "pillar_encode_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const auto grid = problem.grid.as<acc_t>();
-    // Weights transposed to (width, F): the inner loop then runs over output channels, which the
-    // compiler vectorizes; each channel still sums its features in f order, as pfn_channel does.
-    std::vector<acc_t> wt(width * out_channels), b(out_channels);
+    // Weights transposed to (width, F), F padded to whole blocks: the inner loop then runs over a
+    // block of output channels held in registers; each channel still sums its features in f
+    // order, as pfn_channel does.
+    const int64_t padded_channels = (out_channels + kBlock - 1) / kBlock * kBlock;
+    std::vector<acc_t> wt(width * padded_channels, acc_t(0)), b(padded_channels, acc_t(0));
     const scalar_t* w = weight.const_data_ptr<scalar_t>();
     for (int64_t o = 0; o < out_channels; ++o) {
       b[o] = static_cast<acc_t>(bias.const_data_ptr<scalar_t>()[o]);
-      for (int64_t f = 0; f < width; ++f) wt[f * out_channels + o] = static_cast<acc_t>(w[o * width + f]);
+      for (int64_t f = 0; f < width; ++f) wt[f * padded_channels + o] = static_cast<acc_t>(w[o * width + f]);
     }
     const scalar_t* p = points.const_data_ptr<scalar_t>();
-    scalar_t* out = canvas.mutable_data_ptr<scalar_t>();
+    std::vector<scalar_t> pillars(a.num_rows * out_channels);
     at::parallel_for(0, a.num_rows, 64, [&](int64_t begin, int64_t end) {
-      std::vector<acc_t> feature(width), y(out_channels), best(out_channels);
+      std::vector<acc_t> feature(width), best(padded_channels);
       for (int64_t r = begin; r < end; ++r) {
         const int count = a.row_count[r];
         const int32_t* slots = a.slot_point.data() + r * max_points;
@@ -44,22 +59,30 @@ at::Tensor pillar_encode_cpu(const at::Tensor& points_in, c10::SymIntArrayRef sa
         voxel_mean<acc_t>(slot, count, mean);
         const int64_t cell = a.row_cell[r];  // one z cell: the cell is y * nx + x
         const acc_t cx = grid.centre(0, cell % nx), cy = grid.centre(1, cell / nx);
-        for (int64_t o = 0; o < out_channels; ++o) best[o] = pfn_start(b[o], count < max_points);
+        for (int64_t o = 0; o < padded_channels; ++o) best[o] = pfn_start(b[o], count < max_points);
         for (int k = 0; k < count; ++k) {
           decorate_point<acc_t>(slot(k), static_cast<int>(channels), mean, cx, cy,
                                 [&](int ch, acc_t value) { feature[ch] = value; });
-          std::copy(b.begin(), b.end(), y.begin());
-          for (int64_t f = 0; f < width; ++f) {
-            const acc_t x = feature[f];
-            const acc_t* wf = wt.data() + f * out_channels;
-            for (int64_t o = 0; o < out_channels; ++o) y[o] += wf[o] * x;
+          for (int64_t o0 = 0; o0 < padded_channels; o0 += kBlock) {
+            Block<acc_t> y, best_block, w;
+            std::memcpy(&y, b.data() + o0, sizeof(y));
+            for (int64_t f = 0; f < width; ++f) {
+              std::memcpy(&w, wt.data() + f * padded_channels + o0, sizeof(w));
+              const acc_t x = feature[f];
+              for (int j = 0; j < kVectors; ++j) y.v[j] += w.v[j] * x;
+            }
+            std::memcpy(&best_block, best.data() + o0, sizeof(best_block));
+            for (int j = 0; j < kVectors; ++j) best_block.v[j] = y.v[j] > best_block.v[j] ? y.v[j] : best_block.v[j];
+            std::memcpy(best.data() + o0, &best_block, sizeof(best_block));
           }
-          for (int64_t o = 0; o < out_channels; ++o) best[o] = y[o] > best[o] ? y[o] : best[o];
         }
-        scalar_t* dst = out + a.row_sample[r] * out_channels * plane + cell;
-        for (int64_t o = 0; o < out_channels; ++o) dst[o * plane] = static_cast<scalar_t>(best[o]);
+        for (int64_t o = 0; o < out_channels; ++o) pillars[r * out_channels + o] = static_cast<scalar_t>(best[o]);
       }
     });
+    std::vector<int64_t> cell(a.num_rows);
+    for (int64_t r = 0; r < a.num_rows; ++r) cell[r] = a.row_sample[r] * plane + a.row_cell[r];
+    cpu::scatter_rows(pillars.data(), cell.data(), a.num_rows, problem.num_samples(), out_channels, plane,
+                      canvas.mutable_data_ptr<scalar_t>());
   });
   return canvas;
 }

@@ -1,10 +1,11 @@
 // pillar_scatter on the CPU: a sequential pass picks each cell's row (the last one wins, as on
-// the GPU), then the rows are copied in parallel.
+// the GPU), then the canvas is written plane by plane.
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include "../pillar_scatter.h"
+#include "canvas_scatter.h"
 
 namespace livip3d {
 namespace {
@@ -24,19 +25,14 @@ std::tuple<at::Tensor, at::Tensor> pillar_scatter_cpu(const at::Tensor& features
     const int64_t cell = canvas_cell(c + r * columns, columns, batch_size, ny, nx);
     if (cell >= 0) rows[cell] = static_cast<int32_t>(r);
   }
-  const int64_t plane = ny * nx;
+  std::vector<int64_t> winner_cell(m);  // the row's cell when the row owns it, else -1
+  for (int64_t r = 0; r < m; ++r) {
+    const int64_t cell = canvas_cell(c + r * columns, columns, batch_size, ny, nx);
+    winner_cell[r] = cell >= 0 && rows[cell] == r ? cell : -1;
+  }
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, features.scalar_type(), "pillar_scatter_cpu", [&] {
-    const scalar_t* src = features.const_data_ptr<scalar_t>();
-    scalar_t* dst = canvas.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, m, 1024, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        const int64_t cell = canvas_cell(c + r * columns, columns, batch_size, ny, nx);
-        if (cell < 0 || rows[cell] != r) continue;
-        const int64_t b = cell / plane, yx = cell % plane;
-        scalar_t* out = dst + b * f * plane + yx;
-        for (int64_t k = 0; k < f; ++k) out[k * plane] = src[r * f + k];
-      }
-    });
+    cpu::scatter_rows(features.const_data_ptr<scalar_t>(), winner_cell.data(), m, batch_size, f, ny * nx,
+                      canvas.mutable_data_ptr<scalar_t>());
   });
   return {canvas, cell_rows};
 }
