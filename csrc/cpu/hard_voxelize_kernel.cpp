@@ -36,37 +36,36 @@ void fill_outputs(const at::Tensor& points, const cpu::VoxelAssignment& a, const
   cpu::write_coors(a, problem.grid, problem.batched, coors.mutable_data_ptr<int32_t>(), rows);
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> allocate(const at::Tensor& points,
-                                                         const VoxelizeProblem& problem, int64_t rows) {
-  auto i32 = points.options().dtype(at::kInt);
-  return {at::empty({rows, problem.max_points, points.size(1)}, points.options()),
-          at::empty({rows, problem.coor_columns()}, i32), at::empty({rows}, i32)};
-}
-
-std::tuple<at::Tensor, at::Tensor, at::Tensor> hard_voxelize_cpu(
+// voxels, coors, num_points and num_voxels, in the voxel count's rows or (fixed_size) the capacity.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> voxelize(
     const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
-    at::ArrayRef<double> point_cloud_range, int64_t max_points, int64_t max_voxels) {
+    at::ArrayRef<double> point_cloud_range, int64_t max_points, int64_t max_voxels, bool fixed_size) {
   const auto problem =
       check_hard_voxelize(points_in, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels);
   const at::Tensor points = points_in.contiguous();
   const auto a = cpu::assign_voxels(points, problem);
-  auto [voxels, coors, num_points] = allocate(points, problem, a.num_rows);
+  const int64_t rows = fixed_size ? problem.capacity() : a.num_rows;
+  const auto i32 = points.options().dtype(at::kInt);
+  at::Tensor voxels = at::empty({rows, max_points, points.size(1)}, points.options());
+  at::Tensor coors = at::empty({rows, problem.coor_columns()}, i32), num_points = at::empty({rows}, i32);
   fill_outputs(points, a, problem, voxels, coors, num_points);
+  at::Tensor num_voxels = at::empty({problem.num_samples()}, i32);
+  std::copy(a.sample_voxels.begin(), a.sample_voxels.end(), num_voxels.mutable_data_ptr<int32_t>());
+  return {voxels, coors, num_points, num_voxels};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> hard_voxelize_cpu(
+    const at::Tensor& points, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
+    at::ArrayRef<double> point_cloud_range, int64_t max_points, int64_t max_voxels) {
+  auto [voxels, coors, num_points, num_voxels] =
+      voxelize(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels, false);
   return {voxels, coors, num_points};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> hard_voxelize_static_cpu(
-    const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
+    const at::Tensor& points, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
     at::ArrayRef<double> point_cloud_range, int64_t max_points, int64_t max_voxels) {
-  const auto problem =
-      check_hard_voxelize(points_in, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels);
-  const at::Tensor points = points_in.contiguous();
-  const auto a = cpu::assign_voxels(points, problem);
-  auto [voxels, coors, num_points] = allocate(points, problem, problem.capacity());
-  fill_outputs(points, a, problem, voxels, coors, num_points);
-  at::Tensor num_voxels = at::empty({problem.num_samples()}, points.options().dtype(at::kInt));
-  std::copy(a.sample_voxels.begin(), a.sample_voxels.end(), num_voxels.mutable_data_ptr<int32_t>());
-  return {voxels, coors, num_points, num_voxels};
+  return voxelize(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels, true);
 }
 
 }  // namespace

@@ -92,34 +92,35 @@ Outputs write_voxels(const at::Tensor& points, const VoxelizeProblem& problem, c
   return out;
 }
 
-VoxelizeProblem prepare(const at::Tensor& points, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
-                        at::ArrayRef<double> point_cloud_range, int64_t max_points, int64_t max_voxels) {
-  TORCH_CHECK_VALUE(points.is_cuda(), "points must be a CUDA tensor here, got ", points.device());
-  return check_hard_voxelize(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels);
+// voxels, coors, num_points and num_voxels, in the voxel count's rows (one host synchronization
+// reads it) or, with fixed_size, in the capacity (no synchronization).
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> voxelize(
+    const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
+    at::ArrayRef<double> point_cloud_range, int64_t max_points, int64_t max_voxels, bool fixed_size) {
+  TORCH_CHECK_VALUE(points_in.is_cuda(), "points must be a CUDA tensor here, got ", points_in.device());
+  const auto problem =
+      check_hard_voxelize(points_in, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels);
+  const c10::cuda::CUDAGuard guard(points_in.device());
+  const at::Tensor points = points_in.contiguous();
+  const VoxelOrder order = order_voxels(points, problem);
+  const int64_t rows =
+      fixed_size ? problem.capacity() : order.sample_rows[problem.num_samples()].item<int32_t>();
+  Outputs out = write_voxels(points, problem, order, rows);
+  return {out.voxels, out.coors, out.num_points, order.num_voxels};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> hard_voxelize_cuda(
-    const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
+    const at::Tensor& points, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
     at::ArrayRef<double> point_cloud_range, int64_t max_points, int64_t max_voxels) {
-  const auto problem = prepare(points_in, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels);
-  const c10::cuda::CUDAGuard guard(points_in.device());
-  const at::Tensor points = points_in.contiguous();
-  const VoxelOrder order = order_voxels(points, problem);
-  // The one host synchronization: the number of voxels sizes the outputs.
-  const int64_t rows = order.sample_rows[problem.num_samples()].item<int32_t>();
-  Outputs out = write_voxels(points, problem, order, rows);
-  return {out.voxels, out.coors, out.num_points};
+  auto [voxels, coors, num_points, num_voxels] =
+      voxelize(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels, false);
+  return {voxels, coors, num_points};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> hard_voxelize_static_cuda(
-    const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
+    const at::Tensor& points, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
     at::ArrayRef<double> point_cloud_range, int64_t max_points, int64_t max_voxels) {
-  const auto problem = prepare(points_in, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels);
-  const c10::cuda::CUDAGuard guard(points_in.device());
-  const at::Tensor points = points_in.contiguous();
-  const VoxelOrder order = order_voxels(points, problem);
-  Outputs out = write_voxels(points, problem, order, problem.capacity());
-  return {out.voxels, out.coors, out.num_points, order.num_voxels};
+  return voxelize(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels, true);
 }
 
 }  // namespace
