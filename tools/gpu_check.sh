@@ -6,6 +6,7 @@
 #   tools/gpu_check.sh              build, tests, benchmarks
 #   tools/gpu_check.sh --sanitize   also the CUDA tests under compute-sanitizer (memcheck, racecheck)
 #   tools/gpu_check.sh --no-bench   skip the benchmarks
+#   tools/gpu_check.sh --quick      only the CUDA tests, and the quick benchmarks
 #
 # Peers for the benchmarks (spconv) are used when .peers/activate.sh exists (see
 # ../shared/tools/pack-peers.sh). Exit status: non-zero when the build or a test step failed.
@@ -13,11 +14,12 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-$PWD/gpu-out}
 mkdir -p "$out"
-sanitize=0 bench=1
+sanitize=0 bench=1 tests=() bench_args=()
 for arg in "$@"; do
   case $arg in
     --sanitize) sanitize=1 ;;
     --no-bench) bench=0 ;;
+    --quick) tests=(-k cuda); bench_args=(--quick) ;;
     *) echo "unknown argument: $arg" >&2; exit 2 ;;
   esac
 done
@@ -40,13 +42,13 @@ echo "built in $((SECONDS - start)) s"
 python -c 'import livip3d; assert livip3d.ops.cuda_available(), "CUDA kernels missing"; print("cuda kernels: ok")' || exit 1
 
 step "tests"
-python -m pytest tests -q -rs -p no:cacheprovider --junitxml="$out/tests.xml" 2>&1 | tee "$out/tests.log" | tail -25
+python -m pytest tests -q -rs -p no:cacheprovider "${tests[@]}" --junitxml="$out/tests.xml" 2>&1 | tee "$out/tests.log" | tail -25
 [ "${PIPESTATUS[0]}" = 0 ] || status=1
 
 if [ "$bench" = 1 ]; then
   step "benchmarks"
   [ -f .peers/activate.sh ] && source .peers/activate.sh
-  python -m benchmarks --json "$out/bench.json" 2>&1 | tee "$out/bench.log"
+  python -m benchmarks "${bench_args[@]}" --json "$out/bench.json" 2>&1 | tee "$out/bench.log"
   [ "${PIPESTATUS[0]}" = 0 ] || status=1
 fi
 
