@@ -42,7 +42,7 @@ echo "built in $((SECONDS - start)) s"
 python -c 'import livip3d; assert livip3d.ops.cuda_available(), "CUDA kernels missing"; print("cuda kernels: ok")' || exit 1
 
 step "tests"
-python -m pytest tests -q -rs -p no:cacheprovider "${tests[@]}" --junitxml="$out/tests.xml" 2>&1 | tee "$out/tests.log" | tail -25
+python -m pytest tests -q -rs -p no:cacheprovider --continue-on-collection-errors "${tests[@]}" --junitxml="$out/tests.xml" 2>&1 | tee "$out/tests.log" | tail -25
 [ "${PIPESTATUS[0]}" = 0 ] || status=1
 
 if [ "$bench" = 1 ]; then
