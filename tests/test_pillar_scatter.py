@@ -325,7 +325,7 @@ def test_cuda_non_contiguous_grad(gen):
     weight = torch.randn(2, 12, 12, 5, generator=gen)
     grads = []
     for device in ("cpu", "cuda"):
-        f = features.to(device).requires_grad_(True)
+        f = features.to(device, copy=True).requires_grad_(True)  # a fresh leaf on each device
         (ops.pillar_scatter(f, coors.to(device), (12, 12), 2).permute(0, 2, 3, 1) * weight.to(device)).sum().backward()
         grads.append(f.grad)
     assert_same(grads[1], grads[0], "grad")

@@ -69,9 +69,9 @@ at::Tensor pillar_encode_cuda(const at::Tensor& points_in, c10::SymIntArrayRef s
                               at::ArrayRef<double> voxel_size, at::ArrayRef<double> point_cloud_range,
                               int64_t max_points, int64_t max_voxels, const at::Tensor& weight_in,
                               const at::Tensor& bias_in) {
-  TORCH_CHECK_VALUE(points_in.is_cuda(), "points must be a CUDA tensor here, got ", points_in.device());
   const auto problem = check_pillar_encode(points_in, sample_sizes, voxel_size, point_cloud_range, max_points,
-                                           max_voxels, weight_in, bias_in);
+                                           max_voxels, weight_in, bias_in);  // names a device mismatch first
+  TORCH_CHECK_VALUE(points_in.is_cuda(), "points must be a CUDA tensor here, got ", points_in.device());
   const c10::cuda::CUDAGuard guard(points_in.device());
   const at::Tensor points = points_in.contiguous();
   const at::Tensor weight = weight_in.contiguous();
