@@ -1,4 +1,19 @@
 """Pure-torch references: slow, obviously right; the tests compare every fused op to them."""
+from .bev_deformable import bev_attention_weights, bev_deformable_attention, bev_deformable_grid, bev_sample
+from .multi_camera import detr3d_feature_sampling, multi_camera_sample, project_reference_points
 from .pillars import hard_voxelize, pillar_encode, pillar_features, pillar_scatter, voxel_cells
 
-__all__ = ["hard_voxelize", "pillar_encode", "pillar_features", "pillar_scatter", "voxel_cells"]
+__all__ = [
+    "bev_attention_weights",
+    "bev_deformable_attention",
+    "bev_deformable_grid",
+    "bev_sample",
+    "detr3d_feature_sampling",
+    "hard_voxelize",
+    "multi_camera_sample",
+    "pillar_encode",
+    "pillar_features",
+    "pillar_scatter",
+    "project_reference_points",
+    "voxel_cells",
+]

@@ -1,0 +1,592 @@
+"""Reference of the multi-camera projection + masked bilinear sampling (SPEC §4), checked against
+an independent loop implementation (explicit loops over b, q, cam, level with a hand-written
+bilinear zero-padding sampler, float64), against DETR3D's feature_sampling / cross attention
+weighting, with float64 gradcheck, edge cases and argument checks."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from livip3d.reference.multi_camera import (
+    detr3d_cross_attention_sum,
+    detr3d_feature_sampling,
+    detr3d_img_metas,
+    multi_camera_sample,
+)
+
+EPS = 1e-5
+NUSCENES_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+
+
+# ------------------------------------------------------------------ independent loop version
+def loop_project(ref_point, matrix, pc_range, height, width, eps=EPS):
+    """One point, one camera, Python floats: (gx, gy, depth, valid)."""
+    p = [ref_point[i] * (pc_range[i + 3] - pc_range[i]) + pc_range[i] for i in range(3)] + [1.0]
+    u, v, d = (matrix[r][0] * p[0] + matrix[r][1] * p[1] + matrix[r][2] * p[2] + matrix[r][3] * p[3]
+               for r in range(3))
+    denominator = d if d > eps else eps  # max(d, eps); a NaN depth leaves u, v NaN anyway
+    gx = u / denominator / width * 2 - 1
+    gy = v / denominator / height * 2 - 1
+    valid = bool(d > eps and -1 < gx < 1 and -1 < gy < 1)  # NaN compares False
+    return gx, gy, d, valid
+
+
+def loop_bilinear(image: np.ndarray, gx: float, gy: float) -> np.ndarray:
+    """grid_sample(bilinear, zeros, align_corners=False) of one (C, H, W) image at one point."""
+    _, height, width = image.shape
+    x = ((gx + 1) * width - 1) / 2
+    y = ((gy + 1) * height - 1) / 2
+    x0, y0 = math.floor(x), math.floor(y)
+    tx, ty = x - x0, y - y0
+    acc = np.zeros(image.shape[0])
+    for yi, wy in ((y0, 1 - ty), (y0 + 1, ty)):
+        for xi, wx in ((x0, 1 - tx), (x0 + 1, tx)):
+            if 0 <= xi < width and 0 <= yi < height:  # out-of-image neighbours contribute 0
+                acc += wx * wy * image[:, yi, xi]
+    return acc
+
+
+def loop_multi_camera_sample(feats, ref, lidar2img, logits, pc_range, image_size, weight_mode="softmax", eps=EPS):
+    feats = [f.detach().cpu().to(torch.float64).numpy() for f in feats]
+    points = ref.detach().cpu().to(torch.float64).tolist()
+    matrices = lidar2img.detach().cpu().to(torch.float64).tolist()
+    z = logits.detach().cpu().to(torch.float64).tolist()
+    batch, cams, channels = feats[0].shape[:3]
+    levels = len(feats)
+    queries = ref.shape[1]
+    if isinstance(image_size, torch.Tensor) and image_size.dim() == 3:
+        sizes = image_size.to(torch.float64).tolist()
+    else:
+        sizes = [[[float(image_size[0]), float(image_size[1])]] * cams] * batch
+    out = np.zeros((batch, queries, channels))
+    mask = np.zeros((batch, queries, cams), dtype=bool)
+    for b in range(batch):
+        for q in range(queries):
+            grids = {}
+            for cam in range(cams):
+                height, width = sizes[b][cam]
+                gx, gy, _, valid = loop_project(points[b][q], matrices[b][cam], pc_range, height, width, eps)
+                mask[b, q, cam] = valid
+                if valid:
+                    grids[cam] = (gx, gy)
+            entries = [(cam, level) for cam in sorted(grids) for level in range(levels)]
+            if not entries:
+                continue
+            values = {(cam, level): z[b][q][cam * levels + level] for cam, level in entries}
+            if weight_mode == "softmax":
+                top = max(values.values())
+                exps = {k: math.exp(v - top) for k, v in values.items()}
+                total = sum(exps.values())
+                weights = {k: e / total for k, e in exps.items()}
+            else:
+                weights = {k: 1.0 / (1.0 + math.exp(-v)) for k, v in values.items()}
+            for cam, level in entries:
+                out[b, q] += weights[cam, level] * loop_bilinear(feats[level][b, cam], *grids[cam])
+    return torch.from_numpy(out), torch.from_numpy(mask)
+
+
+# ----------------------------------------------------------------------------- camera rigs
+def camera_matrix(yaw_deg, fx, fy, cx, cy, position=(0.0, 0.0, 1.6), pitch_deg=0.0):
+    """lidar2img = K @ [R | t] of a pinhole camera at `position` looking along yaw (0 = +x,
+    90 = +y), pitched down by pitch_deg; camera axes x right, y down, z forward."""
+    yaw, pitch = math.radians(yaw_deg), math.radians(pitch_deg)
+    forward = np.array([math.cos(yaw) * math.cos(pitch), math.sin(yaw) * math.cos(pitch), -math.sin(pitch)])
+    right = np.array([math.sin(yaw), -math.cos(yaw), 0.0])
+    down = np.cross(forward, right)
+    rotation = np.stack([right, down, forward])
+    extrinsic = np.eye(4)
+    extrinsic[:3, :3] = rotation
+    extrinsic[:3, 3] = -rotation @ np.asarray(position)
+    intrinsic = np.eye(4)
+    intrinsic[0, 0], intrinsic[1, 1], intrinsic[0, 2], intrinsic[1, 2] = fx, fy, cx, cy
+    return intrinsic @ extrinsic
+
+
+def nuscenes_rig(batch=1, height=900.0, width=1600.0):
+    """Six cameras 60 degrees apart (front, front-left, back-left, back, back-right, front-right),
+    nuScenes-like intrinsics: horizontal FOV ~64 degrees, so neighbours barely overlap."""
+    yaws = [0, 60, 120, 180, 240, 300]
+    mats = [camera_matrix(yaw, 1266.0, 1266.0, width / 2, height / 2) for yaw in yaws]
+    return torch.from_numpy(np.stack([np.stack(mats)] * batch))
+
+
+def random_rig(rng, batch, cams, sizes):
+    """Random cameras around the origin; sizes[b][cam] = (H, W) of that camera."""
+    out = np.zeros((batch, cams, 4, 4))
+    for b in range(batch):
+        for cam in range(cams):
+            height, width = sizes[b][cam]
+            f = rng.uniform(0.4, 1.2) * width
+            out[b, cam] = camera_matrix(rng.uniform(0, 360), f, f * rng.uniform(0.9, 1.1),
+                                        width * rng.uniform(0.4, 0.6), height * rng.uniform(0.4, 0.6),
+                                        position=rng.uniform(-1, 1, 3), pitch_deg=rng.uniform(-10, 10))
+    return torch.from_numpy(out)
+
+
+SMALL_RANGE = (-8.0, -6.0, -2.0, 8.0, 6.0, 2.0)
+
+
+def random_problem(rng, batch, queries, cams, channels, level_sizes, per_camera, dtype=torch.float64):
+    if per_camera:
+        sizes_np = np.stack([rng.integers(24, 60, (batch, cams)), rng.integers(32, 90, (batch, cams))], -1)
+        image_size = torch.from_numpy(sizes_np.astype(np.float64))
+        sizes = sizes_np.tolist()
+    else:
+        image_size = (48, 64)
+        sizes = [[list(image_size)] * cams] * batch
+    lidar2img = random_rig(rng, batch, cams, sizes).to(dtype)
+    ref_np = rng.random((batch, queries, 3))
+    # Every other query aimed into a random camera (pixel inside the image, depth 1..10 m), so
+    # that all problems have valid pairs whatever the random rig.
+    lo, extent = np.array(SMALL_RANGE[:3]), np.array(SMALL_RANGE[3:]) - np.array(SMALL_RANGE[:3])
+    for b in range(batch):
+        for q in range(1, queries, 2):
+            cam = int(rng.integers(0, cams))
+            height, width = sizes[b][cam]
+            depth = rng.uniform(1, 10)
+            pixel = np.array([rng.uniform(0, width) * depth, rng.uniform(0, height) * depth, depth, 1.0])
+            point = np.linalg.solve(lidar2img[b, cam].numpy(), pixel)
+            ref_np[b, q] = (point[:3] - lo) / extent
+    ref = torch.from_numpy(ref_np).to(dtype)
+    # Some hard points: non-finite coordinates and points outside the [0, 1] box.
+    special = [math.nan, math.inf, -math.inf, -0.3, 1.4]
+    for b in range(batch):
+        for q in range(0, queries, 5):
+            ref[b, q, int(rng.integers(0, 3))] = special[(q // 5 + b) % len(special)]
+    feats = [torch.from_numpy(rng.normal(size=(batch, cams, channels, h, w))).to(dtype) for h, w in level_sizes]
+    logits = torch.from_numpy(rng.normal(size=(batch, queries, cams * len(level_sizes))) * 2).to(dtype)
+    return feats, ref, lidar2img, logits, image_size
+
+
+def assert_matches_loop(feats, ref, lidar2img, logits, pc_range, image_size, weight_mode, tol):
+    out, mask = multi_camera_sample(feats, ref, lidar2img, logits, pc_range, image_size, weight_mode)
+    expected, expected_mask = loop_multi_camera_sample(feats, ref, lidar2img, logits, pc_range, image_size, weight_mode)
+    assert out.shape == expected.shape and out.dtype == feats[0].dtype
+    assert mask.dtype == torch.bool and mask.shape == expected_mask.shape
+    assert torch.equal(mask, expected_mask), f"mask differs at {torch.nonzero(mask != expected_mask).tolist()}"
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out.to(torch.float64), expected, rtol=tol, atol=tol)
+    return out, mask
+
+
+# -------------------------------------------------------------------- against the loop version
+CONFIGS = [
+    dict(batch=1, queries=7, cams=1, channels=1, level_sizes=[(4, 5)], per_camera=False, weight_mode="softmax"),
+    dict(batch=2, queries=13, cams=3, channels=4, level_sizes=[(6, 8), (3, 4), (1, 1)], per_camera=True,
+         weight_mode="softmax"),
+    dict(batch=3, queries=9, cams=4, channels=2, level_sizes=[(5, 7), (2, 9)], per_camera=False,
+         weight_mode="sigmoid"),
+    dict(batch=1, queries=25, cams=6, channels=3, level_sizes=[(8, 12), (4, 6), (2, 3), (1, 2)], per_camera=True,
+         weight_mode="sigmoid"),
+    dict(batch=2, queries=30, cams=5, channels=5, level_sizes=[(12, 16), (6, 8)], per_camera=True,
+         weight_mode="softmax"),
+]
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("config", range(len(CONFIGS)))
+def test_random_matches_loop(config, dtype, np_rng):
+    cfg = dict(CONFIGS[config])
+    weight_mode = cfg.pop("weight_mode")
+    feats, ref, lidar2img, logits, image_size = random_problem(np_rng, dtype=dtype, **cfg)
+    tol = 1e-10 if dtype == torch.float64 else 2e-4
+    _, mask = assert_matches_loop(feats, ref, lidar2img, logits, SMALL_RANGE, image_size, weight_mode, tol)
+    assert mask.any(), "the problem should have valid (query, camera) pairs"
+    assert (~mask).any()
+
+
+def test_half_features_computed_in_float32(np_rng):
+    feats, ref, lidar2img, logits, image_size = random_problem(np_rng, 2, 10, 3, 4, [(6, 8), (3, 4)], True,
+                                                               dtype=torch.float32)
+    half = [f.half() for f in feats]
+    out, mask = multi_camera_sample(half, ref, lidar2img, logits, SMALL_RANGE, image_size)
+    assert out.dtype == torch.float16
+    expected, expected_mask = multi_camera_sample([f.float() for f in half], ref, lidar2img, logits, SMALL_RANGE,
+                                                  image_size)
+    assert torch.equal(mask, expected_mask)
+    assert torch.equal(out, expected.half())
+
+
+def test_image_size_forms_agree(np_rng):
+    feats, ref, lidar2img, logits, _ = random_problem(np_rng, 2, 12, 3, 2, [(6, 8), (3, 4)], False)
+    pair = multi_camera_sample(feats, ref, lidar2img, logits, SMALL_RANGE, (48, 64))
+    as_tensor = multi_camera_sample(feats, ref, lidar2img, logits, SMALL_RANGE, torch.tensor([48.0, 64.0]))
+    per_camera = multi_camera_sample(feats, ref, lidar2img, logits, SMALL_RANGE,
+                                     torch.tensor([48, 64]).expand(2, 3, 2))
+    for other in (as_tensor, per_camera):
+        assert torch.equal(pair[0], other[0]) and torch.equal(pair[1], other[1])
+
+
+# ---------------------------------------------------------------------------- exact edges
+# pc_range (0, 0, 0, 1, 1, 1) makes p = ref exactly; with W = 16, H = 8 every step is exact.
+W, H = 16.0, 8.0
+EDGE_RANGE = (0.0, 0.0, 0.0, 1.0, 1.0, 1.0)
+EDGE_CAMERAS = [
+    # cam0: pixel (16 x, 8 y) at depth 1: gx = 2x - 1, gy = 2y - 1 exactly.
+    [[W, 0, 0, 0], [0, H, 0, 0], [0, 0, 0, 1], [0, 0, 0, 1]],
+    # cam1: depth z, pixel (8 z, 4 z) / z = the image centre when z > eps.
+    [[0, 0, W / 2, 0], [0, 0, H / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+    # cam2: depth -z (behind for z > 0), pixel (8e-5, 4e-5) / max(d, eps): inside the image
+    # bounds when d <= eps, so only the depth test rejects those points.
+    [[0, 0, 0, W / 2 * EPS], [0, 0, 0, H / 2 * EPS], [0, 0, -1, 0], [0, 0, 0, 1]],
+]
+TINY = 2.0 ** -20
+
+
+def edge_queries(dtype):
+    eps = torch.tensor(EPS, dtype=dtype)
+    above_eps = float(torch.nextafter(eps, torch.tensor(1.0, dtype=dtype)))
+    nan, inf = math.nan, math.inf
+    return [  # (x, y, z), expected validity in (cam0, cam1, cam2)
+        ((0.5, 0.5, 0.5), (True, True, False)),
+        ((0.0, 0.5, 0.5), (False, True, False)),  # gx = -1 exactly
+        ((1.0, 0.5, 0.5), (False, True, False)),  # gx = +1 exactly
+        ((0.5, 0.0, 0.5), (False, True, False)),  # gy = -1 exactly
+        ((0.5, 1.0, 0.5), (False, True, False)),  # gy = +1 exactly
+        ((TINY, 1 - TINY, float(eps)), (True, False, False)),  # just inside; cam1 depth == eps
+        ((0.25, 0.75, above_eps), (True, True, False)),  # cam1 depth just above eps
+        ((0.5, 0.5, 0.0), (True, False, False)),  # depth 0 (cam1) and -0 (cam2)
+        ((nan, 0.5, 0.5), (False, False, False)),
+        ((0.5, 0.5, inf), (False, False, False)),
+        ((0.5, -inf, 0.5), (False, False, False)),
+        ((nan, nan, nan), (False, False, False)),
+        ((0.0, 0.0, 0.0), (False, False, False)),  # seen by no camera: zero output
+        ((0.5, 0.5, -0.5), (True, False, True)),  # in front of cam2 only
+        ((0.5, 0.5, -float(eps)), (True, False, False)),  # cam2 depth == eps
+        ((TINY, TINY, 0.5), (True, True, False)),
+    ]
+
+
+@pytest.mark.parametrize("weight_mode", ["softmax", "sigmoid"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_exact_edges(dtype, weight_mode, np_rng):
+    queries = edge_queries(dtype)
+    ref = torch.tensor([[q for q, _ in queries]], dtype=dtype)
+    expected_mask = torch.tensor([[m for _, m in queries]])
+    lidar2img = torch.tensor([EDGE_CAMERAS], dtype=dtype)
+    feats = [torch.from_numpy(np_rng.normal(size=(1, 3, 2, h, w))).to(dtype) for h, w in [(4, 8), (2, 3)]]
+    logits = torch.from_numpy(np_rng.normal(size=(1, len(queries), 6))).to(dtype)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    out, mask = assert_matches_loop(feats, ref, lidar2img, logits, EDGE_RANGE, (H, W), weight_mode, tol)
+    assert torch.equal(mask, expected_mask)
+    # Rows with no valid camera are exactly zero.
+    none = ~expected_mask[0].any(-1)
+    assert torch.equal(out[0, none], torch.zeros_like(out[0, none]))
+    # The behind-camera points of cam2 do project inside the bounds: only the depth test drops them.
+    for (point, valid) in queries[:8]:
+        gx, gy, d, ok = loop_project(point, EDGE_CAMERAS[2], EDGE_RANGE, H, W)
+        assert -1 < gx < 1 and -1 < gy < 1 and d <= EPS and not ok
+
+
+@pytest.mark.parametrize("weight_mode", ["softmax", "sigmoid"])
+def test_invalid_pairs_touch_nothing(weight_mode):
+    """Finite points valid in no camera, some of whose raw projections land on the image (behind
+    cam2) or on its edge (cam0), over all-inf features: zero output, zero gradients everywhere
+    (the raw grid must not reach grid_sample, nor its gradient the points)."""
+    ref = torch.tensor([[[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0]]], dtype=torch.float64,
+                       requires_grad=True)
+    lidar2img = torch.tensor([EDGE_CAMERAS], dtype=torch.float64, requires_grad=True)
+    feats = [torch.full((1, 3, 2, h, w), math.inf, dtype=torch.float64, requires_grad=True) for h, w in [(4, 8), (2, 3)]]
+    logits = torch.randn(1, 4, 6, dtype=torch.float64, requires_grad=True)
+    out, mask = multi_camera_sample(feats, ref, lidar2img, logits, EDGE_RANGE, (H, W), weight_mode)
+    assert not mask.any()
+    assert torch.equal(out, torch.zeros_like(out))
+    for grad in torch.autograd.grad(out.sum(), [*feats, logits, ref, lidar2img]):
+        assert torch.equal(grad, torch.zeros_like(grad))
+
+
+def test_softmax_is_joint_over_cameras_and_levels():
+    """Constant features 1 (per level l: value l + 1) at the image centre of two cameras: the output
+    is the softmax-weighted mean of the level values over both cameras' entries."""
+    ref = torch.tensor([[[0.5, 0.5, 0.5]]], dtype=torch.float64)
+    lidar2img = torch.tensor([EDGE_CAMERAS], dtype=torch.float64)
+    feats = [torch.full((1, 3, 1, 4, 4), float(level + 1), dtype=torch.float64) for level in range(2)]
+    logits = torch.tensor([[[0.3, -1.0, 2.0, 0.5, 9.0, 9.0]]], dtype=torch.float64)  # cam2 invalid
+    out, mask = multi_camera_sample(feats, ref, lidar2img, logits, EDGE_RANGE, (H, W))
+    assert mask.tolist() == [[[True, True, False]]]
+    alpha = torch.softmax(logits[0, 0, :4], 0)
+    torch.testing.assert_close(out[0, 0, 0], (alpha * torch.tensor([1.0, 2.0, 1.0, 2.0], dtype=torch.float64)).sum(),
+                               rtol=1e-14, atol=1e-14)
+    out_sig, _ = multi_camera_sample(feats, ref, lidar2img, logits, EDGE_RANGE, (H, W), "sigmoid")
+    expected = (torch.sigmoid(logits[0, 0, :4]) * torch.tensor([1.0, 2.0, 1.0, 2.0], dtype=torch.float64)).sum()
+    torch.testing.assert_close(out_sig[0, 0, 0], expected, rtol=1e-14, atol=1e-14)
+
+
+def test_outside_every_camera_is_zero_with_zero_gradients(np_rng):
+    lidar2img = nuscenes_rig(2)
+    ref = torch.tensor(np_rng.random((2, 20, 3)))
+    ref[..., 2] = 0.0  # z = -5 m ...
+    ref[..., :2] = 0.5 + 0.01 * (ref[..., :2] - 0.5)  # ... within 0.5 m of the cameras: below every view
+    feats = [torch.randn(2, 6, 3, 5, 7, dtype=torch.float64, requires_grad=True)]
+    logits = torch.randn(2, 20, 6, dtype=torch.float64, requires_grad=True)
+    ref.requires_grad_(True)
+    for weight_mode in ("softmax", "sigmoid"):
+        out, mask = multi_camera_sample(feats, ref, lidar2img, logits, NUSCENES_RANGE, (900, 1600), weight_mode)
+        assert not mask.any()
+        assert torch.equal(out, torch.zeros_like(out))
+        grads = torch.autograd.grad(out.sum(), [feats[0], logits, ref])
+        for grad in grads:
+            assert torch.equal(grad, torch.zeros_like(grad))
+
+
+def test_nonfinite_points_and_features_do_not_leak():
+    """NaN / inf points are invalid: zero output rows and zero, finite gradients; non-finite feature
+    values that only invalid pairs would touch do not leak either."""
+    lidar2img = nuscenes_rig(1).requires_grad_(True)
+    ref = torch.tensor([[[0.75, 0.5, 0.5], [math.nan, 0.5, 0.5], [0.5, math.inf, 0.5], [0.5, 0.5, -math.inf],
+                         [math.nan, math.nan, math.nan], [0.5, 0.25, 0.55]]], dtype=torch.float64,
+                       requires_grad=True)
+    feats = [torch.randn(1, 6, 4, 29, 50, dtype=torch.float64, requires_grad=True),
+             torch.randn(1, 6, 4, 15, 25, dtype=torch.float64, requires_grad=True)]
+    logits = torch.randn(1, 6, 12, dtype=torch.float64, requires_grad=True)
+    for weight_mode in ("softmax", "sigmoid"):
+        out, mask = multi_camera_sample(feats, ref, lidar2img, logits, NUSCENES_RANGE, (900, 1600), weight_mode)
+        assert mask[0, 0].any() and mask[0, 5].any() and not mask[0, 1:5].any()
+        assert torch.isfinite(out).all()
+        assert torch.equal(out[0, 1:5], torch.zeros_like(out[0, 1:5]))
+        grads = torch.autograd.grad(out.sum(), [feats[0], feats[1], logits, ref, lidar2img])
+        assert all(torch.isfinite(g).all() for g in grads)
+        assert torch.equal(grads[3][0, 1:5], torch.zeros_like(grads[3][0, 1:5]))
+        assert grads[3][0, 0].abs().sum() > 0 and grads[3][0, 5].abs().sum() > 0  # not detached
+    # Every pair invalid and every feature value inf: still exactly zero, no NaN anywhere.
+    bad_feats = [torch.full((1, 6, 4, 3, 5), math.inf, dtype=torch.float64, requires_grad=True)]
+    bad_ref = ref[:, 1:5].detach().requires_grad_(True)
+    out, mask = multi_camera_sample(bad_feats, bad_ref, lidar2img, logits[:, 1:5, :6], NUSCENES_RANGE,
+                                    (900, 1600))
+    assert not mask.any() and torch.equal(out, torch.zeros_like(out))
+    for grad in torch.autograd.grad(out.sum(), [bad_feats[0], bad_ref]):
+        assert torch.equal(grad, torch.zeros_like(grad))
+
+
+# -------------------------------------------------------------------------- realistic cameras
+def test_realistic_six_cameras(np_rng):
+    """nuScenes-like rig, features of the padded 928 x 1600 input (strides 32 / 64) normalized by the
+    unpadded 900 x 1600 image, as DETR3D does: a query is seen by about one camera."""
+    batch, queries = 2, 2000
+    lidar2img = nuscenes_rig(batch)
+    ref = torch.from_numpy(np_rng.random((batch, queries, 3)))
+    ref[..., 2] = 0.35 + 0.35 * ref[..., 2]  # z from -2.2 m to 0.6 m
+    logits = torch.from_numpy(np_rng.normal(size=(batch, queries, 12)))
+    feats = [torch.from_numpy(np_rng.normal(size=(batch, 6, 3, 29, 50))),
+             torch.from_numpy(np_rng.normal(size=(batch, 6, 3, 15, 25)))]
+    out, mask = multi_camera_sample(feats, ref, lidar2img, logits, NUSCENES_RANGE, (900, 1600))
+    seen = mask.sum(-1).double()
+    assert 0.9 < float(seen.mean()) < 1.2, float(seen.mean())
+    assert int(seen.max()) <= 2
+    assert float((seen == 1).double().mean()) > 0.85
+    # The loop version on a slice, with one (H, W) for all and with per-camera sizes.
+    small = slice(0, 40)
+    sub = ([f for f in feats], ref[:, small], lidar2img, logits[:, small])
+    assert_matches_loop(*sub, NUSCENES_RANGE, (900, 1600), "softmax", 1e-10)
+    per_camera = torch.tensor([[900.0, 1600.0]] * 6).repeat(batch, 1, 1)
+    per_camera[:, ::2] = torch.tensor([928.0, 1600.0])  # padded size on half of the cameras
+    per_camera[1, 3] = torch.tensor([544.0, 900.0])  # and a reduced-resolution one
+    assert_matches_loop(*sub, NUSCENES_RANGE, per_camera, "sigmoid", 1e-10)
+
+
+def test_empty_queries_and_batch(np_rng):
+    feats, ref, lidar2img, logits, image_size = random_problem(np_rng, 2, 5, 3, 4, [(6, 8), (3, 4)], True)
+    out, mask = multi_camera_sample(feats, ref[:, :0], lidar2img, logits[:, :0], SMALL_RANGE, image_size)
+    assert out.shape == (2, 0, 4) and mask.shape == (2, 0, 3)
+    out, mask = multi_camera_sample([f[:0] for f in feats], ref[:0], lidar2img[:0], logits[:0], SMALL_RANGE,
+                                    (48, 64))
+    assert out.shape == (0, 5, 4) and mask.shape == (0, 5, 3)
+
+
+# ------------------------------------------------------------------------------ gradients
+def gradcheck_problem(seed):
+    """Small float64 problem whose points are well away from every validity edge and whose
+    sampling positions are away from the bilinear kinks (integer pixel coordinates)."""
+    rng = np.random.default_rng(seed)
+    batch, cams, channels, level_sizes, queries = 2, 3, 2, [(4, 5), (2, 3)], 4
+    sizes = [[(48, 64)] * cams] * batch
+    lidar2img = random_rig(rng, batch, cams, sizes)
+    ref = np.zeros((batch, queries, 3))
+    for b in range(batch):
+        found = []
+        while len(found) < queries:
+            point = rng.random(3)
+            good, seen = True, 0
+            for cam in range(cams):
+                gx, gy, d, _ = loop_project(point.tolist(), lidar2img[b, cam].tolist(), SMALL_RANGE, 48, 64)
+                inside = d > 0.2 and abs(gx) < 0.9 and abs(gy) < 0.9
+                outside = d < -0.2 or (d > 0.2 and (abs(gx) > 1.1 or abs(gy) > 1.1))
+                if inside:
+                    seen += 1
+                    for h, w in level_sizes:
+                        for coord, n in ((gx, w), (gy, h)):
+                            pixel = ((coord + 1) * n - 1) / 2
+                            good &= abs(pixel - round(pixel)) > 1e-3
+                good &= inside or outside
+            # Mostly points seen by at least one camera, and one seen by none per sample.
+            wanted_seen = len(found) < queries - 1
+            if good and ((seen > 0) == wanted_seen):
+                found.append(point)
+        ref[b] = np.stack(found)
+    feats = [torch.from_numpy(rng.normal(size=(batch, cams, channels, h, w))).requires_grad_(True)
+             for h, w in level_sizes]
+    logits = torch.from_numpy(rng.normal(size=(batch, queries, cams * len(level_sizes)))).requires_grad_(True)
+    return feats, torch.from_numpy(ref).requires_grad_(True), lidar2img, logits
+
+
+@pytest.mark.parametrize("weight_mode", ["softmax", "sigmoid"])
+def test_gradcheck(weight_mode, seed):
+    feats, ref, lidar2img, logits = gradcheck_problem(seed)
+    _, mask = multi_camera_sample(feats, ref, lidar2img, logits, SMALL_RANGE, (48, 64), weight_mode)
+    assert mask.any() and (~mask.any(-1)).any()
+
+    def fn(f0, f1, lg, rp):
+        return multi_camera_sample([f0, f1], rp, lidar2img, lg, SMALL_RANGE, (48, 64), weight_mode)[0]
+
+    assert torch.autograd.gradcheck(fn, (*feats, logits, ref), eps=1e-6, atol=1e-6, rtol=1e-4)
+    # The reference-point gradient is really there (DETR3D detaches; we do not).
+    grad = torch.autograd.grad(fn(*feats, logits, ref).square().sum(), ref)[0]
+    seen = mask.any(-1)
+    assert (grad[seen].abs().sum(-1) > 0).all()
+    assert torch.equal(grad[~seen], torch.zeros_like(grad[~seen]))
+
+
+# --------------------------------------------------------------------------------- DETR3D
+def detr3d_problem(np_rng, dtype, batch=2, queries=60):
+    lidar2img = nuscenes_rig(batch).to(dtype)
+    ref = torch.from_numpy(np_rng.random((batch, queries, 3))).to(dtype)
+    ref[..., 2] = 0.3 + 0.45 * ref[..., 2]
+    ref[0, 3] = math.nan
+    ref[1, 7, 1] = math.inf
+    ref[1, 8] = torch.tensor([0.5, 0.5, 0.0], dtype=dtype)  # below every camera
+    feats = [torch.from_numpy(np_rng.normal(size=(batch, 6, 4, h, w))).to(dtype) for h, w in [(29, 50), (15, 25), (8, 13)]]
+    logits = torch.from_numpy(np_rng.normal(size=(batch, queries, 18))).to(dtype)
+    # img_metas as DETR3D's data pipeline gives them: numpy matrices, (H, W, 3) shapes.
+    img_metas = [{"lidar2img": [m.numpy().astype(np.float64) for m in sample],
+                  "img_shape": [(900, 1600, 3)] * 6} for sample in lidar2img]
+    return feats, ref, lidar2img, logits, img_metas
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_detr3d_sigmoid_equivalence(dtype, np_rng):
+    feats, ref, lidar2img, logits, img_metas = detr3d_problem(np_rng, dtype)
+    detr3d_out, detr3d_mask = detr3d_cross_attention_sum(feats, ref, NUSCENES_RANGE, img_metas, logits)
+    out, mask = multi_camera_sample(feats, ref, lidar2img, logits, NUSCENES_RANGE, (900, 1600), "sigmoid")
+    assert torch.equal(mask, detr3d_mask)
+    assert mask.any() and not mask[0, 3].any() and not mask[1, 7].any() and not mask[1, 8].any()
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(out, detr3d_out, rtol=tol, atol=tol)
+    # img_metas built from tensors give the same.
+    again, _ = detr3d_cross_attention_sum(feats, ref, NUSCENES_RANGE, detr3d_img_metas(lidar2img, (900, 1600)), logits)
+    assert torch.equal(again, detr3d_out)
+
+
+def test_detr3d_gradients_match_on_finite_points(np_rng):
+    feats, ref, lidar2img, logits, img_metas = detr3d_problem(np_rng, torch.float64, queries=30)
+    ref[0, 3] = 0.25  # finite points only: DETR3D lets NaN points give NaN gradients
+    ref[1, 7, 1] = 0.75
+    inputs = [f.clone().requires_grad_(True) for f in feats] + [logits.clone().requires_grad_(True),
+                                                                ref.clone().requires_grad_(True)]
+    weight = torch.randn(2, 30, 4, dtype=torch.float64)
+    ours = multi_camera_sample(inputs[:3], inputs[4], lidar2img, inputs[3], NUSCENES_RANGE, (900, 1600), "sigmoid")[0]
+    grads = torch.autograd.grad((ours * weight).sum(), inputs)
+    theirs = detr3d_cross_attention_sum(inputs[:3], inputs[4], NUSCENES_RANGE, img_metas, inputs[3])[0]
+    expected = torch.autograd.grad((theirs * weight).sum(), inputs)
+    for grad, exp in zip(grads, expected):
+        torch.testing.assert_close(grad, exp, rtol=1e-9, atol=1e-9)
+    assert grads[4].abs().sum() > 0
+
+
+def test_detr3d_feature_sampling_outputs(np_rng):
+    feats, ref, lidar2img, logits, img_metas = detr3d_problem(np_rng, torch.float64, queries=20)
+    ref3d, sampled, mask = detr3d_feature_sampling(feats, ref, NUSCENES_RANGE, img_metas)
+    batch, queries, cams, channels, levels = 2, 20, 6, 4, 3
+    assert sampled.shape == (batch, channels, queries, cams, 1, levels)
+    assert mask.shape == (batch, 1, queries, cams, 1, 1) and mask.dtype == torch.bool
+    # DETR3D returns a clone of the normalized input points (fed to inverse_sigmoid by its caller).
+    assert ref3d.shape == (batch, queries, 3) and torch.equal(ref3d.nan_to_num(-7), ref.nan_to_num(-7))
+    assert ref3d.data_ptr() != ref.data_ptr()
+    # Mask and valid samples against the loop version.
+    points, matrices = ref.tolist(), lidar2img.tolist()
+    for b in range(batch):
+        for q in range(queries):
+            for cam in range(cams):
+                gx, gy, _, valid = loop_project(points[b][q], matrices[b][cam], NUSCENES_RANGE, 900.0, 1600.0)
+                assert bool(mask[b, 0, q, cam, 0, 0]) == valid
+                if valid:
+                    for level in range(levels):
+                        expected = loop_bilinear(feats[level][b, cam].numpy(), gx, gy)
+                        np.testing.assert_allclose(sampled[b, :, q, cam, 0, level].numpy(), expected,
+                                                   rtol=1e-10, atol=1e-10)
+    # DETR3D's raw samples are NaN at the NaN point; its caller's nan_to_num removes them.
+    assert torch.isnan(sampled[0, :, 3]).all()
+
+
+# ---------------------------------------------------------------------------- bad arguments
+def base_args():
+    feats = [torch.randn(2, 3, 4, 6, 8), torch.randn(2, 3, 4, 3, 4)]
+    return dict(mlvl_feats=feats, reference_points=torch.rand(2, 5, 3), lidar2img=torch.randn(2, 3, 4, 4),
+                logits=torch.randn(2, 5, 6), pc_range=SMALL_RANGE, image_size=(48, 64))
+
+
+def _level(index, tensor):
+    def change(args):
+        args["mlvl_feats"] = list(args["mlvl_feats"])
+        args["mlvl_feats"][index] = tensor
+    return change
+
+
+def _set(key, value):
+    def change(args):
+        args[key] = value
+    return change
+
+
+BAD = [
+    ("no levels", _set("mlvl_feats", []), ValueError, r"mlvl_feats"),
+    ("feats not a list", _set("mlvl_feats", torch.randn(2, 3, 4, 6, 8)), TypeError, r"mlvl_feats"),
+    ("level not a tensor", _level(1, [1.0]), TypeError, r"mlvl_feats\[1\]"),
+    ("level B", _level(1, torch.randn(3, 3, 4, 3, 4)), ValueError, r"mlvl_feats\[1\]"),
+    ("level Ncam", _level(1, torch.randn(2, 2, 4, 3, 4)), ValueError, r"mlvl_feats\[1\]"),
+    ("level C", _level(1, torch.randn(2, 3, 5, 3, 4)), ValueError, r"mlvl_feats\[1\]"),
+    ("level 4-D", _level(1, torch.randn(2, 3, 4, 3)), ValueError, r"mlvl_feats\[1\]"),
+    ("level empty", _level(0, torch.randn(2, 3, 4, 0, 4)), ValueError, r"mlvl_feats\[0\]"),
+    ("level int", _level(1, torch.ones(2, 3, 4, 3, 4, dtype=torch.int32)), TypeError, r"mlvl_feats\[1\]"),
+    ("level dtype", _level(1, torch.randn(2, 3, 4, 3, 4, dtype=torch.float64)), TypeError, r"mlvl_feats\[1\]"),
+    ("level device", _level(1, torch.randn(2, 3, 4, 3, 4, device="meta")), ValueError, r"mlvl_feats\[1\]"),
+    ("logits last dim", _set("logits", torch.randn(2, 5, 7)), ValueError, r"logits.*Ncam \* L"),
+    ("logits Nq", _set("logits", torch.randn(2, 4, 6)), ValueError, r"logits"),
+    ("logits 2-D", _set("logits", torch.randn(2, 30)), ValueError, r"logits"),
+    ("logits int", _set("logits", torch.ones(2, 5, 6, dtype=torch.int64)), TypeError, r"logits"),
+    ("logits device", _set("logits", torch.randn(2, 5, 6, device="meta")), ValueError, r"logits"),
+    ("lidar2img 3x4", _set("lidar2img", torch.randn(2, 3, 3, 4)), ValueError, r"lidar2img"),
+    ("lidar2img Ncam", _set("lidar2img", torch.randn(2, 4, 4, 4)), ValueError, r"lidar2img"),
+    ("lidar2img B", _set("lidar2img", torch.randn(1, 3, 4, 4)), ValueError, r"lidar2img"),
+    ("lidar2img int", _set("lidar2img", torch.ones(2, 3, 4, 4, dtype=torch.int32)), TypeError, r"lidar2img"),
+    ("lidar2img numpy", _set("lidar2img", np.zeros((2, 3, 4, 4))), TypeError, r"lidar2img"),
+    ("reference_points 2", _set("reference_points", torch.rand(2, 5, 2)), ValueError, r"reference_points"),
+    ("reference_points B", _set("reference_points", torch.rand(3, 5, 3)), ValueError, r"reference_points"),
+    ("reference_points 2-D", _set("reference_points", torch.rand(5, 3)), ValueError, r"reference_points"),
+    ("reference_points int", _set("reference_points", torch.ones(2, 5, 3, dtype=torch.int64)), TypeError,
+     r"reference_points"),
+    ("reference_points device", _set("reference_points", torch.rand(2, 5, 3, device="meta")), ValueError,
+     r"reference_points"),
+    ("image_size 3", _set("image_size", (48, 64, 3)), ValueError, r"image_size"),
+    ("image_size zero", _set("image_size", (0, 64)), ValueError, r"image_size"),
+    ("image_size str", _set("image_size", "48x64"), ValueError, r"image_size"),
+    ("image_size tensor last", _set("image_size", torch.ones(2, 3, 3)), ValueError, r"image_size"),
+    ("image_size tensor Ncam", _set("image_size", torch.ones(2, 4, 2)), ValueError, r"image_size"),
+    ("image_size tensor bool", _set("image_size", torch.ones(2, 3, 2, dtype=torch.bool)), TypeError, r"image_size"),
+    ("image_size device", _set("image_size", torch.ones(2, 3, 2, device="meta")), ValueError, r"image_size"),
+    ("pc_range 5", _set("pc_range", (0, 0, 0, 1, 1)), ValueError, r"pc_range"),
+    ("pc_range nan", _set("pc_range", (0, 0, 0, 1, math.nan, 1)), ValueError, r"pc_range"),
+    ("weight_mode", _set("weight_mode", "max"), ValueError, r"weight_mode"),
+    ("eps", _set("eps", 0.0), ValueError, r"eps"),
+]
+
+
+@pytest.mark.parametrize("change, error, match", [b[1:] for b in BAD], ids=[b[0] for b in BAD])
+def test_bad_arguments(change, error, match):
+    args = base_args()
+    multi_camera_sample(**args)  # the base arguments are fine
+    change(args)
+    with pytest.raises(error, match=match):
+        multi_camera_sample(**args)
