@@ -1,11 +1,13 @@
 """The fused operators: thin wrappers over torch.ops.livip3d with argument checks and docs."""
 from .._extension import cuda_available, cuda_compiled
+from .bev_deformable_attention import bev_deformable_attention
 from .hard_voxelize import hard_voxelize, hard_voxelize_static
 from .pillar_encode import pillar_encode
 from .pillar_features import pillar_features
 from .pillar_scatter import pillar_scatter
 
 __all__ = [
+    "bev_deformable_attention",
     "cuda_available",
     "cuda_compiled",
     "hard_voxelize",

@@ -1,0 +1,300 @@
+"""bev_deformable_attention (SPEC §5): the fused CPU op against the pure-torch reference (forward,
+all eight gradients, half / bfloat16), gradcheck, opcheck, torch.compile, argument checks and a
+randomized sweep of tiny shapes."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from livip3d import ops
+from livip3d.reference.bev_deformable import bev_deformable_attention as reference
+
+from test_reference_bev_deformable import make_inputs, pixel_coordinates, smooth_inputs
+
+TOL = {torch.float32: dict(rtol=1e-5, atol=1e-6), torch.float64: dict(rtol=1e-12, atol=1e-12)}
+NAMES = ("value", "reference_xy", "offsets", "query", "w1", "b1", "w2", "b2")
+
+CASES = {
+    # name: (B, Nq, E, Hh, H, W, P, hidden, temperature)
+    "b2q5_h2_p4": (2, 5, 8, 2, 5, 7, 4, 5, 1.5),
+    "b1q4_h3_p3_hid7": (1, 4, 12, 3, 7, 5, 3, 7, 0.7),
+    "b2q3_h1_p1": (2, 3, 6, 1, 4, 9, 1, 3, 3.0),
+    "b1q3_h8_p4_hid32": (1, 3, 32, 8, 6, 6, 4, 32, 1.5),
+    "b1q2_h4_p6_H1": (1, 2, 8, 4, 1, 6, 6, 4, 1.5),  # one-row map
+    "b2q2_h2_p2_W1": (2, 2, 4, 2, 5, 1, 2, 6, 1.0),  # one-column map
+}
+REGIMES = {
+    # name: (reference mode, offset std, offset_scale)
+    "interior": ("interior", 1.0, 1.5),
+    "edges_large_offsets": ("edges", 8.0, 1.5),
+    "far_outside": ("edges", 3.0, 7.0),
+    "zero_scale": ("any", 2.0, 0.0),
+}
+
+
+def run(fn, inputs, shape, offset_scale):
+    return fn(*inputs, num_heads=shape[3], offset_scale=offset_scale, temperature=shape[8])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("regime", list(REGIMES))
+@pytest.mark.parametrize("case", list(CASES))
+def test_forward_matches_reference(case, regime, dtype, gen):
+    shape = CASES[case]
+    mode, std, scale = REGIMES[regime]
+    inputs = make_inputs(shape, mode, std, dtype=dtype, generator=gen)
+    centre, context = run(ops.bev_deformable_attention, inputs, shape, scale)
+    e_centre, e_context = run(reference, inputs, shape, scale)
+    assert centre.dtype == context.dtype == dtype and centre.shape == e_centre.shape
+    torch.testing.assert_close(centre, e_centre, **TOL[dtype])
+    torch.testing.assert_close(context, e_context, **TOL[dtype])
+
+
+def forward_backward(fn, inputs, shape, scale, grads):
+    leaves = [t.detach().clone().requires_grad_() for t in inputs]
+    centre, context = run(fn, leaves, shape, scale)
+    out = torch.autograd.grad((centre * grads[0]).sum() + (context * grads[1]).sum(), leaves)
+    return (centre.detach(), context.detach()), out
+
+
+@pytest.mark.parametrize("regime", list(REGIMES))
+@pytest.mark.parametrize("case", list(CASES))
+def test_backward_matches_reference_autograd(case, regime, gen):
+    shape = CASES[case]
+    mode, std, scale = REGIMES[regime]
+    inputs = make_inputs(shape, mode, std, generator=gen)
+    grads = [torch.randn(shape[0], shape[1], shape[2], generator=gen, dtype=torch.float64) for _ in range(2)]
+    _, fused = forward_backward(ops.bev_deformable_attention, inputs, shape, scale, grads)
+    _, expected = forward_backward(reference, inputs, shape, scale, grads)
+    for name, a, e in zip(NAMES, fused, expected):
+        assert a.shape == e.shape and a.dtype == e.dtype, name
+        torch.testing.assert_close(a, e, rtol=1e-10, atol=1e-11, msg=lambda m: f"grad {name}: {m}")
+
+
+def test_backward_is_deterministic(gen):
+    shape = (2, 7, 12, 3, 5, 6, 4, 5, 1.5)
+    inputs = make_inputs(shape, "edges", 3.0, dtype=torch.float32, generator=gen)
+    grads = [torch.randn(2, 7, 12, generator=gen) for _ in range(2)]
+    _, a = forward_backward(ops.bev_deformable_attention, inputs, shape, 1.5, grads)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        _, b = forward_backward(ops.bev_deformable_attention, inputs, shape, 1.5, grads)
+    finally:
+        torch.set_num_threads(threads)
+    for name, x, y in zip(NAMES, a, b):
+        assert torch.equal(x, y), name
+
+
+def test_only_one_output_used(gen):
+    shape = CASES["b2q5_h2_p4"]
+    inputs = [t.requires_grad_() for t in make_inputs(shape, generator=gen)]
+    centre, _ = run(ops.bev_deformable_attention, inputs, shape, 1.5)
+    got = torch.autograd.grad(centre.sum(), inputs, allow_unused=True)
+    e_centre, _ = run(reference, inputs, shape, 1.5)
+    expected = torch.autograd.grad(e_centre.sum(), inputs, allow_unused=True)
+    for name, a, e in zip(NAMES, got, expected):
+        torch.testing.assert_close(a, torch.zeros_like(a) if e is None else e, rtol=1e-12, atol=1e-12,
+                                   msg=lambda m: f"grad {name}: {m}")
+
+
+@pytest.mark.parametrize("name,shape,offset_std,offset_scale,ref_range", [
+    ("inside", (2, 2, 8, 2, 5, 7, 3, 4, 1.5), 0.7, 1.5, (0.2, 0.8)),
+    ("mixed", (1, 3, 12, 3, 6, 5, 2, 3, 0.8), 1.5, 2.5, (0.05, 0.95)),
+    ("p1_h1", (1, 2, 4, 1, 4, 3, 1, 5, 1.5), 1.0, 1.5, (0.05, 0.95)),
+])
+def test_gradcheck(name, shape, offset_std, offset_scale, ref_range, gen):
+    inputs = smooth_inputs(shape, gen, offset_std, offset_scale, ref_range)
+    if name == "mixed":
+        pix = pixel_coordinates(inputs, shape, offset_scale)
+        outside = (pix[:, 0] < 0) | (pix[:, 0] > shape[5] - 1) | (pix[:, 1] < 0) | (pix[:, 1] > shape[4] - 1)
+        assert bool(outside.any()) and not bool(outside.all())
+    inputs = [t.detach().requires_grad_() for t in inputs]
+
+    def fn(*args):
+        return run(ops.bev_deformable_attention, args, shape, offset_scale)
+
+    assert torch.autograd.gradcheck(fn, tuple(inputs), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_opcheck(dtype, gen):
+    shape = (2, 3, 8, 2, 5, 7, 3, 4, 1.5)
+    inputs = [t.requires_grad_() for t in make_inputs(shape, "edges", 2.0, dtype=dtype, generator=gen)]
+    args = (*inputs, 2, 1.5, 1.5)
+    torch.library.opcheck(torch.ops.livip3d.bev_deformable_attention.default, args)
+    grads = [torch.randn(2, 3, 8, generator=gen, dtype=torch.float64).to(dtype) for _ in range(2)]
+    torch.library.opcheck(torch.ops.livip3d._bev_deformable_attention_backward.default,
+                          (*grads, *[t.detach() for t in inputs], 2, 1.5, 1.5))
+
+
+class Attention(torch.nn.Module):
+    def __init__(self, channels, num_heads, hidden):
+        super().__init__()
+        d = channels // num_heads
+        self.num_heads = num_heads
+        self.offsets = torch.nn.Linear(channels, num_heads * 4 * 2)
+        self.mlp1 = torch.nn.Linear(2 * d + 2, hidden)
+        self.mlp2 = torch.nn.Linear(hidden, 1)
+
+    def forward(self, value, query, reference_xy):
+        b, nq, _ = query.shape
+        offsets = self.offsets(query).view(b, nq, self.num_heads, 4, 2)
+        centre, context = ops.bev_deformable_attention(value, reference_xy, offsets, query, self.mlp1.weight,
+                                                       self.mlp1.bias, self.mlp2.weight, self.mlp2.bias,
+                                                       num_heads=self.num_heads)
+        return centre + 2 * context
+
+
+@pytest.mark.slow
+def test_torch_compile_fullgraph(gen):
+    torch._dynamo.reset()
+    module = Attention(16, 4, 8)
+    value = torch.randn(2, 16, 6, 5, generator=gen)
+    query = torch.randn(2, 5, 16, generator=gen)
+    ref = torch.rand(2, 5, 2, generator=gen)
+    compiled = torch.compile(module, fullgraph=True, backend="aot_eager")
+    out = compiled(value, query, ref)
+    torch.testing.assert_close(out, module(value, query, ref), rtol=1e-6, atol=1e-6)
+    out.sum().backward()
+    compiled_grads = [p.grad.clone() for p in module.parameters()]
+    module.zero_grad()
+    module(value, query, ref).sum().backward()
+    for a, p in zip(compiled_grads, module.parameters()):
+        torch.testing.assert_close(a, p.grad, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float16, 2e-2), (torch.bfloat16, 1e-1)])
+def test_half_and_bfloat16(dtype, tol, gen):
+    shape = (2, 3, 12, 3, 5, 7, 4, 5, 1.5)
+    inputs64 = make_inputs(shape, "edges", 3.0, generator=gen)
+    inputs = [t.to(dtype) for t in inputs64]
+    rounded = [t.float() for t in inputs]  # the reference in float32 on the rounded inputs
+    centre, context = run(ops.bev_deformable_attention, inputs, shape, 1.5)
+    assert centre.dtype == context.dtype == dtype
+    e_centre, e_context = run(reference, rounded, shape, 1.5)
+    torch.testing.assert_close(centre.float(), e_centre, rtol=tol, atol=tol)
+    torch.testing.assert_close(context.float(), e_context, rtol=tol, atol=tol)
+    grads = [torch.randn(2, 3, 12, generator=gen) for _ in range(2)]
+    _, got = forward_backward(ops.bev_deformable_attention, inputs, shape, 1.5, [g.to(dtype) for g in grads])
+    _, expected = forward_backward(reference, rounded, shape, 1.5, grads)
+    for name, a, e in zip(NAMES, got, expected):
+        assert a.dtype == dtype, name
+        scale = max(1.0, float(e.abs().max()))
+        torch.testing.assert_close(a.float(), e, rtol=4 * tol, atol=4 * tol * scale,
+                                   msg=lambda m: f"grad {name}: {m}")
+
+
+def test_empty_queries():
+    inputs = make_inputs((2, 0, 8, 2, 5, 7, 3, 4, 1.5))
+    centre, context = ops.bev_deformable_attention(*inputs, num_heads=2)
+    assert centre.shape == context.shape == (2, 0, 8)
+
+
+def _good():
+    return make_inputs((2, 3, 8, 2, 5, 7, 3, 4, 1.5))
+
+
+def _bad_case(name):
+    value, ref, offsets, query, w1, b1, w2, b2 = _good()
+    kwargs = dict(num_heads=2, offset_scale=1.5, temperature=1.5)
+    if name == "heads_not_dividing":
+        kwargs["num_heads"] = 3
+        offsets = offsets[:, :, :1].expand(-1, -1, 3, -1, -1)
+        match = "not divisible by num_heads"
+    elif name == "w1_width":
+        w1 = w1[:, :-1]
+        match = "w1 must be"
+    elif name == "batch_mismatch":
+        ref = ref[:1]
+        match = "reference_xy"
+    elif name == "nq_mismatch":
+        query = query[:, :2]
+        match = "query must be"
+    elif name == "offsets_heads":
+        offsets = offsets[:, :, :1]
+        match = "offsets must be"
+    elif name == "temperature_zero":
+        kwargs["temperature"] = 0.0
+        match = "temperature"
+    elif name == "temperature_negative":
+        kwargs["temperature"] = -1.0
+        match = "temperature"
+    elif name == "offset_scale_negative":
+        kwargs["offset_scale"] = -0.5
+        match = "offset_scale"
+    elif name == "b1_shape":
+        b1 = b1[:-1]
+        match = "b1 must be"
+    elif name == "w2_shape":
+        w2 = w2[:, :-1]
+        match = "w2 must be"
+    return (value, ref, offsets, query, w1, b1, w2, b2), kwargs, ValueError, match
+
+
+BAD = ["heads_not_dividing", "w1_width", "batch_mismatch", "nq_mismatch", "offsets_heads", "temperature_zero",
+       "temperature_negative", "offset_scale_negative", "b1_shape", "w2_shape"]
+
+
+@pytest.mark.parametrize("name", BAD)
+def test_bad_arguments(name):
+    args, kwargs, error, match = _bad_case(name)
+    with pytest.raises(error, match=match):
+        ops.bev_deformable_attention(*args, **kwargs)
+
+
+@pytest.mark.parametrize("name", BAD)
+def test_bad_arguments_fake(name):
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    args, kwargs, error, match = _bad_case(name)
+    with FakeTensorMode() as mode:
+        fake = [mode.from_tensor(t) for t in args]
+        with pytest.raises(error, match=match):
+            ops.bev_deformable_attention(*fake, **kwargs)
+
+
+def test_bad_dtypes():
+    value, ref, offsets, query, w1, b1, w2, b2 = _good()
+    with pytest.raises(TypeError, match="query is .* but value is .*one dtype"):
+        ops.bev_deformable_attention(value, ref, offsets, query.float(), w1, b1, w2, b2, num_heads=2)
+    with pytest.raises(TypeError, match="value must have a floating dtype"):
+        ops.bev_deformable_attention(value.long(), ref, offsets, query, w1, b1, w2, b2, num_heads=2)
+
+
+def test_random_sweep(seed):
+    """≥ 1000 tiny random problems against the reference (forward), float64 and float32."""
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    for trial in range(1000):
+        num_heads = int(rng.integers(1, 4))
+        d = int(rng.integers(1, 4))
+        shape = (int(rng.integers(1, 3)), int(rng.integers(1, 4)), num_heads * d, num_heads, int(rng.integers(1, 6)),
+                 int(rng.integers(1, 6)), int(rng.integers(1, 5)), int(rng.integers(1, 6)),
+                 float(rng.choice([0.5, 1.0, 1.5, 3.0])))
+        mode = str(rng.choice(["interior", "edges", "any"]))
+        std = float(rng.choice([0.5, 1.0, 3.0, 8.0]))
+        scale = float(rng.choice([0.0, 0.5, 1.5, 4.0]))
+        dtype = torch.float64 if trial % 2 else torch.float32
+        inputs = make_inputs(shape, mode, std, dtype=dtype, generator=gen)
+        got = run(ops.bev_deformable_attention, inputs, shape, scale)
+        expected = run(reference, inputs, shape, scale)
+        for a, e, what in zip(got, expected, ("centre", "context")):
+            torch.testing.assert_close(a, e, **TOL[dtype],
+                                       msg=lambda m: f"{what}, trial {trial}, shape {shape}, {mode}, "
+                                                     f"std {std}, scale {scale}, {dtype}: {m}")
+
+
+def test_double_backward_refuses():
+    torch.manual_seed(0)
+    value = torch.randn(1, 4, 5, 6, dtype=torch.float64, requires_grad=True)
+    ref_xy = torch.rand(1, 2, 2, dtype=torch.float64)
+    offsets = torch.randn(1, 2, 2, 3, 2, dtype=torch.float64)
+    query = torch.randn(1, 2, 4, dtype=torch.float64)
+    w1, b1 = torch.randn(3, 6, dtype=torch.float64), torch.randn(3, dtype=torch.float64)
+    w2, b2 = torch.randn(1, 3, dtype=torch.float64), torch.randn(1, dtype=torch.float64)
+    centre, context = ops.bev_deformable_attention(value, ref_xy, offsets, query, w1, b1, w2, b2, num_heads=2)
+    (grad,) = torch.autograd.grad(context.sum(), value, create_graph=True)
+    with pytest.raises(RuntimeError, match="double backward is not implemented"):
+        grad.sum().backward()
