@@ -39,7 +39,7 @@ _l2_buffers: dict[str, torch.Tensor] = {}
 
 
 def defaults(device: torch.device | str, quick: bool) -> dict[str, Any]:
-    """The warm-up / repeat settings `measure` uses for this device type and mode."""
+    """The warm-up / repeat settings `measure_interleaved` uses for this device type and mode."""
     return dict(_DEFAULTS[(torch.device(device).type, bool(quick))])
 
 
@@ -122,34 +122,6 @@ class _NoGC:
             gc.enable()
 
 
-def measure(
-    fn: Callable[[], Any],
-    *,
-    device: torch.device | str,
-    warmup: int | None = None,
-    repeats: int | None = None,
-    min_time_s: float | None = None,
-    max_repeats: int | None = None,
-    quick: bool = False,
-    flush_l2: bool = True,
-) -> dict[str, Any]:
-    """Times `fn()` on `device`; returns median_ms, p10_ms, p90_ms, min_ms and repeats.
-
-    Arguments left as None take `defaults(device, quick)`. After `warmup` untimed calls (at least
-    one; they let the caching allocator, lazy CUDA initialization and CPU caches settle), the time
-    of the last of them decides how many calls fit in `min_time_s`; at least `repeats` and at most
-    `max_repeats` are timed. `flush_l2` only matters on CUDA.
-    """
-    device = torch.device(device)
-    s = _settings(device, quick, warmup=warmup, repeats=repeats, min_time_s=min_time_s, max_repeats=max_repeats)
-    estimate_s = _warm(fn, device, s["warmup"])
-    count = math.ceil(s["min_time_s"] / estimate_s)
-    count = int(min(max(count, s["repeats"], 1), max(s["max_repeats"], s["repeats"])))
-    with _NoGC():
-        times = _time_calls(fn, device, count, flush_l2 and device.type == "cuda")
-    return _summary(times)
-
-
 def measure_interleaved(
     fns: Mapping[str, Callable[[], Any]],
     *,
@@ -161,7 +133,7 @@ def measure_interleaved(
     quick: bool = False,
     flush_l2: bool = True,
 ) -> dict[str, dict[str, Any]]:
-    """Times several variants of one op in alternating rounds; returns `measure`'s dict per name.
+    """Times several variants of one op in alternating rounds; returns a dict per name (median_ms, p10_ms, p90_ms, min_ms, repeats).
 
     Why: on a shared machine the speed drifts over seconds (other processes, clocks). Timing the
     reference for 5 s and then the fused op for 5 s lets that drift into their ratio; alternating

@@ -57,10 +57,6 @@ LIVIP3D_UNROLL
     return (c[2] * dims[1] + c[1]) * dims[0] + c[0];
   }
 
-  C10_HOST_DEVICE inline int64_t num_cells() const {
-    return static_cast<int64_t>(dims[0]) * dims[1] * dims[2];
-  }
-
   // Centre of column x (axis 0) or row y (axis 1): index * size + (size / 2 + lo), grouped as
   // mmdet3d's PillarFeatureNet groups it.
   C10_HOST_DEVICE inline acc_t centre(int axis, int64_t index) const {
