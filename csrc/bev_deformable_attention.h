@@ -4,6 +4,8 @@
 
 #include <ATen/ATen.h>
 
+#include "bev_map.h"
+
 namespace livip3d {
 
 // Checks the forward arguments (shapes, one dtype and device for every tensor, num_heads,

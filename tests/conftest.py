@@ -23,7 +23,8 @@ from livip3d import ops
 from livip3d.data.synthetic import synthetic_lidar
 
 CUDA = ops.cuda_available()
-devices = ["cpu"] + (["cuda"] if CUDA else [])
+# The CUDA parametrization carries the cuda mark, so `-m cuda` (the sanitizer runs) selects it.
+devices = ["cpu"] + ([pytest.param("cuda", marks=pytest.mark.cuda)] if CUDA else [])
 CUDA_SKIP_REASON = (
     "needs a CUDA device and livip3d built with its CUDA kernels "
     f"(torch.cuda.is_available()={torch.cuda.is_available()}, cuda_compiled={ops.cuda_compiled()})"

@@ -74,8 +74,10 @@ C10_HOST_DEVICE inline BorderAxis<acc_t> border_axis(acc_t g, int64_t size) {
   return a;
 }
 
-// The four neighbours of a 2-D sample: flat offsets y * W + x into one channel plane and their
-// weights (0 for a neighbour past the last row / column, whose offset is then that of i0).
+// The four neighbours of a 2-D sample: element offsets y * row_stride + x * col_stride into one
+// channel of the map (row_stride = W, col_stride = 1 for a contiguous (B, E, H, W) map; W * E and E
+// for channels-last) and their weights (0 for a neighbour past the last row / column, whose offset
+// is then that of i0, so it is never out of bounds).
 template <typename acc_t>
 struct Bilinear {
   int64_t offset[4];  // nw, ne, sw, se
@@ -85,16 +87,18 @@ struct Bilinear {
 };
 
 template <typename acc_t>
-C10_HOST_DEVICE inline Bilinear<acc_t> bilinear_border(acc_t gx, acc_t gy, int64_t height, int64_t width) {
+C10_HOST_DEVICE inline Bilinear<acc_t> bilinear_border(acc_t gx, acc_t gy, int64_t height, int64_t width,
+                                                       int64_t row_stride, int64_t col_stride) {
   Bilinear<acc_t> s;
   s.ax = border_axis(gx, width);
   s.ay = border_axis(gy, height);
-  const int64_t x1 = s.ax.has1 ? s.ax.i0 + 1 : s.ax.i0;
-  const int64_t y1 = s.ay.has1 ? s.ay.i0 + 1 : s.ay.i0;
-  s.offset[0] = s.ay.i0 * width + s.ax.i0;
-  s.offset[1] = s.ay.i0 * width + x1;
-  s.offset[2] = y1 * width + s.ax.i0;
-  s.offset[3] = y1 * width + x1;
+  const int64_t x0 = s.ax.i0 * col_stride, y0 = s.ay.i0 * row_stride;
+  const int64_t x1 = s.ax.has1 ? x0 + col_stride : x0;
+  const int64_t y1 = s.ay.has1 ? y0 + row_stride : y0;
+  s.offset[0] = y0 + x0;
+  s.offset[1] = y0 + x1;
+  s.offset[2] = y1 + x0;
+  s.offset[3] = y1 + x1;
   s.valid[0] = true;
   s.valid[1] = s.ax.has1;
   s.valid[2] = s.ay.has1;
@@ -106,7 +110,7 @@ C10_HOST_DEVICE inline Bilinear<acc_t> bilinear_border(acc_t gx, acc_t gy, int64
   return s;
 }
 
-// One channel of a sample; plane points at the channel's H * W values.
+// One channel of a sample; plane points at the channel's first value (row 0, column 0).
 template <typename acc_t, typename scalar_t>
 C10_HOST_DEVICE inline acc_t sample_channel(const Bilinear<acc_t>& s, const scalar_t* plane) {
   acc_t out = acc_t(0);

@@ -11,6 +11,9 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <cstring>
+#include <type_traits>
+#include <utility>
 #include <vector>
 
 #include "../bev_deformable_attention.h"
@@ -22,6 +25,7 @@ namespace {
 template <typename acc_t>
 struct Sizes {
   int64_t batch, channels, height, width, num_query, num_heads, head_dim, num_points, hidden;
+  MapStrides map;  // of value and of its gradient
   acc_t offset_scale, temperature, per_axis_x, per_axis_y;
 };
 
@@ -38,6 +42,7 @@ Sizes<acc_t> sizes_of(const at::Tensor& value, const at::Tensor& offsets, const 
   s.head_dim = s.channels / num_heads;
   s.num_points = offsets.size(3);
   s.hidden = w1.size(0);
+  s.map = map_strides(value);
   s.offset_scale = static_cast<acc_t>(offset_scale);
   s.temperature = static_cast<acc_t>(temperature);
   s.per_axis_x = static_cast<acc_t>(2.0 / static_cast<double>(s.width));
@@ -79,21 +84,127 @@ struct Scratch {
         gux(s.num_points), guy(s.num_points), points(s.num_points) {}
 };
 
-// The forward of one (b, q, h) into the scratch: centre bilinear, P samples, pre-activations, weights.
+// 16-byte vectors (GCC / Clang vector extension; SSE2 / NEON, the baseline of x86-64 and arm64):
+// accumulators that stay in registers across the reduction loops below, where a plain loop would
+// load and store its output every iteration.
+template <typename T>
+struct Simd {
+  typedef T Vec __attribute__((vector_size(16)));
+  static constexpr int64_t kWidth = 16 / sizeof(T);
+  static Vec load(const T* p) {
+    Vec v;
+    std::memcpy(&v, p, sizeof(Vec));
+    return v;
+  }
+  static void store(T* p, Vec v) { std::memcpy(p, &v, sizeof(Vec)); }
+};
+
+// The D channels of one head at one bilinear sample: out[d] = sum over the valid neighbours k (in
+// order) of weight[k] * value, the order of bev::sample_channel. vh points at the head's first
+// channel; with a unit channel stride (channels-last) the channels are contiguous and vectorized.
 template <typename scalar_t, typename acc_t>
-void head_forward(const Sizes<acc_t>& s, const Mlp<acc_t>& mlp, const scalar_t* value, const scalar_t* ref,
-                  const scalar_t* offsets, const scalar_t* query, int64_t b, int64_t q, int64_t h, Scratch<acc_t>& k) {
+void sample_head(const bev::Bilinear<acc_t>& bil, const scalar_t* vh, int64_t channel_stride, int64_t d_n,
+                 acc_t* out) {
+  int64_t d0 = 0;
+  if constexpr (std::is_same_v<scalar_t, acc_t>) {
+    using V = Simd<acc_t>;
+    if (channel_stride == 1) {
+      for (; d0 + V::kWidth <= d_n; d0 += V::kWidth) {
+        typename V::Vec acc = {};
+        for (int k = 0; k < 4; ++k) {
+          if (bil.valid[k]) acc += bil.weight[k] * V::load(vh + bil.offset[k] + d0);
+        }
+        V::store(out + d0, acc);
+      }
+    }
+  }
+  for (int64_t d = d0; d < d_n; ++d) out[d] = bev::sample_channel(bil, vh + d * channel_stride);
+}
+
+// bev::mlp_query_part, kWidth hidden units at a time in registers (same order per unit).
+template <typename acc_t>
+void mlp_query_part_cpu(const acc_t* w1t, const acc_t* b1, const acc_t* query, int64_t head_dim, int64_t hidden,
+                        acc_t* base) {
+  using V = Simd<acc_t>;
+  const acc_t* rows = w1t + head_dim * hidden;
+  int64_t j0 = 0;
+  for (; j0 + V::kWidth <= hidden; j0 += V::kWidth) {
+    typename V::Vec a = V::load(b1 + j0);
+    for (int64_t d = 0; d < head_dim; ++d) a += V::load(rows + d * hidden + j0) * query[d];
+    V::store(base + j0, a);
+  }
+  for (int64_t j = j0; j < hidden; ++j) {
+    acc_t a = b1[j];
+    for (int64_t d = 0; d < head_dim; ++d) a += rows[d * hidden + j] * query[d];
+    base[j] = a;
+  }
+}
+
+// bev::mlp_logit with the pre-activations of kWidth hidden units at a time held in registers (same
+// summation order per unit, so the same bits).
+template <typename acc_t>
+acc_t mlp_logit_cpu(const acc_t* w1t, const acc_t* base, const acc_t* w2, acc_t b2, const acc_t* sample, acc_t dx,
+                    acc_t dy, int64_t head_dim, int64_t hidden, acc_t* pre) {
+  using V = Simd<acc_t>;
+  const acc_t* cx = w1t + 2 * head_dim * hidden;
+  const acc_t* cy = cx + hidden;
+  constexpr int64_t kBlock = 4 * V::kWidth;  // hidden units per pass: 4 registers
+  int64_t j0 = 0;
+  for (; j0 + kBlock <= hidden; j0 += kBlock) {
+    typename V::Vec a[4];
+    for (int r = 0; r < 4; ++r) a[r] = V::load(base + j0 + r * V::kWidth);
+    for (int64_t d = 0; d < head_dim; ++d) {
+      const acc_t v = sample[d];
+      const acc_t* row = w1t + d * hidden + j0;
+      for (int r = 0; r < 4; ++r) a[r] += V::load(row + r * V::kWidth) * v;
+    }
+    for (int r = 0; r < 4; ++r) a[r] += V::load(cx + j0 + r * V::kWidth) * dx;
+    for (int r = 0; r < 4; ++r) a[r] += V::load(cy + j0 + r * V::kWidth) * dy;
+    for (int r = 0; r < 4; ++r) V::store(pre + j0 + r * V::kWidth, a[r]);
+  }
+  for (int64_t j = j0; j < hidden; ++j) {
+    acc_t a = base[j];
+    for (int64_t d = 0; d < head_dim; ++d) a += w1t[d * hidden + j] * sample[d];
+    a += cx[j] * dx;
+    a += cy[j] * dy;
+    pre[j] = a;
+  }
+  acc_t logit = b2;
+  for (int64_t j = 0; j < hidden; ++j) logit += w2[j] * (pre[j] > acc_t(0) ? pre[j] : acc_t(0));
+  return logit;
+}
+
+// Asks the cache for the value lines a bilinear sample of the head's D channels will read.
+template <typename scalar_t, typename acc_t>
+void prefetch_sample(const bev::Bilinear<acc_t>& bil, const scalar_t* vh, int64_t channel_stride, int64_t d_n) {
+  constexpr int64_t kLine = 64 / sizeof(scalar_t);
+  for (int c = 0; c < 4; ++c) {
+    if (!bil.valid[c]) continue;
+    const scalar_t* src = vh + bil.offset[c];
+    if (channel_stride == 1) {
+      for (int64_t d = 0; d < d_n; d += kLine) __builtin_prefetch(src + d);
+      __builtin_prefetch(src + d_n - 1);
+    } else {
+      for (int64_t d = 0; d < d_n; ++d) __builtin_prefetch(src + d * channel_stride);
+    }
+  }
+}
+
+// First half of the forward of one (b, q, h): the sampling locations (centre and P points) and
+// their deltas, and a prefetch of the value they read. It runs one task ahead of head_finish so
+// the gathers of the next task overlap the MLP of this one: the op is bound by memory latency.
+template <typename scalar_t, typename acc_t>
+void head_locate(const Sizes<acc_t>& s, const scalar_t* value, const scalar_t* ref, const scalar_t* offsets, int64_t b,
+                 int64_t q, int64_t h, Scratch<acc_t>& k) {
   const acc_t limit = bev::grid_clamp_limit<acc_t>();
-  const int64_t plane = s.height * s.width, d_n = s.head_dim, p_n = s.num_points;
+  const int64_t d_n = s.head_dim, p_n = s.num_points;
   const scalar_t* r = ref + (b * s.num_query + q) * 2;
+  const scalar_t* vh = value + b * s.map.batch + h * d_n * s.map.channel;
   k.cx = acc_t(2) * static_cast<acc_t>(r[0]) - acc_t(1);
   k.cy = acc_t(2) * static_cast<acc_t>(r[1]) - acc_t(1);
   k.centre = bev::bilinear_border(bev::clamp(k.cx, -limit, limit), bev::clamp(k.cy, -limit, limit), s.height,
-                                  s.width);
-  const scalar_t* qh = query + (b * s.num_query + q) * s.channels + h * d_n;
-  for (int64_t d = 0; d < d_n; ++d) k.query[d] = static_cast<acc_t>(qh[d]);
-  bev::mlp_query_part(mlp.pw1t, mlp.pb1, k.query.data(), d_n, s.hidden, k.base.data());
-  const scalar_t* vh = value + (b * s.channels + h * d_n) * plane;
+                                  s.width, s.map.row, s.map.col);
+  prefetch_sample(k.centre, vh, s.map.channel, d_n);
   const scalar_t* off = offsets + ((b * s.num_query + q) * s.num_heads + h) * p_n * 2;
   for (int64_t p = 0; p < p_n; ++p) {
     k.dx[p] = bev::bounded_offset(static_cast<acc_t>(off[2 * p]), s.offset_scale, s.per_axis_x, &k.tx[p]);
@@ -101,10 +212,24 @@ void head_forward(const Sizes<acc_t>& s, const Mlp<acc_t>& mlp, const scalar_t* 
     k.gux[p] = k.cx + k.dx[p];
     k.guy[p] = k.cy + k.dy[p];
     k.points[p] = bev::bilinear_border(bev::clamp(k.gux[p], -limit, limit), bev::clamp(k.guy[p], -limit, limit),
-                                       s.height, s.width);
+                                       s.height, s.width, s.map.row, s.map.col);
+    prefetch_sample(k.points[p], vh, s.map.channel, d_n);
+  }
+}
+
+// Second half: the P samples, the MLP pre-activations and the softmax weights.
+template <typename scalar_t, typename acc_t>
+void head_finish(const Sizes<acc_t>& s, const Mlp<acc_t>& mlp, const scalar_t* value, const scalar_t* query,
+                 int64_t b, int64_t q, int64_t h, Scratch<acc_t>& k) {
+  const int64_t d_n = s.head_dim, p_n = s.num_points;
+  const scalar_t* qh = query + (b * s.num_query + q) * s.channels + h * d_n;
+  for (int64_t d = 0; d < d_n; ++d) k.query[d] = static_cast<acc_t>(qh[d]);
+  mlp_query_part_cpu(mlp.pw1t, mlp.pb1, k.query.data(), d_n, s.hidden, k.base.data());
+  const scalar_t* vh = value + b * s.map.batch + h * d_n * s.map.channel;
+  for (int64_t p = 0; p < p_n; ++p) {
     acc_t* sp = k.samples.data() + p * d_n;
-    for (int64_t d = 0; d < d_n; ++d) sp[d] = bev::sample_channel(k.points[p], vh + d * plane);
-    k.weights[p] = bev::mlp_logit(mlp.pw1t, k.base.data(), mlp.pw2, mlp.b2v, sp, k.dx[p], k.dy[p], d_n, s.hidden,
+    sample_head(k.points[p], vh, s.map.channel, d_n, sp);
+    k.weights[p] = mlp_logit_cpu(mlp.pw1t, k.base.data(), mlp.pw2, mlp.b2v, sp, k.dx[p], k.dy[p], d_n, s.hidden,
                                   k.pre.data() + p * s.hidden);
   }
   bev::softmax_t(k.weights.data(), p_n, s.temperature);
@@ -116,7 +241,7 @@ std::tuple<at::Tensor, at::Tensor> bev_deformable_attention_cpu(
     double offset_scale, double temperature) {
   check_bev_deformable_attention(value_in, ref_in, offsets_in, query_in, w1, b1, w2, b2, num_heads, offset_scale,
                                  temperature);
-  const at::Tensor value = value_in.contiguous(), ref = ref_in.contiguous(), offsets = offsets_in.contiguous(),
+  const at::Tensor value = bev_map_layout(value_in), ref = ref_in.contiguous(), offsets = offsets_in.contiguous(),
                    query = query_in.contiguous();
   at::Tensor centre = at::empty(query.sizes(), query.options());
   at::Tensor context = at::empty(query.sizes(), query.options());
@@ -130,22 +255,31 @@ std::tuple<at::Tensor, at::Tensor> bev_deformable_attention_cpu(
     const scalar_t* pq = query.const_data_ptr<scalar_t>();
     scalar_t* out_centre = centre.mutable_data_ptr<scalar_t>();
     scalar_t* out_context = context.mutable_data_ptr<scalar_t>();
-    const int64_t plane = s.height * s.width, d_n = s.head_dim;
+    const int64_t d_n = s.head_dim;
     at::parallel_for(0, s.batch * s.num_query, 8, [&](int64_t begin, int64_t end) {
-      Scratch<acc_t> k(s);
-      for (int64_t bq = begin; bq < end; ++bq) {
-        const int64_t b = bq / s.num_query, q = bq % s.num_query;
-        for (int64_t h = 0; h < s.num_heads; ++h) {
-          head_forward(s, mlp, pv, pr, po, pq, b, q, h, k);
-          const scalar_t* vh = pv + (b * s.channels + h * d_n) * plane;
-          scalar_t* oc = out_centre + bq * s.channels + h * d_n;
-          scalar_t* ox = out_context + bq * s.channels + h * d_n;
-          for (int64_t d = 0; d < d_n; ++d) {
-            oc[d] = static_cast<scalar_t>(bev::sample_channel(k.centre, vh + d * plane));
-            acc_t sum = acc_t(0);
-            for (int64_t p = 0; p < s.num_points; ++p) sum += k.weights[p] * k.samples[p * d_n + d];
-            ox[d] = static_cast<scalar_t>(sum);
-          }
+      Scratch<acc_t> now(s), next(s);
+      std::vector<acc_t> centre_sample(d_n);
+      const int64_t first = begin * s.num_heads, last = end * s.num_heads;  // tasks (b, q, h)
+      auto locate = [&](int64_t t, Scratch<acc_t>& k) {
+        const int64_t bq = t / s.num_heads;
+        head_locate(s, pv, pr, po, bq / s.num_query, bq % s.num_query, t % s.num_heads, k);
+      };
+      if (first < last) locate(first, next);
+      for (int64_t t = first; t < last; ++t) {
+        std::swap(now, next);
+        if (t + 1 < last) locate(t + 1, next);
+        const Scratch<acc_t>& k = now;
+        const int64_t bq = t / s.num_heads, b = bq / s.num_query, q = bq % s.num_query, h = t % s.num_heads;
+        head_finish(s, mlp, pv, pq, b, q, h, now);
+        sample_head(k.centre, pv + b * s.map.batch + h * d_n * s.map.channel, s.map.channel, d_n,
+                    centre_sample.data());
+        scalar_t* oc = out_centre + bq * s.channels + h * d_n;
+        scalar_t* ox = out_context + bq * s.channels + h * d_n;
+        for (int64_t d = 0; d < d_n; ++d) {
+          oc[d] = static_cast<scalar_t>(centre_sample[d]);
+          acc_t sum = acc_t(0);
+          for (int64_t p = 0; p < s.num_points; ++p) sum += k.weights[p] * k.samples[p * d_n + d];
+          ox[d] = static_cast<scalar_t>(sum);
         }
       }
     });
@@ -154,19 +288,20 @@ std::tuple<at::Tensor, at::Tensor> bev_deformable_attention_cpu(
 }
 
 // Backward of one bilinear sample of the head's D channels: scatters grads[d] * weight into the value
-// gradient planes and returns d(loss)/d(normalized grid) (zero along an axis where the border clamp
+// gradient and returns d(loss)/d(normalized grid) (zero along an axis where the border clamp
 // is active).
 template <typename scalar_t, typename acc_t>
 void sample_backward(const bev::Bilinear<acc_t>& bil, const scalar_t* vh, acc_t* gvh, const acc_t* grads,
-                     int64_t d_n, int64_t plane, acc_t* ggx, acc_t* ggy) {
+                     int64_t d_n, int64_t channel_stride, acc_t* ggx, acc_t* ggy) {
   acc_t gix = acc_t(0), giy = acc_t(0);
+  for (int c = 0; c < 4; ++c) {
+    if (!bil.valid[c]) continue;
+    acc_t* gp = gvh + bil.offset[c];
+    const acc_t w = bil.weight[c];
+    for (int64_t d = 0; d < d_n; ++d) gp[d * channel_stride] += w * grads[d];
+  }
   for (int64_t d = 0; d < d_n; ++d) {
-    const acc_t g = grads[d];
-    acc_t* gp = gvh + d * plane;
-    for (int c = 0; c < 4; ++c) {
-      if (bil.valid[c]) gp[bil.offset[c]] += bil.weight[c] * g;
-    }
-    bev::sample_channel_pixel_grad(bil, vh + d * plane, g, &gix, &giy);
+    bev::sample_channel_pixel_grad(bil, vh + d * channel_stride, grads[d], &gix, &giy);
   }
   *ggx = gix * bil.ax.grad_mult;
   *ggy = giy * bil.ay.grad_mult;
@@ -180,7 +315,7 @@ bev_deformable_attention_backward_cpu(const at::Tensor& grad_centre_in, const at
                                       int64_t num_heads, double offset_scale, double temperature) {
   check_bev_deformable_attention_backward(grad_centre_in, grad_context_in, value_in, ref_in, offsets_in, query_in,
                                           w1, b1, w2, b2, num_heads, offset_scale, temperature);
-  const at::Tensor value = value_in.contiguous(), ref = ref_in.contiguous(), offsets = offsets_in.contiguous(),
+  const at::Tensor value = bev_map_layout(value_in), ref = ref_in.contiguous(), offsets = offsets_in.contiguous(),
                    query = query_in.contiguous(), grad_centre = grad_centre_in.contiguous(),
                    grad_context = grad_context_in.contiguous();
   const auto dtype = value.scalar_type();
@@ -191,9 +326,10 @@ bev_deformable_attention_backward_cpu(const at::Tensor& grad_centre_in, const at
     const Mlp<acc_t> mlp(w1, b1, w2, b2);
     const auto acc_opts = value.options().dtype(c10::CppTypeToScalarType<acc_t>::value);
     const int64_t d_n = s.head_dim, p_n = s.num_points, hid = s.hidden, width1 = 2 * d_n + 2;
-    const int64_t plane = s.height * s.width, tasks = s.batch * s.num_heads;
+    const int64_t tasks = s.batch * s.num_heads;
     const int64_t mlp_size = hid * width1 + hid + hid + 1;  // gw1, gb1, gw2, gb2
-    at::Tensor gv = at::zeros(value.sizes(), acc_opts);
+    at::Tensor gv = at::zeros_like(value, acc_opts);  // the strides of value (dense: preserved)
+    TORCH_INTERNAL_ASSERT(gv.strides() == value.strides());
     at::Tensor gref_heads = at::zeros({s.batch, s.num_query, s.num_heads, 2}, acc_opts);
     at::Tensor goff = at::empty(offsets.sizes(), acc_opts);
     at::Tensor gq = at::empty(query.sizes(), acc_opts);
@@ -211,7 +347,7 @@ bev_deformable_attention_backward_cpu(const at::Tensor& grad_centre_in, const at
     acc_t* pgmlp = gmlp.mutable_data_ptr<acc_t>();
     const acc_t limit = bev::grid_clamp_limit<acc_t>();
     at::parallel_for(0, tasks, 1, [&](int64_t begin, int64_t end) {
-      Scratch<acc_t> k(s);
+      Scratch<acc_t> k(s), next(s);
       std::vector<acc_t> gs(p_n * d_n), gctx(d_n), gcen(d_n), gqh(d_n), gw(p_n);
       for (int64_t task = begin; task < end; ++task) {
         const int64_t b = task / s.num_heads, h = task % s.num_heads;
@@ -219,10 +355,13 @@ bev_deformable_attention_backward_cpu(const at::Tensor& grad_centre_in, const at
         acc_t* gb1 = gw1 + hid * width1;
         acc_t* gw2 = gb1 + hid;
         acc_t* gb2 = gw2 + hid;
-        const scalar_t* vh = pv + (b * s.channels + h * d_n) * plane;
-        acc_t* gvh = pgv + (b * s.channels + h * d_n) * plane;
+        const scalar_t* vh = pv + b * s.map.batch + h * d_n * s.map.channel;
+        acc_t* gvh = pgv + b * s.map.batch + h * d_n * s.map.channel;
+        if (s.num_query > 0) head_locate(s, pv, pr, po, b, 0, h, next);
         for (int64_t q = 0; q < s.num_query; ++q) {
-          head_forward(s, mlp, pv, pr, po, pq, b, q, h, k);
+          std::swap(k, next);
+          if (q + 1 < s.num_query) head_locate(s, pv, pr, po, b, q + 1, h, next);
+          head_finish(s, mlp, pv, pq, b, q, h, k);
           const int64_t row = (b * s.num_query + q) * s.channels + h * d_n;
           for (int64_t d = 0; d < d_n; ++d) {
             gctx[d] = static_cast<acc_t>(pgx[row + d]);
@@ -270,7 +409,7 @@ bev_deformable_attention_backward_cpu(const at::Tensor& grad_centre_in, const at
             }
             // The sample: value scatter and the grid, through the grid clamp.
             acc_t ggx, ggy;
-            sample_backward(k.points[p], vh, gvh, gsp, d_n, plane, &ggx, &ggy);
+            sample_backward(k.points[p], vh, gvh, gsp, d_n, s.map.channel, &ggx, &ggy);
             if (!bev::clamp_passes(k.gux[p], -limit, limit)) ggx = acc_t(0);
             if (!bev::clamp_passes(k.guy[p], -limit, limit)) ggy = acc_t(0);
             gcx += ggx;
@@ -282,7 +421,7 @@ bev_deformable_attention_backward_cpu(const at::Tensor& grad_centre_in, const at
             goff_h[2 * p + 1] = ((gdy * s.per_axis_y) * s.offset_scale) * (acc_t(1) - k.ty[p] * k.ty[p]);
           }
           acc_t ggx, ggy;
-          sample_backward(k.centre, vh, gvh, gcen.data(), d_n, plane, &ggx, &ggy);
+          sample_backward(k.centre, vh, gvh, gcen.data(), d_n, s.map.channel, &ggx, &ggy);
           if (bev::clamp_passes(k.cx, -limit, limit)) gcx += ggx;
           if (bev::clamp_passes(k.cy, -limit, limit)) gcy += ggy;
           acc_t* gr = pgref + ((b * s.num_query + q) * s.num_heads + h) * 2;

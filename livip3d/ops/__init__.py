@@ -1,6 +1,7 @@
 """The fused operators: thin wrappers over torch.ops.livip3d with argument checks and docs."""
 from .._extension import cuda_available, cuda_compiled
 from .bev_deformable_attention import bev_deformable_attention
+from .bev_sample import bev_sample
 from .hard_voxelize import hard_voxelize, hard_voxelize_static
 from .pillar_encode import pillar_encode
 from .pillar_features import pillar_features
@@ -8,6 +9,7 @@ from .pillar_scatter import pillar_scatter
 
 __all__ = [
     "bev_deformable_attention",
+    "bev_sample",
     "cuda_available",
     "cuda_compiled",
     "hard_voxelize",

@@ -1,0 +1,105 @@
+// bev_sample on the CPU. Forward: parallel over (b, q), a head's D channels per sample. Backward:
+// parallel over the (b, h) heads, which own disjoint channels of value, so the value scatter needs
+// no atomics and its summation order (query, then point order) does not depend on the thread count.
+#include <ATen/Dispatch.h>
+#include <ATen/OpMathType.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include "../bev_sample.h"
+#include "../common/bev_math.h"
+
+namespace livip3d {
+namespace {
+
+at::Tensor bev_sample_cpu(const at::Tensor& value_in, const at::Tensor& grid_in, int64_t num_heads) {
+  check_bev_sample(value_in, grid_in, num_heads);
+  const at::Tensor value = bev_map_layout(value_in), grid = grid_in.contiguous();
+  const int64_t batch = value.size(0), height = value.size(2), width = value.size(3);
+  const int64_t head_dim = value.size(1) / num_heads, num_query = grid.size(1), num_points = grid.size(3);
+  at::Tensor out = at::empty({batch, num_query, num_heads, num_points, head_dim}, value.options());
+  const MapStrides m = map_strides(value);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, value.scalar_type(), "bev_sample_cpu", [&] {
+    using acc_t = at::opmath_type<scalar_t>;
+    const scalar_t* pv = value.const_data_ptr<scalar_t>();
+    const scalar_t* pg = grid.const_data_ptr<scalar_t>();
+    scalar_t* po = out.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, batch * num_query, 16, [&](int64_t begin, int64_t end) {
+      for (int64_t bq = begin; bq < end; ++bq) {
+        const int64_t b = bq / num_query;
+        for (int64_t hp = 0; hp < num_heads * num_points; ++hp) {
+          const int64_t h = hp / num_points, sample = bq * num_heads * num_points + hp;
+          const bev::Bilinear<acc_t> bil =
+              bev::bilinear_border(static_cast<acc_t>(pg[sample * 2]), static_cast<acc_t>(pg[sample * 2 + 1]),
+                                   height, width, m.row, m.col);
+          const scalar_t* vh = pv + b * m.batch + h * head_dim * m.channel;
+          scalar_t* o = po + sample * head_dim;
+          for (int64_t d = 0; d < head_dim; ++d) o[d] = static_cast<scalar_t>(bev::sample_channel(bil, vh + d * m.channel));
+        }
+      }
+    });
+  });
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor> bev_sample_backward_cpu(const at::Tensor& grad_in, const at::Tensor& value_in,
+                                                           const at::Tensor& grid_in, int64_t num_heads) {
+  check_bev_sample_backward(grad_in, value_in, grid_in, num_heads);
+  const at::Tensor value = bev_map_layout(value_in), grid = grid_in.contiguous(), grad = grad_in.contiguous();
+  const int64_t batch = value.size(0), height = value.size(2), width = value.size(3);
+  const int64_t head_dim = value.size(1) / num_heads, num_query = grid.size(1), num_points = grid.size(3);
+  const MapStrides m = map_strides(value);
+  const auto dtype = value.scalar_type();
+  at::Tensor grad_value, grad_grid;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, dtype, "bev_sample_backward_cpu", [&] {
+    using acc_t = at::opmath_type<scalar_t>;
+    const auto acc_opts = value.options().dtype(c10::CppTypeToScalarType<acc_t>::value);
+    at::Tensor gv = at::zeros_like(value, acc_opts);  // the strides of value (dense: preserved)
+    TORCH_INTERNAL_ASSERT(gv.strides() == value.strides());
+    at::Tensor gg = at::empty(grid.sizes(), acc_opts);
+    const scalar_t* pv = value.const_data_ptr<scalar_t>();
+    const scalar_t* pg = grid.const_data_ptr<scalar_t>();
+    const scalar_t* pgrad = grad.const_data_ptr<scalar_t>();
+    acc_t* pgv = gv.mutable_data_ptr<acc_t>();
+    acc_t* pgg = gg.mutable_data_ptr<acc_t>();
+    at::parallel_for(0, batch * num_heads, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t task = begin; task < end; ++task) {
+        const int64_t b = task / num_heads, h = task % num_heads;
+        const scalar_t* vh = pv + b * m.batch + h * head_dim * m.channel;
+        acc_t* gvh = pgv + b * m.batch + h * head_dim * m.channel;
+        for (int64_t q = 0; q < num_query; ++q) {
+          for (int64_t p = 0; p < num_points; ++p) {
+            const int64_t sample = ((b * num_query + q) * num_heads + h) * num_points + p;
+            const bev::Bilinear<acc_t> bil =
+                bev::bilinear_border(static_cast<acc_t>(pg[sample * 2]), static_cast<acc_t>(pg[sample * 2 + 1]),
+                                     height, width, m.row, m.col);
+            const scalar_t* g = pgrad + sample * head_dim;
+            acc_t gix = acc_t(0), giy = acc_t(0);
+            for (int64_t d = 0; d < head_dim; ++d) {
+              const acc_t gd = static_cast<acc_t>(g[d]);
+              acc_t* gp = gvh + d * m.channel;
+              for (int c = 0; c < 4; ++c) {
+                if (bil.valid[c]) gp[bil.offset[c]] += bil.weight[c] * gd;
+              }
+              bev::sample_channel_pixel_grad(bil, vh + d * m.channel, gd, &gix, &giy);
+            }
+            pgg[sample * 2] = gix * bil.ax.grad_mult;
+            pgg[sample * 2 + 1] = giy * bil.ay.grad_mult;
+          }
+        }
+      }
+    });
+    grad_value = gv.to(dtype);
+    grad_grid = gg.to(dtype);
+  });
+  return {grad_value, grad_grid};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(livip3d, CPU, m) {
+  m.impl("bev_sample", &bev_sample_cpu);
+  m.impl("_bev_sample_backward", &bev_sample_backward_cpu);
+}
+
+}  // namespace livip3d

@@ -1,0 +1,88 @@
+"""Unfused per-head bilinear border sampling of a BEV map (SPEC §5's sampling step), differentiable.
+
+For models whose attention over the samples is not SPEC §5's MLP; ``bev_deformable_attention`` fuses
+this sampling with the attention. Semantics: ``livip3d.reference.bev_deformable.bev_sample``.
+"""
+from __future__ import annotations
+
+import torch
+
+from ._common import not_differentiable
+
+
+def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch.Tensor:
+    """Samples each head's channels of the BEV map at its own points.
+
+    Args:
+        value: (B, E, H, W) BEV map, E = num_heads * D, head h owning channels h*D .. (h+1)*D - 1;
+            any floating dtype (half and bfloat16 are computed in float32). Contiguous or
+            channels-last maps are read in place (channels-last is the fast layout: a head's D
+            channels at one pixel are one contiguous read); other layouts are copied first.
+        grid: (B, Nq, num_heads, P, 2) sampling locations (x, y) in grid_sample's normalized
+            coordinates: -1 and 1 are the outer edges of the first and last pixels
+            (``align_corners=False``); x along W, y along H. Values outside [-1, 1] sample the
+            border (``padding_mode='border'``); NaN samples the first row / column. Same dtype
+            and device as value.
+        num_heads: number of heads (>= 1, divides E).
+
+    Returns:
+        (B, Nq, num_heads, P, D): ``out[b, q, h, p, d]`` = bilinear sample of channel h*D + d of
+        ``value[b]`` at ``grid[b, q, h, p]``, exactly ``F.grid_sample(mode='bilinear',
+        padding_mode='border', align_corners=False)`` per head. Gradients flow to value and grid
+        (zero along an axis where the border is active, as grid_sample gives); the value gradient
+        has the layout of value.
+    """
+    return torch.ops.livip3d.bev_sample(value, grid, int(num_heads))
+
+
+def _check(value, grid, num_heads):
+    """The C++ checks (csrc/bev_sample.cpp), for fake tensors."""
+    if not value.dtype.is_floating_point:
+        raise TypeError(f"value must have a floating dtype, got {value.dtype}")
+    if value.dim() != 4:
+        raise ValueError(f"value must be a 4-D tensor (B, E, H, W), got shape {tuple(value.shape)}")
+    if num_heads < 1:
+        raise ValueError(f"num_heads must be at least 1, got {num_heads}")
+    batch, channels, height, width = value.shape
+    if channels % num_heads:
+        raise ValueError(f"value has E = {channels} channels, not divisible by num_heads = {num_heads}")
+    if height < 1 or width < 1:
+        raise ValueError(f"value must have H, W >= 1, got shape {tuple(value.shape)}")
+    if grid.dtype != value.dtype:
+        raise TypeError(f"grid is {grid.dtype} but value is {value.dtype}; pass both in one dtype")
+    if grid.device != value.device:
+        raise ValueError(f"grid is on {grid.device} but value is on {value.device}")
+    if grid.dim() != 5 or grid.shape[0] != batch or grid.shape[2] != num_heads or grid.shape[4] != 2:
+        raise ValueError(f"grid must be (B, Nq, num_heads, P, 2) = ({batch}, Nq, {num_heads}, P, 2), "
+                         f"got shape {tuple(grid.shape)}")
+    return channels // num_heads
+
+
+@torch.library.register_fake("livip3d::bev_sample")
+def _bev_sample_fake(value, grid, num_heads):
+    head_dim = _check(value, grid, num_heads)
+    return value.new_empty((grid.shape[0], grid.shape[1], num_heads, grid.shape[3], head_dim))
+
+
+@torch.library.register_fake("livip3d::_bev_sample_backward")
+def _bev_sample_backward_fake(grad, value, grid, num_heads):
+    _check(value, grid, num_heads)
+    return torch.empty_like(value), grid.new_empty(grid.shape)
+
+
+def _setup_context(ctx, inputs, output):
+    value, grid, num_heads = inputs
+    ctx.save_for_backward(value, grid)
+    ctx.num_heads = num_heads
+
+
+def _backward(ctx, grad):
+    value, grid = ctx.saved_tensors
+    grad_value, grad_grid = torch.ops.livip3d._bev_sample_backward(grad, value, grid, ctx.num_heads)
+    return grad_value, grad_grid, None
+
+
+torch.library.register_autograd("livip3d::bev_sample", _backward, setup_context=_setup_context)
+torch.library.register_autograd(
+    "livip3d::_bev_sample_backward", not_differentiable("bev_sample's backward", "double backward is not implemented"),
+)
