@@ -10,6 +10,7 @@ import torch
 from livip3d import ops
 from livip3d.reference.bev_deformable import bev_deformable_attention as reference
 
+from conftest import devices, requires_cuda
 from test_reference_bev_deformable import make_inputs, pixel_coordinates, smooth_inputs
 
 TOL = {torch.float32: dict(rtol=1e-5, atol=1e-6), torch.float64: dict(rtol=1e-12, atol=1e-12)}
@@ -298,3 +299,181 @@ def test_double_backward_refuses():
     (grad,) = torch.autograd.grad(context.sum(), value, create_graph=True)
     with pytest.raises(RuntimeError, match="double backward is not implemented"):
         grad.sum().backward()
+
+
+# ------------------------------------------------------------------------------- layouts, CUDA
+def value_layouts(value):
+    """The same map as contiguous, channels-last (the fast layout) and a strided channel slice."""
+    yield "contiguous", value
+    yield "channels_last", value.contiguous(memory_format=torch.channels_last)
+    wide = torch.randn(value.shape[0], value.shape[1] + 2, *value.shape[2:], dtype=value.dtype, device=value.device)
+    wide[:, 2:] = value
+    yield "strided", wide[:, 2:]
+
+
+@pytest.mark.parametrize("device", devices)
+def test_value_layouts_agree(device, gen):
+    """Every layout of value gives the same outputs (bitwise: the same arithmetic) and gradients; the
+    value gradient keeps a channels-last layout."""
+    shape = (2, 6, 24, 3, 7, 5, 4, 6, 1.5)
+    inputs = [t.to(device) for t in make_inputs(shape, "edges", 3.0, dtype=torch.float32, generator=gen)]
+    grads = [torch.randn(2, 6, 24, generator=gen).to(device) for _ in range(2)]
+    base_out, base_grads = forward_backward(ops.bev_deformable_attention, inputs, shape, 1.5, grads)
+    for name, value in value_layouts(inputs[0]):
+        leaves = [value.detach().requires_grad_()] + [t.detach().clone().requires_grad_() for t in inputs[1:]]
+        centre, context = run(ops.bev_deformable_attention, leaves, shape, 1.5)
+        assert torch.equal(centre, base_out[0]) and torch.equal(context, base_out[1]), name
+        got = torch.autograd.grad((centre * grads[0]).sum() + (context * grads[1]).sum(), leaves)
+        for what, a, e in zip(NAMES, got, base_grads):
+            torch.testing.assert_close(a, e, rtol=1e-5, atol=1e-6, msg=lambda m: f"{name} grad {what}: {m}")
+        if name == "channels_last":
+            assert got[0].is_contiguous(memory_format=torch.channels_last)
+
+
+CUDA_CASES = {
+    # name: (B, Nq, E, Hh, H, W, P, hidden, temperature): the lane mappings' corner cases
+    "paper_heads_d32_hid32": (1, 37, 256, 8, 13, 11, 4, 32, 1.5),
+    "d40_hid48": (2, 9, 80, 2, 6, 9, 3, 48, 1.0),  # D and hidden > 32: lanes loop
+    "d3_hid5_p1": (2, 11, 12, 4, 5, 4, 1, 5, 0.7),
+    "p7_h1_W1": (1, 6, 16, 1, 8, 1, 7, 9, 2.0),
+    "many_queries": (2, 700, 32, 4, 9, 12, 4, 16, 1.5),  # several tasks per persistent warp
+}
+
+
+@requires_cuda
+@pytest.mark.cuda
+@pytest.mark.parametrize("regime", ["interior", "edges_large_offsets", "far_outside"])
+@pytest.mark.parametrize("case", list(CUDA_CASES))
+def test_cuda_matches_reference(case, regime, gen):
+    """float64 on the GPU against the float64 reference: forward and all eight gradients, with a
+    channels-last and a contiguous map."""
+    shape = CUDA_CASES[case]
+    mode, std, scale = REGIMES[regime]
+    inputs = make_inputs(shape, mode, std, dtype=torch.float64, generator=gen)
+    grads = [torch.randn(shape[0], shape[1], shape[2], generator=gen, dtype=torch.float64) for _ in range(2)]
+    e_out, e_grads = forward_backward(reference, inputs, shape, scale, grads)
+    for name, value in list(value_layouts(inputs[0].cuda()))[:2]:
+        cuda_inputs = [value] + [t.cuda() for t in inputs[1:]]
+        out, got = forward_backward(ops.bev_deformable_attention, cuda_inputs, shape, scale,
+                                    [g.cuda() for g in grads])
+        for what, a, e in zip(("centre", "context"), out, e_out):
+            assert a.is_cuda
+            torch.testing.assert_close(a.cpu(), e, rtol=1e-11, atol=1e-12, msg=lambda m: f"{name} {what}: {m}")
+        for what, a, e in zip(NAMES, got, e_grads):
+            assert a.is_cuda and a.shape == e.shape
+            torch.testing.assert_close(a.cpu(), e, rtol=1e-9, atol=1e-10, msg=lambda m: f"{name} grad {what}: {m}")
+
+
+@requires_cuda
+@pytest.mark.cuda
+@pytest.mark.parametrize("case", list(CUDA_CASES))
+def test_cuda_float32_matches_cpu(case, gen):
+    shape = CUDA_CASES[case]
+    inputs = make_inputs(shape, "edges", 3.0, dtype=torch.float32, generator=gen)
+    grads = [torch.randn(shape[0], shape[1], shape[2], generator=gen) for _ in range(2)]
+    cpu_out, cpu_grads = forward_backward(ops.bev_deformable_attention, inputs, shape, 1.5, grads)
+    value = inputs[0].cuda().contiguous(memory_format=torch.channels_last)
+    gpu_out, gpu_grads = forward_backward(ops.bev_deformable_attention, [value] + [t.cuda() for t in inputs[1:]],
+                                          shape, 1.5, [g.cuda() for g in grads])
+    for what, a, e in zip(("centre", "context"), gpu_out, cpu_out):
+        torch.testing.assert_close(a.cpu(), e, rtol=2e-5, atol=2e-5 * max(1.0, float(e.abs().max())),
+                                   msg=lambda m: f"{what}: {m}")
+    for what, a, e in zip(NAMES, gpu_grads, cpu_grads):
+        torch.testing.assert_close(a.cpu(), e, rtol=1e-4, atol=1e-4 * max(1.0, float(e.abs().max())),
+                                   msg=lambda m: f"grad {what}: {m}")
+
+
+@requires_cuda
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_cuda_half_and_bfloat16(dtype, gen):
+    """CONVENTIONS.md: the fused op's error against the exact (float64) result is at most ~2x the error
+    of the pure-torch reference run in the same precision (plus an ulp of the output's magnitude)."""
+    shape = CUDA_CASES["paper_heads_d32_hid32"]
+    inputs = [t.to(dtype) for t in make_inputs(shape, "edges", 3.0, generator=gen)]
+    exact = run(reference, [t.double() for t in inputs], shape, 1.5)
+    fused = run(ops.bev_deformable_attention, [t.cuda() for t in inputs], shape, 1.5)
+    low = run(reference, [t.cuda() for t in inputs], shape, 1.5)  # torch at the same precision
+    for what, f, l, e in zip(("centre", "context"), fused, low, exact):
+        assert f.dtype == dtype
+        err = float((f.double().cpu() - e).abs().max())
+        err_torch = float((l.double().cpu() - e).abs().max())
+        ulp = float(torch.finfo(dtype).eps) * float(e.abs().max())
+        assert err <= 2 * err_torch + ulp, (what, err, err_torch)
+    grads = [torch.randn(shape[0], shape[1], shape[2], generator=gen).to(dtype) for _ in range(2)]
+    _, got = forward_backward(ops.bev_deformable_attention, [t.cuda() for t in inputs], shape, 1.5,
+                              [g.cuda() for g in grads])
+    _, low_grads = forward_backward(reference, [t.cuda() for t in inputs], shape, 1.5, [g.cuda() for g in grads])
+    _, exact_grads = forward_backward(reference, [t.double() for t in inputs], shape, 1.5,
+                                      [g.double() for g in grads])
+    for what, f, l, e in zip(NAMES, got, low_grads, exact_grads):
+        assert f.dtype == dtype
+        err = float((f.double().cpu() - e).abs().max())
+        err_torch = float((l.double().cpu() - e).abs().max())
+        ulp = float(torch.finfo(dtype).eps) * float(e.abs().max())
+        assert err <= 2 * err_torch + 2 * ulp, (what, err, err_torch)
+
+
+@requires_cuda
+@pytest.mark.cuda
+def test_cuda_paper_shape(gen):
+    """SPEC §2/§5 shapes: value 1 x 256 x 256 x 256 (channels-last), Nq 900, 8 heads, 4 points, hidden 32:
+    CUDA against the CPU op (float32), forward and the gradients."""
+    shape = (1, 900, 256, 8, 256, 256, 4, 32, 1.5)
+    inputs = make_inputs(shape, "edges", 2.0, dtype=torch.float32, generator=gen)
+    inputs[0] = inputs[0].contiguous(memory_format=torch.channels_last)
+    grads = [torch.randn(1, 900, 256, generator=gen) for _ in range(2)]
+    cpu_out, cpu_grads = forward_backward(ops.bev_deformable_attention, inputs, shape, 1.5, grads)
+    gpu_out, gpu_grads = forward_backward(ops.bev_deformable_attention, [t.cuda() for t in inputs], shape, 1.5,
+                                          [g.cuda() for g in grads])
+    for what, a, e in zip(("centre", "context"), gpu_out, cpu_out):
+        torch.testing.assert_close(a.cpu(), e, rtol=2e-5, atol=2e-5 * float(e.abs().max()))
+    for what, a, e in zip(NAMES, gpu_grads, cpu_grads):
+        torch.testing.assert_close(a.cpu(), e, rtol=1e-4, atol=1e-4 * float(e.abs().max()),
+                                   msg=lambda m: f"grad {what}: {m}")
+
+
+@requires_cuda
+@pytest.mark.cuda
+def test_cuda_mlp_gradients_are_deterministic(gen):
+    shape = CUDA_CASES["many_queries"]
+    inputs = [t.cuda() for t in make_inputs(shape, "edges", 3.0, dtype=torch.float32, generator=gen)]
+    grads = [torch.randn(shape[0], shape[1], shape[2], generator=gen).cuda() for _ in range(2)]
+    _, a = forward_backward(ops.bev_deformable_attention, inputs, shape, 1.5, grads)
+    _, b = forward_backward(ops.bev_deformable_attention, inputs, shape, 1.5, grads)
+    for name in ("reference_xy", "offsets", "query", "w1", "b1", "w2", "b2"):
+        i = NAMES.index(name)
+        assert torch.equal(a[i], b[i]), name
+
+
+@requires_cuda
+@pytest.mark.cuda
+def test_cuda_opcheck_and_empty(gen):
+    shape = (2, 3, 8, 2, 5, 7, 3, 4, 1.5)
+    inputs = [t.cuda().requires_grad_() for t in make_inputs(shape, "edges", 2.0, dtype=torch.float32, generator=gen)]
+    torch.library.opcheck(torch.ops.livip3d.bev_deformable_attention.default, (*inputs, 2, 1.5, 1.5))
+    empty = [t.cuda() for t in make_inputs((2, 0, 8, 2, 5, 7, 3, 4, 1.5))]
+    centre, context = ops.bev_deformable_attention(*empty, num_heads=2)
+    assert centre.shape == (2, 0, 8) and centre.is_cuda
+    leaves = [t.requires_grad_() for t in empty]
+    centre, context = ops.bev_deformable_attention(*leaves, num_heads=2)
+    grads = torch.autograd.grad(centre.sum() + context.sum(), leaves)
+    assert all(bool((g == 0).all()) for g in grads)
+
+
+@requires_cuda
+@pytest.mark.cuda
+def test_cuda_refuses_what_does_not_fit_shared_memory():
+    d, hidden = 256, 1024  # the staged MLP alone is 2 MiB
+    inputs = make_inputs((1, 2, d, 1, 4, 4, 2, hidden, 1.5), dtype=torch.float32)
+    with pytest.raises(ValueError, match="shared memory"):
+        ops.bev_deformable_attention(*[t.cuda() for t in inputs], num_heads=1)
+
+
+@requires_cuda
+@pytest.mark.cuda
+def test_cuda_wrong_device():
+    inputs = make_inputs((1, 2, 8, 2, 4, 4, 2, 3, 1.5), dtype=torch.float32)
+    with pytest.raises(ValueError, match="query is on cpu but value is on cuda"):
+        ops.bev_deformable_attention(inputs[0].cuda(), *[t.cuda() for t in inputs[1:3]], inputs[3],
+                                     *[t.cuda() for t in inputs[4:]], num_heads=2)
