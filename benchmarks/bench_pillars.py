@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import sys
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable
 
 import torch
 import torch.nn as nn
@@ -25,7 +25,7 @@ from livip3d import ops
 from livip3d import reference as ref
 from livip3d.data import synthetic_lidar
 
-from .timing import measure_interleaved, peak_memory_mib, tensor_bytes
+from .timing import OpBench, tensor_bytes
 
 VOXEL_SIZE = (0.2, 0.2, 8.0)
 POINT_CLOUD_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
@@ -59,65 +59,6 @@ def _close(fused: torch.Tensor, expected: torch.Tensor) -> tuple[bool, float]:
     return bool(ok), err
 
 
-class _Variant(NamedTuple):
-    name: str
-    fn: Callable[[], Any]
-    agrees: bool | None
-    bytes_moved: int | None
-    peer: bool
-    extra: dict[str, Any]
-
-
-class _Op:
-    """Collects the variants of one op on one cloud, times them together, makes the rows.
-
-    The variants are timed interleaved (`measure_interleaved`), so the reference and the fused op
-    see the same machine state and "vs ref" stays fair on a shared, drifting machine.
-    """
-
-    def __init__(self, op: str, context: dict[str, Any], device: torch.device, quick: bool, bytes_moved: int):
-        self.op, self.context, self.device, self.quick = op, context, device, quick
-        self.bytes_moved = bytes_moved
-        self.variants: list[_Variant] = []
-        self.skipped: list[dict[str, Any]] = []
-
-    def add(self, name: str, fn: Callable[[], Any], agrees: bool | None, bytes_moved: int | None = None,
-            peer: bool = False, **extra: Any) -> None:
-        """Registers a variant; `bytes_moved` overrides the op's byte count for variants whose
-        outputs differ in size (the static voxelizer); extra keys go into the row."""
-        self.variants.append(_Variant(name, fn, agrees, bytes_moved, peer, extra))
-
-    def skip(self, name: str, reason: str) -> None:
-        _log(f"{self.context['cloud']}: {self.op} / {name} skipped: {reason}")
-        self.skipped.append(dict(op=self.op, variant=name, cloud=self.context["cloud"], skipped=reason))
-
-    def finish(self) -> list[dict[str, Any]]:
-        pending = list(self.variants)
-        _log(f"{self.context['cloud']}: {self.op}: timing {', '.join(v.name for v in pending)}")
-        while True:
-            try:
-                stats = measure_interleaved({v.name: v.fn for v in pending}, device=self.device, quick=self.quick)
-                break
-            except Exception as error:  # a peer library failing mid-run costs its row, not the op's
-                peers = [v for v in pending if v.peer]
-                if not peers:
-                    raise
-                for v in peers:
-                    self.skip(v.name, f"failed while timing ({type(error).__name__}: {error})")
-                pending = [v for v in pending if not v.peer]
-        rows = []
-        for v in pending:
-            moved = self.bytes_moved if v.bytes_moved is None else v.bytes_moved
-            st = stats[v.name]
-            rows.append(dict(op=self.op, variant=v.name, **{**self.context, **v.extra}, **st, bytes=moved,
-                             gb_per_s=moved / (st["median_ms"] * 1e-3) / 1e9,
-                             peak_mib=peak_memory_mib(v.fn, self.device), agrees=v.agrees))
-        reference = next((r for r in rows if r["variant"] == "reference"), None)
-        for row in rows:
-            row["speedup"] = reference["median_ms"] / row["median_ms"] if reference else None
-        return rows + self.skipped
-
-
 # --- hard voxelization -------------------------------------------------------------------------
 
 def _bench_hard_voxelize(points: torch.Tensor, context: dict, device: torch.device, quick: bool) -> list[dict]:
@@ -127,7 +68,7 @@ def _bench_hard_voxelize(points: torch.Tensor, context: dict, device: torch.devi
     agrees = all(torch.equal(a, b) for a, b in zip(fused, expected)) and _nonzero(fused[0])
     # Minimum bytes: read the N x C points once; write the outputs once: voxels M x P x C (zero
     # padding included: it is part of the output), coors M x 3 int32, num_points M int32.
-    bench = _Op("hard_voxelize", context, device, quick, tensor_bytes(points, fused))
+    bench = OpBench("hard_voxelize", context, device, quick, tensor_bytes(points, fused), log=_log)
     bench.add("reference", lambda: ref.hard_voxelize(points, *args), None)
     bench.add("fused", lambda: ops.hard_voxelize(points, *args), agrees)
 
@@ -147,7 +88,7 @@ def _bench_hard_voxelize(points: torch.Tensor, context: dict, device: torch.devi
     return bench.finish()
 
 
-def _bench_spconv(points: torch.Tensor, fused: tuple, bench: _Op, device: torch.device) -> None:
+def _bench_spconv(points: torch.Tensor, fused: tuple, bench: OpBench, device: torch.device) -> None:
     """The public peer, when installed. Not first-come (hash order), so "agrees" is not asked; the
     row notes how many of its cells the first-come output also holds (both drop ~1/3 of the
     non-empty pillars at the 20000 cap, but different ones)."""
@@ -217,8 +158,8 @@ def _bench_pfn_scatter(points, voxelized, context, device, quick) -> list[dict]:
     # 64 x 10 and the 4 BN vectors of 64; write the canvas 64 x 512 x 512 float32 (67 MB, which
     # dominates). The (M, P, 10) features and (M, P, 64) activations are intermediates.
     params = tensor_bytes(linear.weight, norm.weight, norm.bias, norm.running_mean, norm.running_var)
-    bench = _Op("pfn + scatter (fwd)", context, device, quick,
-                tensor_bytes(voxels, num_points, coors, expected) + params)
+    bench = OpBench("pfn + scatter (fwd)", context, device, quick,
+                    tensor_bytes(voxels, num_points, coors, expected) + params, log=_log)
     bench.add("reference", reference_fn, None)
     bench.add("fused", fused_fn, agrees, max_abs_err=err)
     return bench.finish()
@@ -240,7 +181,8 @@ def _bench_encode(points, context, device, quick) -> list[dict]:
     agrees = agrees and _nonzero(got)
     # Minimum bytes: read the N x C points, weight F x (C + 5) and bias F once; write the canvas
     # B x F x 512 x 512 float32. Voxels, features and activations never need to exist.
-    bench = _Op("pillar_encode (points->canvas)", context, device, quick, tensor_bytes(points, weight, bias, expected))
+    bench = OpBench("pillar_encode (points->canvas)", context, device, quick,
+                    tensor_bytes(points, weight, bias, expected), log=_log)
     bench.add("reference", lambda: ref.pillar_encode(points, *args), None)
     bench.add("fused", lambda: ops.pillar_encode(points, *args), agrees, max_abs_err=err)
     return bench.finish()
@@ -273,7 +215,7 @@ def _bench_scatter(coors, context, device, quick) -> list[dict]:
     # feature gradient.
     fwd = tensor_bytes(features, coors, c_ref)
     bwd = tensor_bytes(g_ref, coors, g_ref)
-    bench = _Op("pillar_scatter (fwd+bwd)", context, device, quick, fwd + bwd)
+    bench = OpBench("pillar_scatter (fwd+bwd)", context, device, quick, fwd + bwd, log=_log)
     bench.add("reference", reference_fn, None)
     bench.add("fused", fused_fn, agrees)
     return bench.finish()

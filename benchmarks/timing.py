@@ -18,7 +18,7 @@ import math
 import os
 import platform
 import time
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -259,6 +259,70 @@ def tensor_bytes(*tensors: torch.Tensor | Iterable[torch.Tensor]) -> int:
         else:
             total += tensor_bytes(*t)
     return total
+
+
+# --- one op, several variants ----------------------------------------------------------------
+
+class _Variant(NamedTuple):
+    name: str
+    fn: Callable[[], Any]
+    agrees: bool | None
+    bytes_moved: int | None
+    peer: bool
+    extra: dict[str, Any]
+
+
+class OpBench:
+    """Collects the variants of one op on one input, times them together, makes the rows.
+
+    The variants are timed interleaved (`measure_interleaved`), so the reference and the fused op
+    see the same machine state and "vs ref" stays fair on a shared, drifting machine.
+    """
+
+    def __init__(self, op: str, context: dict[str, Any], device: torch.device, quick: bool, bytes_moved: int,
+                 log: Callable[[str], None] = lambda message: None):
+        """context: the row keys naming the input (its "cloud" key is the table's input column);
+        bytes_moved: the op's minimum traffic (per variant overridable); log: progress lines."""
+        self.op, self.context, self.device, self.quick = op, context, device, quick
+        self.bytes_moved, self.log = bytes_moved, log
+        self.variants: list[_Variant] = []
+        self.skipped: list[dict[str, Any]] = []
+
+    def add(self, name: str, fn: Callable[[], Any], agrees: bool | None, bytes_moved: int | None = None,
+            peer: bool = False, **extra: Any) -> None:
+        """Registers a variant; `bytes_moved` overrides the op's byte count for variants whose
+        outputs differ in size (the static voxelizer); extra keys go into the row."""
+        self.variants.append(_Variant(name, fn, agrees, bytes_moved, peer, extra))
+
+    def skip(self, name: str, reason: str) -> None:
+        self.log(f"{self.context['cloud']}: {self.op} / {name} skipped: {reason}")
+        self.skipped.append(dict(op=self.op, variant=name, cloud=self.context["cloud"], skipped=reason))
+
+    def finish(self) -> list[dict[str, Any]]:
+        pending = list(self.variants)
+        self.log(f"{self.context['cloud']}: {self.op}: timing {', '.join(v.name for v in pending)}")
+        while True:
+            try:
+                stats = measure_interleaved({v.name: v.fn for v in pending}, device=self.device, quick=self.quick)
+                break
+            except Exception as error:  # a peer library failing mid-run costs its row, not the op's
+                peers = [v for v in pending if v.peer]
+                if not peers:
+                    raise
+                for v in peers:
+                    self.skip(v.name, f"failed while timing ({type(error).__name__}: {error})")
+                pending = [v for v in pending if not v.peer]
+        rows = []
+        for v in pending:
+            moved = self.bytes_moved if v.bytes_moved is None else v.bytes_moved
+            st = stats[v.name]
+            rows.append(dict(op=self.op, variant=v.name, **{**self.context, **v.extra}, **st, bytes=moved,
+                             gb_per_s=moved / (st["median_ms"] * 1e-3) / 1e9,
+                             peak_mib=peak_memory_mib(v.fn, self.device), agrees=v.agrees))
+        reference = next((r for r in rows if r["variant"] == "reference"), None)
+        for row in rows:
+            row["speedup"] = reference["median_ms"] / row["median_ms"] if reference else None
+        return rows + self.skipped
 
 
 # --- reporting -------------------------------------------------------------------------------
