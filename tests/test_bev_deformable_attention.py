@@ -368,8 +368,10 @@ def test_cuda_matches_reference(case, regime, gen):
 @pytest.mark.cuda
 @pytest.mark.parametrize("case", list(CUDA_CASES))
 def test_cuda_float32_matches_cpu(case, gen):
+    # Offsets N(0, 1): with larger ones float32 tanh saturates to exactly 1 and a point of a reference
+    # on the map edge lands exactly on a pixel centre, a kink where float32 results legitimately differ.
     shape = CUDA_CASES[case]
-    inputs = make_inputs(shape, "edges", 3.0, dtype=torch.float32, generator=gen)
+    inputs = make_inputs(shape, "edges", 1.0, dtype=torch.float32, generator=gen)
     grads = [torch.randn(shape[0], shape[1], shape[2], generator=gen) for _ in range(2)]
     cpu_out, cpu_grads = forward_backward(ops.bev_deformable_attention, inputs, shape, 1.5, grads)
     value = inputs[0].cuda().contiguous(memory_format=torch.channels_last)
@@ -420,7 +422,7 @@ def test_cuda_paper_shape(gen):
     """SPEC §2/§5 shapes: value 1 x 256 x 256 x 256 (channels-last), Nq 900, 8 heads, 4 points, hidden 32:
     CUDA against the CPU op (float32), forward and the gradients."""
     shape = (1, 900, 256, 8, 256, 256, 4, 32, 1.5)
-    inputs = make_inputs(shape, "edges", 2.0, dtype=torch.float32, generator=gen)
+    inputs = make_inputs(shape, "edges", 1.0, dtype=torch.float32, generator=gen)
     inputs[0] = inputs[0].contiguous(memory_format=torch.channels_last)
     grads = [torch.randn(1, 900, 256, generator=gen) for _ in range(2)]
     cpu_out, cpu_grads = forward_backward(ops.bev_deformable_attention, inputs, shape, 1.5, grads)
@@ -429,7 +431,8 @@ def test_cuda_paper_shape(gen):
     for what, a, e in zip(("centre", "context"), gpu_out, cpu_out):
         torch.testing.assert_close(a.cpu(), e, rtol=2e-5, atol=2e-5 * float(e.abs().max()))
     for what, a, e in zip(NAMES, gpu_grads, cpu_grads):
-        torch.testing.assert_close(a.cpu(), e, rtol=1e-4, atol=1e-4 * float(e.abs().max()),
+        # b2's gradient is zero analytically (softmax is shift invariant): both are rounding noise.
+        torch.testing.assert_close(a.cpu(), e, rtol=1e-4, atol=1e-4 * max(1.0, float(e.abs().max())),
                                    msg=lambda m: f"grad {what}: {m}")
 
 
