@@ -17,6 +17,11 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
+#include <map>
+#include <mutex>
+#include <tuple>
+#include <type_traits>
+
 #include "../bev_deformable_attention.h"
 #include "../common/bev_math.h"
 #include "cuda_helpers.cuh"
@@ -396,15 +401,347 @@ __global__ void bev_attention_backward_kernel(
   }
 }
 
-// Sums the blocks' MLP partials in block order: deterministic.
+// Sums the blocks' MLP partials, one warp per entry: lane l sums blocks l, l + 32, ... in order,
+// then a fixed shuffle tree: deterministic.
 template <typename acc_t>
 __global__ void sum_partials_kernel(const acc_t* __restrict__ partials, int64_t blocks, int64_t n,
                                     acc_t* __restrict__ total) {
-  LIVIP3D_KERNEL_LOOP(i, n) {
+  const int lane = threadIdx.x % 32;
+  for (int64_t i = (blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x) / 32; i < n;
+       i += static_cast<int64_t>(gridDim.x) * blockDim.x / 32) {
     acc_t sum = acc_t(0);
-    for (int64_t b = 0; b < blocks; ++b) sum += partials[b * n + i];
-    total[i] = sum;
+    for (int64_t b = lane; b < blocks; b += 32) sum += partials[b * n + i];
+    sum = warp_sum(sum);
+    if (lane == 0) total[i] = sum;
   }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Fast path: D = 32 (lane = channel = hidden unit), hidden <= 32, P <= 4, float accumulation (the
+// paper's shape in float32, half and bfloat16). Each lane keeps its hidden unit's column of w1 in
+// registers and reads the samples as float4 broadcasts: the generic kernels' MLP is bound by
+// shared-memory instructions (two per multiply-add), this one issues one per four.
+constexpr int kFastD = 32;
+constexpr int kFastMaxPoints = 4;  // the paper's P; register arrays sized by it
+// Backward blocks: 4 warps of up to 168 registers, 3 blocks an SM (128 registers spill).
+constexpr int kFastBackwardWarps = 4;
+
+inline bool fast_path(int64_t head_dim, int64_t hidden, int64_t points, bool float_acc) {
+  return float_acc && head_dim == kFastD && hidden <= 32 && points <= kFastMaxPoints;
+}
+
+__host__ __device__ inline int64_t round4(int64_t n) { return (n + 3) / 4 * 4; }
+
+// Per warp: samples S (P x 32), query Q (32); the backward adds GP and GPS (32 each) and the warp's
+// share of the w1 gradient, GWS (sample part) and GWQ (query part), (D, 32) each: lane j owns column j.
+constexpr int kFastWarpFloats = kFastMaxPoints * kFastD + kFastD;
+constexpr int kFastWarpFloatsBackward = kFastWarpFloats + 2 * kFastD + 2 * kFastD * 32 + kFastMaxPoints * 32 +
+                                        4 * kFastMaxPoints;  // + PRE (P, 32) and the weights, deltas, g
+
+// pre = init + sum_d w[d] * x[d] in d order, x read from shared memory as float4 (16-byte aligned).
+__device__ __forceinline__ float dot32(float init, const float (&w)[kFastD], const float* x) {
+  const float4* x4 = reinterpret_cast<const float4*>(x);
+#pragma unroll
+  for (int i = 0; i < kFastD / 4; ++i) {
+    const float4 v = x4[i];
+    init += w[4 * i] * v.x;
+    init += w[4 * i + 1] * v.y;
+    init += w[4 * i + 2] * v.z;
+    init += w[4 * i + 3] * v.w;
+  }
+  return init;
+}
+
+// The lane's hidden unit j = lane: the sample part of its w1 column in registers (used P times per
+// task), the delta weights, b1, w2; zeros for lanes past hidden, which then contribute nothing. The
+// query part (used once per task) stays in shared memory: registers bound the occupancy.
+struct FastColumn {
+  float ws[kFastD], wx, wy, b1, w2;
+  const float* wq;  // shared memory, stride hidden
+  bool on;
+};
+
+__device__ __forceinline__ void load_column(FastColumn& c, const float* w1t, const float* b1s, const float* w2s,
+                                            int hid, int lane) {
+  const bool on = lane < hid;
+  c.on = on;
+  c.wq = w1t + kFastD * hid + (on ? lane : 0);
+#pragma unroll
+  for (int d = 0; d < kFastD; ++d) c.ws[d] = on ? w1t[d * hid + lane] : 0.f;
+  c.wx = on ? w1t[2 * kFastD * hid + lane] : 0.f;
+  c.wy = on ? w1t[(2 * kFastD + 1) * hid + lane] : 0.f;
+  c.b1 = on ? b1s[lane] : 0.f;
+  c.w2 = on ? w2s[lane] : 0.f;
+}
+
+// The forward of one task on the fast path, up to the softmax weights: lane d's samples sp, the
+// deltas, the pre-activations of unit j = lane and the weights (on every lane).
+template <typename scalar_t>
+struct FastTask {
+  float sp[kFastMaxPoints], dx[kFastMaxPoints], dy[kFastMaxPoints], pre[kFastMaxPoints], w[kFastMaxPoints];
+  float query;
+};
+
+template <typename scalar_t>
+__device__ __forceinline__ void fast_forward(const BevShape<float>& s, const FastColumn& c, float b2,
+                                             const Locations<float>& loc, const scalar_t* __restrict__ vh,
+                                             const scalar_t* __restrict__ qh, const scalar_t* __restrict__ off_task,
+                                             float* S, float* Q, int lane, FastTask<scalar_t>& t) {
+  const int p_n = static_cast<int>(s.num_points);
+  t.query = static_cast<float>(qh[lane]);
+#pragma unroll
+  for (int p = 0; p < kFastMaxPoints; ++p) {
+    if (p < p_n) {
+      const Point<scalar_t, float> pt = point_of(s, loc, off_task, p);
+      t.dx[p] = pt.dx;
+      t.dy[p] = pt.dy;
+      t.sp[p] = bev::sample_channel(pt.bil, vh + lane * s.map.channel);
+    }
+  }
+  __syncwarp();  // the previous task's readers of S and Q are done
+#pragma unroll
+  for (int p = 0; p < kFastMaxPoints; ++p) {
+    if (p < p_n) S[p * kFastD + lane] = t.sp[p];
+  }
+  Q[lane] = t.query;
+  __syncwarp();
+  float base = c.b1;
+  const int hid = static_cast<int>(s.hidden);
+  if (c.on) {
+    const float4* q4 = reinterpret_cast<const float4*>(Q);
+#pragma unroll
+    for (int i = 0; i < kFastD / 4; ++i) {
+      const float4 v = q4[i];
+      base += c.wq[(4 * i) * hid] * v.x;
+      base += c.wq[(4 * i + 1) * hid] * v.y;
+      base += c.wq[(4 * i + 2) * hid] * v.z;
+      base += c.wq[(4 * i + 3) * hid] * v.w;
+    }
+  }
+  float top = -INFINITY;
+#pragma unroll
+  for (int p = 0; p < kFastMaxPoints; ++p) {
+    if (p < p_n) {
+      float pre = dot32(base, c.ws, S + p * kFastD);
+      pre += c.wx * t.dx[p];
+      pre += c.wy * t.dy[p];
+      t.pre[p] = pre;
+      t.w[p] = (warp_sum(c.w2 * (pre > 0.f ? pre : 0.f)) + b2) / s.temperature;
+      top = fmaxf(top, t.w[p]);
+    }
+  }
+  float total = 0.f;
+#pragma unroll
+  for (int p = 0; p < kFastMaxPoints; ++p) {
+    if (p < p_n) {
+      t.w[p] = ::exp(t.w[p] - top);
+      total += t.w[p];
+    }
+  }
+#pragma unroll
+  for (int p = 0; p < kFastMaxPoints; ++p) {
+    if (p < p_n) t.w[p] = t.w[p] / total;
+  }
+}
+
+template <typename scalar_t>
+__global__ void __launch_bounds__(kMaxWarpsPerBlock * 32, 3) bev_attention_forward_fast(BevShape<float> s, const scalar_t* __restrict__ value,
+                                           const scalar_t* __restrict__ ref, const scalar_t* __restrict__ offsets,
+                                           const scalar_t* __restrict__ query, const scalar_t* __restrict__ w1,
+                                           const scalar_t* __restrict__ b1, const scalar_t* __restrict__ w2,
+                                           const scalar_t* __restrict__ b2, scalar_t* __restrict__ centre,
+                                           scalar_t* __restrict__ context) {
+  extern __shared__ __align__(16) unsigned char shared_bytes[];
+  float* smem = reinterpret_cast<float*>(shared_bytes);
+  const int hid = static_cast<int>(s.hidden);
+  float* w1t = smem;
+  float* b1s = w1t + (2 * kFastD + 2) * hid;
+  float* w2s = b1s + hid;
+  stage_mlp<scalar_t, float>(s, w1, b1, w2, w1t, nullptr, b1s, w2s);
+  __syncthreads();
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
+  const int64_t task = static_cast<int64_t>(blockIdx.x) * (blockDim.x / 32) + warp;
+  if (task >= s.tasks) return;
+  float* S = smem + round4((2 * kFastD + 2) * hid + 2 * hid) + warp * kFastWarpFloats;
+  float* Q = S + kFastMaxPoints * kFastD;
+  FastColumn c;
+  load_column(c, w1t, b1s, w2s, hid, lane);
+  const int64_t h = task % s.num_heads, bq = task / s.num_heads, b = bq / s.num_query;
+  const scalar_t* vh = value + b * s.map.batch + h * kFastD * s.map.channel;
+  const Locations<float> loc = centre_of(s, ref, bq);
+  const int64_t row = bq * s.channels + h * kFastD;
+  centre[row + lane] = static_cast<scalar_t>(bev::sample_channel(loc.centre, vh + lane * s.map.channel));
+  FastTask<scalar_t> t;
+  fast_forward<scalar_t>(s, c, static_cast<float>(b2[0]), loc, vh, query + row, offsets + task * s.num_points * 2,
+                         S, Q, lane, t);
+  float sum = 0.f;
+#pragma unroll
+  for (int p = 0; p < kFastMaxPoints; ++p) {
+    if (p < s.num_points) sum += t.w[p] * t.sp[p];
+  }
+  context[row + lane] = static_cast<scalar_t>(sum);
+}
+
+template <typename scalar_t>
+__global__ void __launch_bounds__(kFastBackwardWarps * 32, 3) bev_attention_backward_fast(
+    BevShape<float> s, const scalar_t* __restrict__ grad_centre, const scalar_t* __restrict__ grad_context,
+    const scalar_t* __restrict__ value, const scalar_t* __restrict__ ref, const scalar_t* __restrict__ offsets,
+    const scalar_t* __restrict__ query, const scalar_t* __restrict__ w1, const scalar_t* __restrict__ b1,
+    const scalar_t* __restrict__ w2, const scalar_t* __restrict__ b2, float* __restrict__ grad_value,
+    float* __restrict__ grad_ref_heads, float* __restrict__ grad_offsets, float* __restrict__ grad_query,
+    float* __restrict__ mlp_partials) {
+  extern __shared__ __align__(16) unsigned char shared_bytes[];
+  float* smem = reinterpret_cast<float*>(shared_bytes);
+  const int hid = static_cast<int>(s.hidden), width1 = 2 * kFastD + 2, p_n = static_cast<int>(s.num_points);
+  float* w1t = smem;
+  float* w1s = w1t + width1 * hid;
+  float* b1s = w1s + width1 * hid;
+  float* w2s = b1s + hid;
+  float* acc = w2s + hid;  // the block's MLP gradient, mlp_floats entries
+  const int64_t mlp_n = mlp_floats(s);
+  stage_mlp<scalar_t, float>(s, w1, b1, w2, w1t, w1s, b1s, w2s);
+  for (int64_t i = threadIdx.x; i < mlp_n; i += blockDim.x) acc[i] = 0.f;
+  __syncthreads();
+  const int warps = blockDim.x / 32, warp = threadIdx.x / 32, lane = threadIdx.x % 32;
+  float* S = smem + round4(2 * width1 * hid + 2 * hid + mlp_n) + warp * kFastWarpFloatsBackward;
+  float* Q = S + kFastMaxPoints * kFastD;
+  float* GP = Q + kFastD;
+  float* GPS = GP + kFastD;
+  float* GWS = GPS + kFastD;  // [d * 32 + j]
+  float* GWQ = GWS + kFastD * 32;
+  float* PRE = GWQ + kFastD * 32;  // [p * 32 + j]
+  float* UW = PRE + kFastMaxPoints * 32;  // per point, the same on every lane: weight, dx, dy, g
+  float* UDX = UW + kFastMaxPoints;
+  float* UDY = UDX + kFastMaxPoints;
+  float* UG = UDY + kFastMaxPoints;
+  FastColumn c;
+  load_column(c, w1t, b1s, w2s, hid, lane);
+  // This lane's share of the MLP gradient (unit j = lane), summed over the warp's tasks.
+#pragma unroll
+  for (int d = 0; d < kFastD; ++d) GWS[d * 32 + lane] = GWQ[d * 32 + lane] = 0.f;
+  float gwx = 0.f, gwy = 0.f, gb1 = 0.f, gw2 = 0.f, gb2 = 0.f;
+  const float b2v = static_cast<float>(b2[0]);
+  const float limit = bev::grid_clamp_limit<float>();
+
+  for (int64_t task = static_cast<int64_t>(blockIdx.x) * warps + warp; task < s.tasks;
+       task += static_cast<int64_t>(gridDim.x) * warps) {
+    const int64_t h = task % s.num_heads, bq = task / s.num_heads, b = bq / s.num_query;
+    const int64_t row = bq * s.channels + h * kFastD;
+    const scalar_t* vh = value + b * s.map.batch + h * kFastD * s.map.channel;
+    float* gvh = grad_value + b * s.map.batch + h * kFastD * s.map.channel;
+    const scalar_t* off_task = offsets + task * p_n * 2;
+    const float gctx = static_cast<float>(grad_context[row + lane]);
+    const float gcen = static_cast<float>(grad_centre[row + lane]);
+    const Locations<float> loc = centre_of(s, ref, bq);
+    FastTask<scalar_t> t;
+    fast_forward<scalar_t>(s, c, b2v, loc, vh, query + row, off_task, S, Q, lane, t);
+    // Softmax of logit / T: d/d(logit_p) = w_p (g_p - sum_q w_q g_q) / T with g_p = gctx . sample_p.
+    // The per-point values go to shared memory so that the point loop below need not be unrolled
+    // (unrolled, its registers spill).
+    float dot = 0.f;
+#pragma unroll
+    for (int p = 0; p < kFastMaxPoints; ++p) {
+      if (p < p_n) {
+        const float g = warp_sum(gctx * t.sp[p]);
+        dot += t.w[p] * g;
+        PRE[p * 32 + lane] = t.pre[p];
+        if (lane == 0) {
+          UW[p] = t.w[p];
+          UDX[p] = t.dx[p];
+          UDY[p] = t.dy[p];
+          UG[p] = g;
+        }
+      }
+    }
+    __syncwarp();
+    float gps = 0.f, gcx = 0.f, gcy = 0.f;
+#pragma unroll 1
+    for (int p = 0; p < p_n; ++p) {
+      const float weight = UW[p], pre = PRE[p * 32 + lane];
+      const float glogit = weight * (UG[p] - dot) / s.temperature;
+      gb2 += glogit;  // the same on every lane; lane 0's is kept
+      const bool active = pre > 0.f;
+      const float gp = active ? glogit * c.w2 : 0.f;
+      if (active) gw2 += glogit * pre;
+      gb1 += gp;
+      gps += gp;
+      const float4* s4 = reinterpret_cast<const float4*>(S + p * kFastD);
+#pragma unroll
+      for (int i = 0; i < kFastD / 4; ++i) {
+        const float4 v = s4[i];
+        GWS[(4 * i) * 32 + lane] += gp * v.x;
+        GWS[(4 * i + 1) * 32 + lane] += gp * v.y;
+        GWS[(4 * i + 2) * 32 + lane] += gp * v.z;
+        GWS[(4 * i + 3) * 32 + lane] += gp * v.w;
+      }
+      gwx += gp * UDX[p];
+      gwy += gp * UDY[p];
+      float gdx = warp_sum(gp * c.wx), gdy = warp_sum(gp * c.wy);
+      GP[lane] = gp;
+      __syncwarp();
+      // d/d(sample_p[d]) for d = lane: weight * gctx + sum_j gp_j w1[j, d].
+      float gs = weight * gctx;
+      for (int j = 0; j < hid; ++j) gs += GP[j] * w1s[j * width1 + lane];
+      const Point<scalar_t, float> pt = point_of(s, loc, off_task, p);
+      float ggx, ggy;
+      sample_backward<scalar_t, float>(s, pt.bil, vh, gvh, [&](int64_t) { return gs; }, lane, &ggx, &ggy);
+      if (!pt.pass_x) ggx = 0.f;
+      if (!pt.pass_y) ggy = 0.f;
+      gcx += ggx;
+      gcy += ggy;
+      gdx += ggx;
+      gdy += ggy;
+      if (lane == 0) {
+        float* go = grad_offsets + (task * p_n + p) * 2;
+        go[0] = ((gdx * s.per_axis_x) * s.offset_scale) * (1.f - pt.tx * pt.tx);
+        go[1] = ((gdy * s.per_axis_y) * s.offset_scale) * (1.f - pt.ty * pt.ty);
+      }
+      __syncwarp();  // GP is rewritten by the next point
+    }
+    // The query part, shared by the P points: its gradients use gps = sum_p gp.
+    const float4* q4 = reinterpret_cast<const float4*>(Q);
+#pragma unroll
+    for (int i = 0; i < kFastD / 4; ++i) {
+      const float4 v = q4[i];
+      GWQ[(4 * i) * 32 + lane] += gps * v.x;
+      GWQ[(4 * i + 1) * 32 + lane] += gps * v.y;
+      GWQ[(4 * i + 2) * 32 + lane] += gps * v.z;
+      GWQ[(4 * i + 3) * 32 + lane] += gps * v.w;
+    }
+    GPS[lane] = gps;
+    __syncwarp();
+    float gq = 0.f;
+    for (int j = 0; j < hid; ++j) gq += GPS[j] * w1s[j * width1 + kFastD + lane];
+    grad_query[row + lane] = gq;
+    float ggx, ggy;
+    sample_backward<scalar_t, float>(s, loc.centre, vh, gvh, [&](int64_t) { return gcen; }, lane, &ggx, &ggy);
+    if (bev::clamp_passes(loc.cx, -limit, limit)) gcx += ggx;
+    if (bev::clamp_passes(loc.cy, -limit, limit)) gcy += ggy;
+    if (lane == 0) {
+      grad_ref_heads[task * 2] = 2.f * gcx;
+      grad_ref_heads[task * 2 + 1] = 2.f * gcy;
+    }
+  }
+  // The block's MLP gradient: warps add their shares in warp order (lane j owns unit j's entries).
+  float* gw1t = acc;
+  float* gb1s = gw1t + width1 * hid;
+  float* gw2s = gb1s + hid;
+  for (int k = 0; k < warps; ++k) {
+    if (warp == k && lane < hid) {
+#pragma unroll
+      for (int d = 0; d < kFastD; ++d) {
+        gw1t[d * hid + lane] += GWS[d * 32 + lane];
+        gw1t[(kFastD + d) * hid + lane] += GWQ[d * 32 + lane];
+      }
+      gw1t[2 * kFastD * hid + lane] += gwx;
+      gw1t[(2 * kFastD + 1) * hid + lane] += gwy;
+      gb1s[lane] += gb1;
+      gw2s[lane] += gw2;
+      if (lane == 0) gw2s[hid] += gb2;
+    }
+    __syncthreads();
+  }
+  for (int64_t i = threadIdx.x; i < mlp_n; i += blockDim.x) mlp_partials[blockIdx.x * mlp_n + i] = acc[i];
 }
 
 // Warps per block so that the block's shared memory fits the budget; the byte count, or an error.
@@ -424,11 +761,87 @@ std::pair<int, int64_t> launch_shape(const BevShape<acc_t>& s, bool backward, co
   return {static_cast<int>(warps), bytes};
 }
 
+// Host-side launch set-up, cached per (kernel, device): cudaFuncSetAttribute and the occupancy query
+// cost microseconds a call, as much as the kernels themselves at small sizes.
+struct LaunchCache {
+  std::mutex mutex;
+  std::map<std::tuple<const void*, int, int64_t>, int64_t> entries;
+};
+
+inline LaunchCache& launch_cache() {
+  static LaunchCache cache;
+  return cache;
+}
+
+// Lets `kernel` use `bytes` of dynamic shared memory (above 48 KiB needs the opt-in).
 template <typename Kernel>
 void allow_shared(Kernel kernel, int64_t bytes) {
-  if (bytes > 48 * 1024) {
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                        static_cast<int>(bytes)));
+  if (bytes <= 48 * 1024) return;
+  LaunchCache& cache = launch_cache();
+  const int device = at::cuda::current_device();
+  std::lock_guard<std::mutex> lock(cache.mutex);
+  int64_t& allowed = cache.entries[{reinterpret_cast<const void*>(kernel), device, -1}];
+  if (allowed >= bytes) return;
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes)));
+  allowed = bytes;
+}
+
+// As many blocks as the device runs at once (for persistent kernels), at most `wanted`.
+template <typename Kernel>
+int64_t resident_blocks(Kernel kernel, int threads, int64_t bytes, int64_t wanted) {
+  LaunchCache& cache = launch_cache();
+  const int device = at::cuda::current_device();
+  int64_t per_device;
+  {
+    std::lock_guard<std::mutex> lock(cache.mutex);
+    int64_t& entry = cache.entries[{reinterpret_cast<const void*>(kernel), device, bytes * 4096 + threads}];
+    if (entry == 0) {
+      int per_sm = 0;
+      C10_CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, kernel, threads, bytes));
+      entry = int64_t(std::max(per_sm, 1)) * at::cuda::getCurrentDeviceProperties()->multiProcessorCount;
+    }
+    per_device = entry;
+  }
+  return std::max<int64_t>(1, std::min<int64_t>(wanted, per_device));
+}
+
+// Launches the fast forward when the shape and accumulation type allow; false otherwise.
+template <typename scalar_t, typename acc_t>
+bool try_forward_fast(const BevShape<acc_t>& s, const at::Tensor& value, const at::Tensor& ref,
+                      const at::Tensor& offsets, const at::Tensor& query, const at::Tensor& w1, const at::Tensor& b1,
+                      const at::Tensor& w2, const at::Tensor& b2, at::Tensor& centre, at::Tensor& context,
+                      cudaStream_t stream) {
+  if constexpr (!std::is_same_v<acc_t, float>) {
+    return false;
+  } else {
+    if (!fast_path(s.head_dim, s.hidden, s.num_points, true)) return false;
+    const int warps = kMaxWarpsPerBlock;
+    const int64_t bytes = (round4((2 * kFastD + 2) * s.hidden + 2 * s.hidden) + warps * kFastWarpFloats) * 4;
+    const int64_t blocks = (s.tasks + warps - 1) / warps;
+    TORCH_CHECK_VALUE(blocks < (int64_t(1) << 31), "bev_deformable_attention: too many queries for one launch");
+    bev_attention_forward_fast<scalar_t><<<static_cast<unsigned int>(blocks), warps * 32, bytes, stream>>>(
+        s, value.const_data_ptr<scalar_t>(), ref.const_data_ptr<scalar_t>(), offsets.const_data_ptr<scalar_t>(),
+        query.const_data_ptr<scalar_t>(), w1.const_data_ptr<scalar_t>(), b1.const_data_ptr<scalar_t>(),
+        w2.const_data_ptr<scalar_t>(), b2.const_data_ptr<scalar_t>(), centre.mutable_data_ptr<scalar_t>(),
+        context.mutable_data_ptr<scalar_t>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    return true;
+  }
+}
+
+// The same for the backward; launch(kernel, warps, bytes) starts the persistent kernel.
+template <typename scalar_t, typename acc_t, typename Launch>
+bool try_backward_fast(const BevShape<acc_t>& s, Launch&& launch) {
+  if constexpr (!std::is_same_v<acc_t, float>) {
+    return false;
+  } else {
+    if (!fast_path(s.head_dim, s.hidden, s.num_points, true)) return false;
+    const int warps = kFastBackwardWarps;
+    const int64_t width1 = 2 * kFastD + 2;
+    const int64_t bytes =
+        (round4(2 * width1 * s.hidden + 2 * s.hidden + mlp_floats(s)) + warps * kFastWarpFloatsBackward) * 4;
+    launch(bev_attention_backward_fast<scalar_t>, warps, bytes);
+    return true;
   }
 }
 
@@ -448,12 +861,14 @@ std::tuple<at::Tensor, at::Tensor> bev_deformable_attention_cuda(
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, value.scalar_type(), "bev_deformable_attention_cuda", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const BevShape<acc_t> s = shape_of<acc_t>(value, offsets, w1, num_heads, offset_scale, temperature);
+    const auto stream = at::cuda::getCurrentCUDAStream();
+    if (try_forward_fast<scalar_t>(s, value, ref, offsets, query, w1, b1, w2, b2, centre, context, stream)) return;
     const auto [warps, bytes] = launch_shape(s, false, "bev_deformable_attention");
     auto kernel = bev_attention_forward_kernel<scalar_t, acc_t>;
     allow_shared(kernel, bytes);
     const int64_t blocks = (s.tasks + warps - 1) / warps;
     TORCH_CHECK_VALUE(blocks < (int64_t(1) << 31), "bev_deformable_attention: too many queries for one launch");
-    kernel<<<static_cast<unsigned int>(blocks), warps * 32, bytes, at::cuda::getCurrentCUDAStream()>>>(
+    kernel<<<static_cast<unsigned int>(blocks), warps * 32, bytes, stream>>>(
         s, value.const_data_ptr<scalar_t>(), ref.const_data_ptr<scalar_t>(), offsets.const_data_ptr<scalar_t>(),
         query.const_data_ptr<scalar_t>(), w1.const_data_ptr<scalar_t>(), b1.const_data_ptr<scalar_t>(),
         w2.const_data_ptr<scalar_t>(), b2.const_data_ptr<scalar_t>(), centre.mutable_data_ptr<scalar_t>(),
@@ -491,37 +906,38 @@ bev_deformable_attention_backward_cuda(const at::Tensor& grad_centre_in, const a
     at::Tensor gq = at::empty(query.sizes(), acc_opts);
     at::Tensor total = at::zeros({mlp_n}, acc_opts);
     if (s.tasks > 0) {
-      const auto [warps, bytes] = launch_shape(s, true, "bev_deformable_attention backward");
-      auto kernel = bev_attention_backward_kernel<scalar_t, acc_t>;
-      allow_shared(kernel, bytes);
-      // Persistent blocks: as many as fit on the device at once, so the MLP partials stay few.
-      int per_sm = 0;
-      C10_CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, kernel, warps * 32, bytes));
-      const int sms = at::cuda::getCurrentDeviceProperties()->multiProcessorCount;
-      const int64_t blocks =
-          std::max<int64_t>(1, std::min<int64_t>((s.tasks + warps - 1) / warps, int64_t(std::max(per_sm, 1)) * sms));
-      at::Tensor partials = at::empty({blocks, mlp_n}, acc_opts);
       const auto stream = at::cuda::getCurrentCUDAStream();
-      kernel<<<static_cast<unsigned int>(blocks), warps * 32, bytes, stream>>>(
-          s, grad_centre.const_data_ptr<scalar_t>(), grad_context.const_data_ptr<scalar_t>(),
-          value.const_data_ptr<scalar_t>(), ref.const_data_ptr<scalar_t>(), offsets.const_data_ptr<scalar_t>(),
-          query.const_data_ptr<scalar_t>(), w1.const_data_ptr<scalar_t>(), b1.const_data_ptr<scalar_t>(),
-          w2.const_data_ptr<scalar_t>(), b2.const_data_ptr<scalar_t>(), gv.mutable_data_ptr<acc_t>(),
-          gref_heads.mutable_data_ptr<acc_t>(), goff.mutable_data_ptr<acc_t>(), gq.mutable_data_ptr<acc_t>(),
-          partials.mutable_data_ptr<acc_t>());
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-      sum_partials_kernel<acc_t><<<blocks_for(mlp_n), kThreads, 0, stream>>>(
-          partials.const_data_ptr<acc_t>(), blocks, mlp_n, total.mutable_data_ptr<acc_t>());
+      at::Tensor partials;
+      auto launch = [&](auto kernel, int warps, int64_t bytes) {
+        allow_shared(kernel, bytes);
+        // Persistent blocks: as many as run at once, so the MLP partials stay few.
+        const int64_t blocks = resident_blocks(kernel, warps * 32, bytes, (s.tasks + warps - 1) / warps);
+        partials = at::empty({blocks, mlp_n}, acc_opts);
+        kernel<<<static_cast<unsigned int>(blocks), warps * 32, bytes, stream>>>(
+            s, grad_centre.const_data_ptr<scalar_t>(), grad_context.const_data_ptr<scalar_t>(),
+            value.const_data_ptr<scalar_t>(), ref.const_data_ptr<scalar_t>(), offsets.const_data_ptr<scalar_t>(),
+            query.const_data_ptr<scalar_t>(), w1.const_data_ptr<scalar_t>(), b1.const_data_ptr<scalar_t>(),
+            w2.const_data_ptr<scalar_t>(), b2.const_data_ptr<scalar_t>(), gv.mutable_data_ptr<acc_t>(),
+            gref_heads.mutable_data_ptr<acc_t>(), goff.mutable_data_ptr<acc_t>(), gq.mutable_data_ptr<acc_t>(),
+            partials.mutable_data_ptr<acc_t>());
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      };
+      if (!try_backward_fast<scalar_t>(s, launch)) {
+        const auto [warps, bytes] = launch_shape(s, true, "bev_deformable_attention backward");
+        launch(bev_attention_backward_kernel<scalar_t, acc_t>, warps, bytes);
+      }
+      sum_partials_kernel<acc_t><<<blocks_for(mlp_n * 32), kThreads, 0, stream>>>(  // a warp per entry
+          partials.const_data_ptr<acc_t>(), partials.size(0), mlp_n, total.mutable_data_ptr<acc_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     }
     grad_value = gv.to(dtype);
-    grad_ref = gref_heads.sum(2).to(dtype);  // over heads, in head order
+    grad_ref = gref_heads.sum(2).to(dtype);  // over heads (a deterministic reduction)
     grad_offsets = goff.to(dtype);
     grad_query = gq.to(dtype);
     grad_w1 = total.narrow(0, 0, width1 * hid).view({width1, hid}).t().to(dtype).contiguous();
-    grad_b1 = total.narrow(0, width1 * hid, hid).to(dtype).clone();
-    grad_w2 = total.narrow(0, width1 * hid + hid, hid).reshape({1, hid}).to(dtype).clone();
-    grad_b2 = total.narrow(0, width1 * hid + 2 * hid, 1).to(dtype).clone();
+    grad_b1 = total.narrow(0, width1 * hid, hid).to(dtype);
+    grad_w2 = total.narrow(0, width1 * hid + hid, hid).view({1, hid}).to(dtype);
+    grad_b2 = total.narrow(0, width1 * hid + 2 * hid, 1).to(dtype);
   });
   return {grad_value, grad_ref, grad_offsets, grad_query, grad_w1, grad_b1, grad_w2, grad_b2};
 }
