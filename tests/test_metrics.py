@@ -38,7 +38,8 @@ def pred_sample(centers, labels, scores, trajs=None, traj_scores=None) -> dict:
     """Predictions; default trajs: K identical copies of straight(center)."""
     centers = np.asarray(centers, np.float64).reshape(-1, 2)
     if trajs is None:
-        trajs = np.stack([np.repeat(straight(c)[None], K, axis=0) for c in centers]) if len(centers) else np.zeros((0, K, T, 2))
+        trajs = (np.stack([np.repeat(straight(c)[None], K, axis=0) for c in centers]) if len(centers)
+                 else np.zeros((0, K, T, 2)))
     trajs = np.asarray(trajs, np.float64)
     if traj_scores is None:
         traj_scores = np.tile(np.linspace(1.0, 0.5, trajs.shape[1]), (len(centers), 1))
@@ -418,12 +419,14 @@ def _set(target: dict, key: str, value) -> None:
 BAD_INPUTS = {
     "list lengths": (lambda p, g: g.append(g[0]), ValueError, "predictions has 1 samples but ground_truth has 2"),
     "not a list": (lambda p, g: p.__setitem__(0, "x"), TypeError, r"predictions\[0\] must be a dict"),
-    "missing key": (lambda p, g: p[0].pop("traj_scores"), KeyError, r"predictions\[0\] is missing the key 'traj_scores'"),
+    "missing key": (lambda p, g: p[0].pop("traj_scores"), KeyError,
+                    r"predictions\[0\] is missing the key 'traj_scores'"),
     "centers shape": (lambda p, g: _set(p[0], "centers", np.zeros((2, 3))), ValueError,
                       r"predictions\[0\]\['centers'\] must have shape \(2, 2\), got \(2, 3\)"),
     "scores length": (lambda p, g: _set(p[0], "scores", np.zeros(3)), ValueError,
                       r"predictions\[0\]\['scores'\] must have shape \(2,\), got \(3,\)"),
-    "labels float": (lambda p, g: _set(p[0], "labels", np.zeros(2)), TypeError, r"predictions\[0\]\['labels'\] must be an integer"),
+    "labels float": (lambda p, g: _set(p[0], "labels", np.zeros(2)), TypeError,
+                     r"predictions\[0\]\['labels'\] must be an integer"),
     "K mismatch": (lambda p, g: _set(p[0], "traj_scores", np.zeros((2, 5))), ValueError,
                    r"predictions\[0\]\['traj_scores'\] must have shape \(2, 6\), got \(2, 5\)"),
     "K too small": (lambda p, g: _set(p[0], "trajs", p[0]["trajs"][:, :4]), ValueError,
@@ -432,11 +435,14 @@ BAD_INPUTS = {
                    r"predictions\[0\]\['trajs'\] has T=6 steps, expected num_steps=12"),
     "T of future": (lambda p, g: _set(g[0], "future", g[0]["future"][:, :6]), ValueError,
                     r"ground_truth\[0\]\['future'\] has T=6 steps, expected num_steps=12"),
-    "trajs ndim": (lambda p, g: _set(p[0], "trajs", np.zeros((2, 6, 24))), ValueError, r"predictions\[0\]\['trajs'\] must have shape"),
+    "trajs ndim": (lambda p, g: _set(p[0], "trajs", np.zeros((2, 6, 24))), ValueError,
+                   r"predictions\[0\]\['trajs'\] must have shape"),
     "NaN trajs": (lambda p, g: p[0]["trajs"].__setitem__((1, 2, 3, 0), np.nan), ValueError,
                   r"predictions\[0\]\['trajs'\] holds NaN or inf \(first at index \(1, 2, 3, 0\)\)"),
-    "inf score": (lambda p, g: p[0]["scores"].__setitem__(0, np.inf), ValueError, r"predictions\[0\]\['scores'\] holds NaN"),
-    "NaN gt center": (lambda p, g: g[0]["centers"].__setitem__((0, 1), np.nan), ValueError, r"ground_truth\[0\]\['centers'\] holds NaN"),
+    "inf score": (lambda p, g: p[0]["scores"].__setitem__(0, np.inf), ValueError,
+                  r"predictions\[0\]\['scores'\] holds NaN"),
+    "NaN gt center": (lambda p, g: g[0]["centers"].__setitem__((0, 1), np.nan), ValueError,
+                      r"ground_truth\[0\]\['centers'\] holds NaN"),
     "NaN valid future": (lambda p, g: g[0]["future"].__setitem__((0, 4, 1), np.nan), ValueError,
                          r"ground_truth\[0\]\['future'\] holds NaN"),
     "valid as floats": (lambda p, g: _set(g[0], "future_valid", np.full((1, T), 0.5)), TypeError,
@@ -457,7 +463,8 @@ def test_bad_input_names_the_argument(case):
 
 def test_bad_options_and_unknown_labels():
     preds, gts = _case()
-    with pytest.raises(ValueError, match=r"predictions\[0\]\['labels'\] holds labels \[1\] that class_names does not name"):
+    unnamed = r"predictions\[0\]\['labels'\] holds labels \[1\] that class_names does not name"
+    with pytest.raises(ValueError, match=unnamed):
         end_to_end_metrics(preds, gts, class_names=["car"])
     with pytest.raises(ValueError, match="ap_thresholds must be"):
         end_to_end_metrics(preds, gts, ap_thresholds=())
@@ -492,7 +499,8 @@ def random_scenes(rng: np.random.Generator, num_samples: int, num_classes: int =
                                       rng.integers(0, num_classes, size=n_fp)])
         n = len(pred_centers)
         base = np.concatenate([future[seen], pred_centers[int(seen.sum()):, None] + np.zeros((n_fp, T, 2))])
-        trajs = base[:, None] + rng.normal(0, 1.0, size=(n, K, T, 2)).cumsum(axis=2) * rng.uniform(0.1, 0.8, size=(n, 1, 1, 1))
+        drift = rng.uniform(0.1, 0.8, size=(n, 1, 1, 1))  # some modes far enough off to miss
+        trajs = base[:, None] + rng.normal(0, 1.0, size=(n, K, T, 2)).cumsum(axis=2) * drift
         preds.append(dict(centers=pred_centers, scores=rng.random(n), labels=pred_labels.astype(np.int64),
                           trajs=trajs, traj_scores=rng.normal(size=(n, K))))
         gts.append(dict(centers=centers, labels=labels.astype(np.int64), future=future, future_valid=valid))
@@ -563,7 +571,7 @@ def test_random_invariants(np_rng, trial):
     assert counts["hits"] + counts["misses"] == counts["fde_count"] <= counts["ade_count"] <= counts["tp"]
     assert counts["tp"] <= min(counts["num_pred"], counts["num_gt"])
     assert result["EPA"] == pytest.approx((counts["hits"] - 0.5 * counts["fp"]) / counts["num_gt_final"])
-    for name, per in result["per_class"].items():
+    for per in result["per_class"].values():
         assert per["counts"]["tp"] <= per["counts"]["num_gt"]
     for key, value in counts.items():
         assert sum(c["counts"][key] for c in result["per_class"].values()) == pytest.approx(value)

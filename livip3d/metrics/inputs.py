@@ -165,6 +165,7 @@ def check_inputs(predictions: Any, ground_truth: Any, num_modes: int,
         raise ValueError(f"num_modes must be a positive integer, got {num_modes}")
     if int(num_steps) != num_steps or num_steps < 1:
         raise ValueError(f"num_steps must be a positive integer, got {num_steps}")
-    preds = [check_predictions(p, f"predictions[{i}]", int(num_modes), int(num_steps)) for i, p in enumerate(predictions)]
+    preds = [check_predictions(p, f"predictions[{i}]", int(num_modes), int(num_steps))
+             for i, p in enumerate(predictions)]
     gts = [check_ground_truth(g, f"ground_truth[{i}]", int(num_steps)) for i, g in enumerate(ground_truth)]
     return preds, gts
