@@ -124,6 +124,15 @@ def test_paper_point_count_per_sweep():
     assert 160_000 <= small.frames[0].points.shape[0] <= 300_000
 
 
+def test_empty_scene():
+    config = tiny_config(agents_per_class=((0, 0),) * 7, num_clutter=0, num_past=0, num_future=0, num_frames=1)
+    frame = make_scene(config, seed=1).frames[0]
+    _check_frame(frame, config)
+    assert frame.boxes.shape == (0, 9) and frame.future.shape == (0, 0, 2) and frame.past.shape == (0, 0, 2)
+    # Nothing but ground (and the sky, which returns nothing).
+    assert (frame.points[:, 2] + SENSOR_HEIGHT).abs().max() < 0.15
+
+
 def test_clip_and_to(scene):
     frames = clip(scene, 0, 3).frames
     assert len(frames) == 3 and frames[0] is scene.frames[0]

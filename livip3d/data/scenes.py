@@ -48,8 +48,10 @@ Synthetic-only information (global agent states, clutter) lives on `Scene`, neve
 Simplified with respect to nuScenes
 -----------------------------------
 Flat ground (z = 0 globally, the LiDAR 1.84 m above it), no pitch or roll, LiDAR frame = ego
-frame; agents do not interact or avoid each other, the ego or the clutter (they may drive
-through each other after the start, where they are placed apart); agents may appear and
+frame; agents do not interact: they are drawn (and re-drawn) until their bounding circles keep
+clear of the ego, the clutter and each other over the sensed key frames, but their futures may
+still overlap; vehicles are mostly aligned with the ego's street, without lanes or a road
+network; agents may appear and
 vanish mid-scene (like tracks starting or ending behind occluders) and are otherwise always
 annotated, occluded or not; boxes rest on the ground; sweeps are instantaneous snapshots (no
 rolling shutter); cameras and LiDAR fire at the same instants; images are flat-shaded boxes
@@ -59,7 +61,6 @@ distortion; no radar, no HD map.
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -187,8 +188,8 @@ class SceneConfig:
 
 
 def tiny_config(**overrides) -> SceneConfig:
-    """Small scenes for CPU training and tests: 96 x 160 images, 3 frames, 3-9 agents mostly
-    within 30 m, 10 sweeps of 32 x 200 rays (about 55k points per frame). `overrides` replace fields."""
+    """Small scenes for CPU training and tests: 96 x 160 images, 3 frames, 3-12 agents starting
+    within 30 m, 10 sweeps of 32 x 200 rays (about 48k points per frame). `overrides` replace fields."""
     base = SceneConfig(image_size=(96, 160),
                        agents_per_class=((2, 4), (0, 1), (0, 1), (0, 1), (0, 1), (0, 1), (1, 3)),
                        spawn_range=30.0, num_clutter=6, azimuth_steps=200)
@@ -571,12 +572,12 @@ def make_scene(config: SceneConfig | None = None, seed: int | None = None) -> Sc
             image_size=torch.tensor(config.image_size, dtype=torch.int64),
             ego_pose=torch.from_numpy(_pose_matrix(pose)),
             timestamp=key_step * config.sweep_interval,
-            boxes=torch.from_numpy(boxes.reshape(-1, 9)).float(),
+            boxes=torch.from_numpy(boxes.reshape(len(gt), 9)).float(),
             labels=torch.from_numpy(labels[gt]),
             track_ids=torch.from_numpy(gt.astype(np.int64)),
-            future=torch.from_numpy(future.reshape(-1, config.num_future, 2)).float(),
+            future=torch.from_numpy(future.reshape(len(gt), config.num_future, 2)).float(),
             future_valid=torch.from_numpy(agent_alive[gt][:, future_steps] & _in_range(future, pcr)),
-            past=torch.from_numpy(past.reshape(-1, config.num_past, 2)).float(),
+            past=torch.from_numpy(past.reshape(len(gt), config.num_past, 2)).float(),
             past_valid=torch.from_numpy(agent_alive[gt][:, past_steps] & _in_range(past, pcr)),
             num_lidar_points=torch.from_numpy(_points_in_boxes(points[points[:, 4] == 0], boxes)),
             **{name: value.clone() for name, value in calibration.items()},
