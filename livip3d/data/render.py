@@ -128,7 +128,7 @@ def render_boxes(
     yaws: np.ndarray,
     colours: np.ndarray,
     textures: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> np.ndarray:
     """Rasterize boxes into one camera image, in place.
 
     Args:
@@ -142,14 +142,13 @@ def render_boxes(
         textures: (B,) int texture ids (the class index; `CLUTTER_TEXTURE` for plain).
 
     Returns:
-        `image`, and an (H, W) int64 map of the box index seen at every pixel (-1: background).
+        `image`.
     """
     _, height, width = image.shape
     fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
     rotation, translation = lidar2cam[:3, :3], lidar2cam[:3, 3]
     # Inverse depth buffer (0: nothing yet); 1 / depth is affine in the pixel coordinates on a plane.
     inverse_depth = np.zeros((height, width), dtype=np.float32)
-    index_map = np.full((height, width), -1, dtype=np.int64)
     origins = centers @ rotation.T + translation
     # Near boxes first: the z test then rejects most hidden pixels before they are shaded.
     for box in np.argsort(np.linalg.norm(origins, axis=1), kind="stable"):
@@ -202,5 +201,4 @@ def render_boxes(
             for channel in range(3):
                 np.copyto(image[channel][region], np.float32(colours[box, channel]) * brightness, where=draw)
             np.copyto(inverse_depth[region], face_inverse_depth, where=draw)
-            np.copyto(index_map[region], box, where=draw)
-    return image, index_map
+    return image
