@@ -45,15 +45,22 @@ __global__ void __launch_bounds__(kWarpsPerBlock * 32)
   for (int64_t r = blockIdx.x * static_cast<int64_t>(kWarpsPerBlock) + warp; r < used;
        r += static_cast<int64_t>(gridDim.x) * kWarpsPerBlock) {
     const int32_t start = row_start[r];
-    const int count = voxel_slots(reinterpret_cast<const int32_t*>(sorted_keys), n, start, shape.max_points);
-    auto slot = [&](int k) { return points + static_cast<int64_t>(sorted_index[start + k]) * shape.channels; };
+    const int count = voxel_slots_warp(sorted_keys, n, start, shape.max_points, lane);
+    // Stage the raw channels of the slots in parallel (lane k loads slot k), then every lane sums the
+    // mean from shared memory in slot order (same bits as the CPU) and decorates its own rows.
+    for (int k = lane; k < count; k += 32) {
+      const scalar_t* point = points + static_cast<int64_t>(sorted_index[start + k]) * shape.channels;
+      acc_t* row = features + k * shape.width;
+      for (int c = 0; c < shape.channels; ++c) row[c] = static_cast<acc_t>(point[c]);
+    }
+    __syncwarp();
     acc_t mean[3];
-    voxel_mean<acc_t>(slot, count, mean);  // every lane sums in slot order: same bits as the CPU
+    voxel_mean<acc_t>([&](int k) { return features + k * shape.width; }, count, mean);
     const int64_t cell = sorted_keys[start] % shape.num_cells;  // one z cell: y * nx + x
     const acc_t cx = grid.centre(0, cell % shape.nx), cy = grid.centre(1, cell / shape.nx);
     for (int k = lane; k < count; k += 32) {
-      acc_t* row = features + k * shape.width;
-      decorate_point<acc_t>(slot(k), shape.channels, mean, cx, cy, [&](int c, acc_t value) { row[c] = value; });
+      acc_t* row = features + k * shape.width;  // decorations go after the raw channels they read
+      decorate_point<acc_t>(row, shape.channels, mean, cx, cy, [&](int c, acc_t value) { row[c] = value; });
     }
     __syncwarp();
     for (int o = lane; o < shape.out_channels; o += 32) {

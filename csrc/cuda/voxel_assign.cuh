@@ -38,12 +38,26 @@ VoxelOrder order_voxels(const at::Tensor& points, const VoxelizeProblem& problem
 void build_rows(const VoxelOrder& order, const VoxelizeProblem& problem, at::Tensor& row_start,
                 at::Tensor& row_key, at::Tensor* cell_rows);
 
-// Points held by the voxel whose first point sits at sorted position `start` (at most max_points).
-__device__ inline int voxel_slots(const int32_t* sorted_keys, int64_t n, int32_t start, int max_points) {
-  const int32_t key = sorted_keys[start];
-  int count = 1;
-  while (count < max_points && start + count < n && sorted_keys[start + count] == key) ++count;
-  return count;
+// The number of slots of the voxel whose sorted run starts at `start`: the run length capped at
+// max_points. For a whole warp (every lane calls it, every lane gets the count): lanes compare 32
+// keys at a time and a ballot finds the end of the run, instead of one dependent load per slot.
+__device__ inline int voxel_slots_warp(const uint32_t* sorted_keys, int64_t n, int32_t start, int max_points,
+                                       int lane) {
+  const uint32_t key = sorted_keys[start];
+  int count = 0;
+  while (count < max_points) {
+    const int64_t i = static_cast<int64_t>(start) + count + lane;
+    const bool same = count + lane < max_points && i < n && sorted_keys[i] == key;
+    const unsigned run = __ballot_sync(0xffffffffu, same);
+    const int here = __ffs(~run) - 1;  // the first lane that is not in the run; -1: all 32 are
+    if (here < 0) {
+      count += 32;
+      continue;
+    }
+    count += here;
+    break;
+  }
+  return count < max_points ? count : max_points;
 }
 
 }  // namespace cuda
