@@ -128,24 +128,9 @@ def _bev_deformable_attention_backward_fake(grad_centre, grad_context, value, re
     return tuple(t.new_empty(t.shape) for t in (value, reference_xy, offsets, query, w1, b1, w2, b2))
 
 
-def _setup_context(ctx, inputs, output):
-    *tensors, num_heads, offset_scale, temperature = inputs
-    ctx.save_for_backward(*tensors)
-    ctx.args = (num_heads, offset_scale, temperature)
-
-
-def _backward(ctx, grad_centre, grad_context):
-    tensors = ctx.saved_tensors
-    query = tensors[3]
-    if grad_centre is None:
-        grad_centre = torch.zeros_like(query)
-    if grad_context is None:
-        grad_context = torch.zeros_like(query)
-    grads = torch.ops.livip3d._bev_deformable_attention_backward(grad_centre, grad_context, *tensors, *ctx.args)
-    return (*grads, None, None, None)
-
-
-torch.library.register_autograd("livip3d::bev_deformable_attention", _backward, setup_context=_setup_context)
+# The autograd of bev_deformable_attention is registered in C++ (csrc/bev_deformable_attention.cpp):
+# a Python registration would cost more host time per call than the CUDA kernels take. Its
+# backward op refuses to be differentiated again:
 torch.library.register_autograd(
     "livip3d::_bev_deformable_attention_backward",
     not_differentiable("bev_deformable_attention's backward", "double backward is not implemented"),
