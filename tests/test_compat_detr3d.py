@@ -388,3 +388,26 @@ def test_swap_keeps_shared_modules_shared_and_refuses_the_root(backend):
     assert model[0] is model[2] and isinstance(model[0], compat.Detr3DCrossAtten)
     with pytest.raises(ValueError, match="from_module"):
         compat.swap_cross_attention(original.Detr3DCrossAtten(embed_dims=8, num_heads=2))
+
+
+def test_runs_on_the_multi_camera_sample_op_in_sigmoid_mode(monkeypatch, np_rng):
+    """One call of livip3d.ops.multi_camera_sample per forward, in "sigmoid" mode, with one logit
+    per (camera, level) and DETR3D's image size and eps; never the (B, C, Nq, Ncam, 1, L) gather."""
+    calls = []
+
+    def spy(*args, **kwargs):
+        calls.append((args, kwargs))
+        return reference_op.multi_camera_sample(*args, **kwargs)
+
+    monkeypatch.setattr(ops, "multi_camera_sample", spy, raising=False)
+    monkeypatch.setattr(compat, "detr3d_feature_sampling", None)
+    feats, ref, lidar2img = problem(np_rng, batch=2, queries=30, cams=4)
+    _, ours = pair(np_rng, torch.float64, num_points=5)
+    query, query_pos = queries_for(np_rng, feats, 30, torch.float64)
+    ours(query, None, feats, query_pos=query_pos, reference_points=ref, img_metas=img_metas(lidar2img))
+    assert len(calls) == 1
+    (mlvl_feats, points, matrices, logits, pc_range, image_size), kwargs = calls[0]
+    assert kwargs == {"weight_mode": "sigmoid", "eps": 1e-5}
+    assert logits.shape == (2, 30, 4 * 3) and points is ref and list(pc_range) == PC_RANGE
+    assert image_size == (float(IMAGE_SIZE[0]), float(IMAGE_SIZE[1]))
+    assert torch.equal(matrices, lidar2img) and all(a is b for a, b in zip(mlvl_feats, feats))
