@@ -66,7 +66,7 @@ def problem(rng, batch=2, queries=30, cams=4, channels=8, level_sizes=((6, 8), (
 
 def randomize(module: nn.Module, rng, saturate: bool = False) -> nn.Module:
     """Random non-trivial weights (DETR3D initializes attention_weights to zero, which would make
-    every sigmoid 1/2). With saturate, some attention logits sit at +-40 (sigmoid 1 or ~0)."""
+    every sigmoid 1/2). With saturate, attention logits at +-40 and -200 (sigmoids 1, ~0 and 0)."""
     def normal(p, scale):
         return torch.from_numpy(rng.normal(size=tuple(p.shape)) * scale).to(p.dtype)
 
@@ -78,9 +78,12 @@ def randomize(module: nn.Module, rng, saturate: bool = False) -> nn.Module:
             elif isinstance(m, nn.Linear):
                 m.weight.copy_(normal(m.weight, 2 / math.sqrt(m.in_features)))
                 m.bias.copy_(normal(m.bias, 1.0))
-            if saturate and hasattr(m, "attention_weights"):
-                bias = m.attention_weights.bias
-                bias.add_(torch.from_numpy(rng.choice([-40.0, 40.0, 0.0], size=tuple(bias.shape))).to(bias.dtype))
+        attentions = [m for m in module.modules() if hasattr(m, "attention_weights")] if saturate else []
+        for m in attentions:
+            bias = m.attention_weights.bias.view(m.num_cams, m.num_points, m.num_levels)
+            bias.add_(torch.from_numpy(rng.choice([-40.0, 40.0, 0.0], size=tuple(bias.shape))).to(bias.dtype))
+            bias[0, :, 0] = 40.0  # every point's sigmoid rounds to 1 in float32: the sum is num_points
+            bias[-1, :, -1] = -200.0  # every sigmoid underflows to 0 in float32
     return module
 
 
@@ -204,8 +207,9 @@ def test_cross_attention_six_cameras_four_levels(backend, num_points, np_rng):
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_saturated_attention_weights(backend, dtype, np_rng):
-    """Logits at +-40: each sigmoid is 1 or ~0, so the sum over 5 points reaches 5 (a logit of the
-    sum itself would be infinite) or underflows; outputs and gradients stay DETR3D's and finite."""
+    """Logits at +-40 and -200: sigmoids of 1 or ~0, sums over the 5 points of exactly 5 (where
+    logit(sum / 5) would be infinite) and of exactly 0 in float32 (where log(sum) would be);
+    outputs and gradients stay DETR3D's and finite."""
     feats, ref, lidar2img = problem(np_rng, dtype=dtype)
     theirs, ours = pair(np_rng, dtype, num_points=5, saturate=True)
     theirs.eval(), ours.eval()
