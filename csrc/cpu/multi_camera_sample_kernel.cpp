@@ -1,0 +1,405 @@
+// multi_camera_sample on the CPU.
+// Forward: one pass per (b, q), in parallel over queries: project into every camera, weight the
+// valid (camera, level) entries, and sum their bilinear samples channel by channel in opmath; the
+// invalid cameras are never sampled and no per-camera sample tensor exists.
+// Backward, deterministic whatever the thread count:
+//   1. per (b, q): the projections and weights again (cheap: no feature reads);
+//   2. per (channel block, b, camera), in parallel: walk the queries in order, scattering
+//      alpha * grad_out into that block of every level's gradient and summing, over the
+//      block's channels, d(loss)/d(alpha) and d(loss)/d(pixel) of each valid entry into a partial;
+//      a task owns its gradient planes, so no atomics and a fixed summation order;
+//   3. per (b, q): reduce the partials over channel blocks in block order, then the logit and the
+//      reference-point gradients through the weights and the projection.
+#include <ATen/Dispatch.h>
+#include <ATen/OpMathType.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <cstdint>
+#include <cstdlib>
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
+#include <type_traits>
+#include <vector>
+
+#include "../multi_camera_sample.h"
+
+namespace livip3d {
+namespace {
+
+using camera::Bilinear;
+using camera::Projection;
+
+// Channels per backward task: fixed (not derived from the thread count) so that the reduction
+// order, and thus the result, is the same on every machine.
+constexpr int64_t kChannelBlock = 16;
+
+// The small inputs in the computation dtype, contiguous, with the sizes.
+template <typename acc_t>
+struct Problem {
+  int64_t batch, cams, channels, queries, levels;
+  std::vector<int64_t> heights, widths;
+  camera::Range<acc_t> range;
+  acc_t eps;
+  camera::WeightMode mode;
+  at::Tensor ref_t, l2i_t, logits_t, size_t_;
+  const acc_t *ref, *lidar2img, *logits, *image_size;
+
+  Problem(at::TensorList feats, const at::Tensor& reference_points, const at::Tensor& lidar2img_in,
+          const at::Tensor& logits_in, at::ArrayRef<double> pc_range, const at::Tensor& image_size_in,
+          camera::WeightMode weight_mode, double eps_in) {
+    const auto t = c10::CppTypeToScalarType<acc_t>::value;
+    batch = feats[0].size(0);
+    cams = feats[0].size(1);
+    channels = feats[0].size(2);
+    queries = reference_points.size(1);
+    levels = static_cast<int64_t>(feats.size());
+    for (const at::Tensor& f : feats) {
+      heights.push_back(f.size(3));
+      widths.push_back(f.size(4));
+    }
+    for (int axis = 0; axis < 3; ++axis) {
+      range.extent[axis] = static_cast<acc_t>(pc_range[axis + 3] - pc_range[axis]);
+      range.low[axis] = static_cast<acc_t>(pc_range[axis]);
+    }
+    eps = static_cast<acc_t>(eps_in);
+    mode = weight_mode;
+    ref_t = reference_points.to(t).contiguous();
+    l2i_t = lidar2img_in.to(t).contiguous();
+    logits_t = logits_in.to(t).contiguous();
+    size_t_ = image_size_in.to(t).contiguous();
+    ref = ref_t.const_data_ptr<acc_t>();
+    lidar2img = l2i_t.const_data_ptr<acc_t>();
+    logits = logits_t.const_data_ptr<acc_t>();
+    image_size = size_t_.const_data_ptr<acc_t>();
+  }
+  int64_t entries() const { return cams * levels; }
+};
+
+// Per-query state: the point, its projection into every camera and the entry weights.
+template <typename acc_t>
+struct QueryState {
+  acc_t point[3];
+  bool finite;
+  std::vector<Projection<acc_t>> proj;
+  std::vector<char> valid;  // bool per camera (std::vector<bool> has no data())
+  std::vector<acc_t> weights;
+  explicit QueryState(const Problem<acc_t>& p) : proj(p.cams), valid(p.cams), weights(p.entries()) {}
+
+  void compute(const Problem<acc_t>& p, int64_t b, int64_t q) {
+    const int64_t bq = b * p.queries + q;
+    finite = camera::denormalize(p.ref + bq * 3, p.range, point);
+    for (int64_t cam = 0; cam < p.cams; ++cam) {
+      const acc_t* hw = p.image_size + (b * p.cams + cam) * 2;
+      proj[cam] = camera::project(point, finite, p.lidar2img + (b * p.cams + cam) * 16, p.eps, hw[0], hw[1]);
+      valid[cam] = proj[cam].valid;
+    }
+    const acc_t* z = p.logits + bq * p.entries();
+    for (int64_t e = 0; e < p.entries(); ++e) weights[e] = z[e];
+    camera::entry_weights(weights.data(), reinterpret_cast<const bool*>(valid.data()), p.cams, p.levels, p.mode);
+  }
+};
+
+// The projections (grid positions), validity and entry weights of every query, computed in
+// parallel over queries: both passes need them, and neither needs any feature value for them.
+template <typename acc_t>
+struct QueryTable {
+  at::Tensor grid_t, weights_t;
+  std::vector<char> valid;  // (B * Nq, Ncam)
+  const acc_t *grid, *weights;  // (B * Nq, Ncam, 2), (B * Nq, Ncam * L)
+  QueryTable(const Problem<acc_t>& p, const at::TensorOptions& acc_opts) {
+    const int64_t BQ = p.batch * p.queries, E = p.entries();
+    grid_t = at::empty({BQ, p.cams, 2}, acc_opts);
+    weights_t = at::empty({BQ, E}, acc_opts);
+    valid.resize(BQ * p.cams);
+    acc_t* g = grid_t.mutable_data_ptr<acc_t>();
+    acc_t* w = weights_t.mutable_data_ptr<acc_t>();
+    at::parallel_for(0, BQ, 64, [&](int64_t begin, int64_t end) {
+      QueryState<acc_t> s(p);
+      for (int64_t bq = begin; bq < end; ++bq) {
+        s.compute(p, bq / p.queries, bq % p.queries);
+        for (int64_t cam = 0; cam < p.cams; ++cam) {
+          valid[bq * p.cams + cam] = s.valid[cam];
+          g[(bq * p.cams + cam) * 2] = s.proj[cam].gx;
+          g[(bq * p.cams + cam) * 2 + 1] = s.proj[cam].gy;
+        }
+        for (int64_t e = 0; e < E; ++e) w[bq * E + e] = s.weights[e];
+      }
+    });
+    grid = g;
+    weights = w;
+  }
+};
+
+// Forward, in parallel over (channel block, b). A task walks camera by camera, so that it reads
+// only one camera's planes of its channel block at a time (a few MB: the pages stay in the TLB
+// and the lines of nearby queries in cache), and adds the entries of each (query, channel) in
+// camera-major, level-minor order, the reference's order.
+template <typename scalar_t, typename acc_t>
+void forward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats, at::Tensor& out,
+                    at::Tensor& mask) {
+  const int64_t C = p.channels, E = p.entries();
+  const QueryTable<acc_t> table(p, out.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
+  std::copy(table.valid.begin(), table.valid.end(), mask.mutable_data_ptr<bool>());
+  at::Tensor sums = std::is_same_v<scalar_t, acc_t> ? out.zero_() : at::zeros(out.sizes(), table.grid_t.options());
+  acc_t* acc = sums.mutable_data_ptr<acc_t>();
+  std::vector<const scalar_t*> level_data;
+  for (const at::Tensor& f : feats) level_data.push_back(f.const_data_ptr<scalar_t>());
+  const int64_t blocks = (C + kChannelBlock - 1) / kChannelBlock;
+  at::parallel_for(0, blocks * p.batch, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t block = task / p.batch, b = task % p.batch;
+      const int64_t c0 = block * kChannelBlock, nc = std::min(kChannelBlock, C - c0);
+      for (int64_t cam = 0; cam < p.cams; ++cam) {
+        const int64_t bc = b * p.cams + cam;
+        for (int64_t q = 0; q < p.queries; ++q) {
+          const int64_t bq = b * p.queries + q;
+          if (!table.valid[bq * p.cams + cam]) continue;
+          const acc_t gx = table.grid[(bq * p.cams + cam) * 2], gy = table.grid[(bq * p.cams + cam) * 2 + 1];
+          acc_t* row = acc + bq * C + c0;
+          for (int64_t l = 0; l < p.levels; ++l) {
+            const int64_t plane = p.heights[l] * p.widths[l];
+            const Bilinear<acc_t> bil = camera::bilinear_zeros(gx, gy, p.heights[l], p.widths[l]);
+            const acc_t alpha = table.weights[bq * E + cam * p.levels + l];
+            const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
+            if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
+              const int64_t top = bil.offset[0], bottom = bil.offset[2];
+              for (int64_t c = 0; c < nc; ++c) {
+                const scalar_t* pl = base + c * plane;
+                const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
+                                    static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
+                row[c] += alpha * camera::interpolate(bil, v);
+              }
+            } else {
+              for (int64_t c = 0; c < nc; ++c) {
+                acc_t v[4];
+                camera::corner_values(bil, base + c * plane, v);
+                row[c] += alpha * camera::interpolate(bil, v);
+              }
+            }
+          }
+        }
+      }
+    }
+  });
+  if (!std::is_same_v<scalar_t, acc_t>) out.copy_(sums);
+}
+
+template <typename scalar_t, typename acc_t>
+void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats, const at::Tensor& grad_out,
+                     std::vector<at::Tensor>& grad_levels, at::Tensor& grad_ref, at::Tensor& grad_logits) {
+  const int64_t C = p.channels, E = p.entries(), BQ = p.batch * p.queries;
+  const auto acc_opts = grad_ref.options();
+  // 1. Projections and weights of every query.
+  const QueryTable<acc_t> table(p, acc_opts);
+  const acc_t* grid = table.grid;
+  const acc_t* weights = table.weights;
+  const std::vector<char>& valid = table.valid;
+
+  // 2. Feature gradients and per-block partials (d/d alpha, d/d pixel x, d/d pixel y) per entry.
+  const int64_t blocks = (C + kChannelBlock - 1) / kChannelBlock;
+  at::Tensor partial_t = at::zeros({blocks, BQ, E, 3}, acc_opts);
+  acc_t* partial = partial_t.mutable_data_ptr<acc_t>();
+  std::vector<const scalar_t*> level_data;
+  std::vector<acc_t*> grad_data;
+  for (int64_t l = 0; l < p.levels; ++l) {
+    level_data.push_back(feats[l].const_data_ptr<scalar_t>());
+    grad_data.push_back(grad_levels[l].mutable_data_ptr<acc_t>());
+  }
+  const scalar_t* go = grad_out.const_data_ptr<scalar_t>();
+  const int64_t tasks = blocks * p.batch * p.cams;
+  at::parallel_for(0, tasks, 1, [&](int64_t begin, int64_t end) {
+    std::vector<acc_t> g(kChannelBlock);
+    for (int64_t task = begin; task < end; ++task) {
+      // Block-major order: a thread's contiguous range of tasks spans every camera, so the
+      // threads share the (unevenly) visible cameras evenly.
+      const int64_t block = task / (p.batch * p.cams), bc = task % (p.batch * p.cams);
+      const int64_t b = bc / p.cams, cam = bc % p.cams;
+      const int64_t c0 = block * kChannelBlock, nc = std::min(kChannelBlock, C - c0);
+      for (int64_t q = 0; q < p.queries; ++q) {
+        const int64_t bq = b * p.queries + q;
+        if (!valid[bq * p.cams + cam]) continue;
+        const acc_t gx = grid[(bq * p.cams + cam) * 2], gy = grid[(bq * p.cams + cam) * 2 + 1];
+        for (int64_t c = 0; c < nc; ++c) g[c] = static_cast<acc_t>(go[bq * C + c0 + c]);
+        for (int64_t l = 0; l < p.levels; ++l) {
+          const int64_t plane = p.heights[l] * p.widths[l];
+          const Bilinear<acc_t> bil = camera::bilinear_zeros(gx, gy, p.heights[l], p.widths[l]);
+          const int64_t e = cam * p.levels + l;
+          const acc_t alpha = weights[bq * E + e];
+          const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
+          acc_t* gbase = grad_data[l] + (bc * C + c0) * plane;
+          acc_t g_alpha = acc_t(0), g_x = acc_t(0), g_y = acc_t(0);
+          if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
+            const int64_t top = bil.offset[0], bottom = bil.offset[2];
+            for (int64_t c = 0; c < nc; ++c) {
+              const scalar_t* pl = base + c * plane;
+              const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
+                                  static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
+              acc_t dx, dy;
+              g_alpha += g[c] * camera::interpolate(bil, v);
+              camera::interpolate_pixel_grad(bil, v, &dx, &dy);
+              const acc_t gs = alpha * g[c];
+              g_x += gs * dx;
+              g_y += gs * dy;
+              acc_t* gp = gbase + c * plane;
+              gp[top] += bil.weight[0] * gs;
+              gp[top + 1] += bil.weight[1] * gs;
+              gp[bottom] += bil.weight[2] * gs;
+              gp[bottom + 1] += bil.weight[3] * gs;
+            }
+          } else {
+            for (int64_t c = 0; c < nc; ++c) {
+              acc_t v[4], dx, dy;
+              camera::corner_values(bil, base + c * plane, v);
+              g_alpha += g[c] * camera::interpolate(bil, v);
+              camera::interpolate_pixel_grad(bil, v, &dx, &dy);
+              const acc_t gs = alpha * g[c];
+              g_x += gs * dx;
+              g_y += gs * dy;
+              acc_t* gp = gbase + c * plane;
+              for (int k = 0; k < 4; ++k) {
+                if (bil.inside[k]) gp[bil.offset[k]] += bil.weight[k] * gs;
+              }
+            }
+          }
+          acc_t* part = partial + ((block * BQ + bq) * E + e) * 3;
+          part[0] = g_alpha;
+          part[1] = g_x * bil.scale_x;
+          part[2] = g_y * bil.scale_y;
+        }
+      }
+    }
+  });
+
+  // 3. Logit and reference-point gradients.
+  acc_t* gref = grad_ref.mutable_data_ptr<acc_t>();
+  acc_t* glog = grad_logits.mutable_data_ptr<acc_t>();
+  at::parallel_for(0, BQ, 64, [&](int64_t begin, int64_t end) {
+    QueryState<acc_t> s(p);
+    std::vector<acc_t> sums(E * 3);
+    for (int64_t bq = begin; bq < end; ++bq) {
+      const int64_t b = bq / p.queries;
+      s.compute(p, b, bq % p.queries);
+      std::fill(sums.begin(), sums.end(), acc_t(0));
+      for (int64_t block = 0; block < blocks; ++block) {
+        const acc_t* part = partial + (block * BQ + bq) * E * 3;
+        for (int64_t i = 0; i < E * 3; ++i) sums[i] += part[i];
+      }
+      acc_t* gl = glog + bq * E;
+      for (int64_t e = 0; e < E; ++e) gl[e] = sums[e * 3];
+      camera::entry_weights_backward(gl, s.weights.data(), reinterpret_cast<const bool*>(s.valid.data()), p.cams,
+                                     p.levels, p.mode);
+      acc_t gpoint[3] = {acc_t(0), acc_t(0), acc_t(0)};
+      for (int64_t cam = 0; cam < p.cams; ++cam) {
+        if (!s.valid[cam]) continue;
+        acc_t ggx = acc_t(0), ggy = acc_t(0);
+        for (int64_t l = 0; l < p.levels; ++l) {
+          ggx += sums[(cam * p.levels + l) * 3 + 1];
+          ggy += sums[(cam * p.levels + l) * 3 + 2];
+        }
+        const acc_t* hw = p.image_size + (b * p.cams + cam) * 2;
+        camera::project_backward(s.proj[cam], p.lidar2img + (b * p.cams + cam) * 16, hw[0], hw[1], ggx, ggy,
+                                 gpoint);
+      }
+      for (int axis = 0; axis < 3; ++axis) gref[bq * 3 + axis] = gpoint[axis] * p.range.extent[axis];
+    }
+  });
+}
+
+// A zero-filled tensor straight from the OS: anonymous pages are zero already, so the feature-map
+// gradient (~190 MB at paper scale) is not written a second time to clear it, and large ones are
+// backed by huge pages where the kernel allows them (4 KiB page faults on ~190 MB of fresh memory
+// cost several times the whole scatter). Elsewhere than Linux, calloc.
+at::Tensor os_zeros(at::IntArrayRef sizes, const at::TensorOptions& options) {
+  const size_t bytes =
+      std::max<size_t>(1, c10::multiply_integers(sizes) * c10::elementSize(options.dtype().toScalarType()));
+#if defined(__linux__)
+  constexpr size_t kHugePage = size_t(2) << 20;
+  if (bytes >= kHugePage) {
+    const size_t mapped = bytes + kHugePage;  // room to start at a huge-page boundary
+    void* base = mmap(nullptr, mapped, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    TORCH_CHECK(base != MAP_FAILED, "multi_camera_sample backward: cannot map ", mapped, " bytes");
+    const uintptr_t start = (reinterpret_cast<uintptr_t>(base) + kHugePage - 1) & ~(kHugePage - 1);
+    madvise(reinterpret_cast<void*>(start), bytes, MADV_HUGEPAGE);  // a hint: failure is harmless
+    return at::from_blob(
+        reinterpret_cast<void*>(start), sizes, [base, mapped](void*) { munmap(base, mapped); }, options);
+  }
+#endif
+  void* data = std::calloc(bytes, 1);
+  TORCH_CHECK(data != nullptr, "multi_camera_sample backward: cannot allocate ", bytes, " bytes");
+  return at::from_blob(data, sizes, [](void* ptr) { std::free(ptr); }, options);
+}
+
+std::vector<at::Tensor> contiguous_levels(at::TensorList mlvl_feats) {
+  std::vector<at::Tensor> feats;
+  for (const at::Tensor& f : mlvl_feats) feats.push_back(f.contiguous());
+  return feats;
+}
+
+// Calls fn.template operator()<scalar_t, acc_t>() for the features' dtype and the computation dtype.
+template <typename Fn>
+void dispatch(at::ScalarType feat_dtype, at::ScalarType compute, Fn&& fn) {
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, feat_dtype, "multi_camera_sample_cpu", [&] {
+    if (compute == at::kDouble) {
+      fn.template operator()<scalar_t, double>();
+    } else if constexpr (!std::is_same_v<scalar_t, double>) {
+      fn.template operator()<scalar_t, float>();
+    }
+  });
+}
+
+std::tuple<at::Tensor, at::Tensor> multi_camera_sample_cpu(at::TensorList mlvl_feats,
+                                                           const at::Tensor& reference_points,
+                                                           const at::Tensor& lidar2img, const at::Tensor& logits,
+                                                           at::ArrayRef<double> pc_range,
+                                                           const at::Tensor& image_size,
+                                                           c10::string_view weight_mode, double eps) {
+  const std::string mode_name(weight_mode);
+  const camera::WeightMode mode = check_multi_camera_sample(mlvl_feats, reference_points, lidar2img, logits,
+                                                            pc_range, image_size, mode_name, eps);
+  const std::vector<at::Tensor> feats = contiguous_levels(mlvl_feats);
+  const int64_t batch = feats[0].size(0), cams = feats[0].size(1), channels = feats[0].size(2);
+  const int64_t queries = reference_points.size(1);
+  at::Tensor out = at::empty({batch, queries, channels}, feats[0].options());
+  at::Tensor mask = at::empty({batch, queries, cams}, feats[0].options().dtype(at::kBool));
+  if (out.numel() == 0 && mask.numel() == 0) return {out, mask};
+  const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, logits);
+  dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
+    const Problem<acc_t> p(feats, reference_points, lidar2img, logits, pc_range, image_size, mode, eps);
+    forward_kernel<scalar_t, acc_t>(p, feats, out, mask);
+  });
+  return {out, mask};
+}
+
+std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_backward_cpu(
+    const at::Tensor& grad_out_in, at::TensorList mlvl_feats, const at::Tensor& reference_points,
+    const at::Tensor& lidar2img, const at::Tensor& logits, at::ArrayRef<double> pc_range,
+    const at::Tensor& image_size, c10::string_view weight_mode, double eps) {
+  const std::string mode_name(weight_mode);
+  const camera::WeightMode mode = check_multi_camera_sample_backward(
+      grad_out_in, mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, mode_name, eps);
+  const std::vector<at::Tensor> feats = contiguous_levels(mlvl_feats);
+  const at::Tensor grad_out = grad_out_in.contiguous();
+  const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, logits);
+  const auto acc_opts = feats[0].options().dtype(compute);
+  std::vector<at::Tensor> grad_levels;
+  for (const at::Tensor& f : feats) grad_levels.push_back(os_zeros(f.sizes(), acc_opts));
+  at::Tensor grad_ref = at::empty(reference_points.sizes(), acc_opts);
+  at::Tensor grad_logits = at::empty(logits.sizes(), acc_opts);
+  dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
+    const Problem<acc_t> p(feats, reference_points, lidar2img, logits, pc_range, image_size, mode, eps);
+    backward_kernel<scalar_t, acc_t>(p, feats, grad_out, grad_levels, grad_ref, grad_logits);
+  });
+  for (at::Tensor& g : grad_levels) g = g.to(feats[0].scalar_type());
+  return {grad_levels, grad_ref.to(reference_points.scalar_type()), grad_logits.to(logits.scalar_type())};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(livip3d, CPU, m) {
+  m.impl("multi_camera_sample", &multi_camera_sample_cpu);
+  m.impl("_multi_camera_sample_backward", &multi_camera_sample_backward_cpu);
+}
+
+}  // namespace livip3d

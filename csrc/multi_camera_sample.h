@@ -1,0 +1,34 @@
+// multi_camera_sample: multi-camera projection with masked bilinear sampling (SPEC §4).
+// Shared checks both backends use; the math lives in common/camera_math.h.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <string>
+
+#include "common/camera_math.h"
+
+namespace livip3d {
+
+// Checks the forward arguments (levels sharing B, Ncam, C, dtype and device; reference_points
+// (B, Nq, 3); lidar2img (B, Ncam, 4, 4); logits (B, Nq, Ncam * L); pc_range of 6 finite numbers;
+// image_size (B, Ncam, 2); weight_mode; eps), each error naming the argument at fault.
+// Returns the weight mode.
+camera::WeightMode check_multi_camera_sample(at::TensorList mlvl_feats, const at::Tensor& reference_points,
+                                             const at::Tensor& lidar2img, const at::Tensor& logits,
+                                             at::ArrayRef<double> pc_range, const at::Tensor& image_size,
+                                             const std::string& weight_mode, double eps);
+
+// The forward checks plus grad_out of shape (B, Nq, C) with the dtype and device of the levels.
+camera::WeightMode check_multi_camera_sample_backward(const at::Tensor& grad_out, at::TensorList mlvl_feats,
+                                                      const at::Tensor& reference_points,
+                                                      const at::Tensor& lidar2img, const at::Tensor& logits,
+                                                      at::ArrayRef<double> pc_range, const at::Tensor& image_size,
+                                                      const std::string& weight_mode, double eps);
+
+// The computation dtype of the reference: float64 if any of the levels, reference_points,
+// lidar2img or logits is float64, else float32 (half and bfloat16 compute in float32).
+at::ScalarType multi_camera_compute_dtype(at::TensorList mlvl_feats, const at::Tensor& reference_points,
+                                          const at::Tensor& lidar2img, const at::Tensor& logits);
+
+}  // namespace livip3d

@@ -1,0 +1,209 @@
+"""Multi-camera projection with masked bilinear sampling (SPEC §4), fused, differentiable.
+
+CPU and CUDA kernels; the semantics are those of the pure-torch reference
+``livip3d.reference.multi_camera.multi_camera_sample``.
+"""
+from __future__ import annotations
+
+import math
+import numbers
+from typing import Sequence, Union
+
+import torch
+
+from ._common import float_list, not_differentiable
+
+__all__ = ["multi_camera_sample"]
+
+WEIGHT_MODES = ("softmax", "sigmoid")
+ImageSize = Union[Sequence[float], torch.Tensor]
+
+
+def multi_camera_sample(
+    mlvl_feats: Sequence[torch.Tensor],
+    reference_points: torch.Tensor,
+    lidar2img: torch.Tensor,
+    logits: torch.Tensor,
+    pc_range: Sequence[float] | torch.Tensor,
+    image_size: ImageSize,
+    weight_mode: str = "softmax",
+    eps: float = 1e-5,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Projects reference points into every camera and sums their masked, weighted bilinear samples.
+
+    Per query: the point ``p = reference_points * (max - min) + min`` is projected by each camera's
+    ``lidar2img``; the (query, camera) pair is valid when the depth is above `eps` and the normalized
+    pixel ``(x / max(d, eps) / W * 2 - 1, y / max(d, eps) / H * 2 - 1)`` lies strictly inside
+    (-1, 1)^2 (NaN / inf points are invalid). Every level of every valid camera is sampled once
+    (``F.grid_sample`` bilinear, zero padding, align_corners=False) and the samples are summed with
+    weights from `logits`. One fused pass per query: invalid cameras are not sampled and no
+    (B, C, Nq, Ncam, 1, L) tensor is ever built.
+
+    Args:
+        mlvl_feats: L feature levels, each (B, Ncam, C, H_l, W_l), one floating dtype and device
+            (half / bfloat16 are computed in float32); levels may differ in H_l, W_l.
+        reference_points: (B, Nq, 3), normalized to [0, 1] over `pc_range`.
+        lidar2img: (B, Ncam, 4, 4), LiDAR frame (metres) to homogeneous image pixels.
+        logits: (B, Nq, Ncam * L), camera-major, level-minor (entry ``cam * L + level``).
+        pc_range: (x_min, y_min, z_min, x_max, y_max, z_max) in metres.
+        image_size: (H, W) in pixels, or a tensor (B, Ncam, 2) of (H, W) per camera: the size
+            pixels are normalized by (DETR3D uses the unpadded image).
+        weight_mode: "softmax": softmax over the valid entries of all Ncam * L entries of a query
+            (all zero when none is valid); "sigmoid": DETR3D's ``sigmoid(logit) * mask``.
+        eps: depth threshold, in the units of row 2 of `lidar2img`.
+
+    The computation runs in float64 if any of the levels, reference_points, lidar2img or logits is
+    float64, else in float32.
+
+    Returns:
+        out: (B, Nq, C) in the levels' dtype, the weighted sum of the samples.
+        mask: (B, Nq, Ncam) bool, the validity of each (query, camera).
+        Gradients flow to every level, to `logits` and to `reference_points` (zero where a query
+        is valid in no camera); `lidar2img` and `image_size` are treated as constants.
+    """
+    feats = _levels(mlvl_feats)
+    for value, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img"), (logits, "logits")):
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    pc_range = float_list(pc_range, "pc_range", 6)
+    sizes = _image_size_tensor(image_size, feats[0])
+    if weight_mode not in WEIGHT_MODES:
+        raise ValueError(f"weight_mode must be one of {WEIGHT_MODES}, got {weight_mode!r}")
+    if isinstance(eps, bool) or not isinstance(eps, numbers.Real):
+        raise ValueError(f"eps must be a positive finite number, got {eps!r}")
+    return torch.ops.livip3d.multi_camera_sample(feats, reference_points, lidar2img, logits, pc_range, sizes,
+                                                 weight_mode, float(eps))
+
+
+def _levels(mlvl_feats) -> list[torch.Tensor]:
+    if isinstance(mlvl_feats, torch.Tensor) or not isinstance(mlvl_feats, Sequence):
+        raise TypeError("mlvl_feats must be a list (or tuple) of L tensors (B, Ncam, C, H_l, W_l), "
+                        f"got {type(mlvl_feats).__name__}")
+    if len(mlvl_feats) == 0:
+        raise ValueError("mlvl_feats is empty; pass at least one feature level (B, Ncam, C, H_l, W_l)")
+    for level, feat in enumerate(mlvl_feats):
+        if not isinstance(feat, torch.Tensor):
+            raise TypeError(f"mlvl_feats[{level}] must be a torch.Tensor, got {type(feat).__name__}")
+    return list(mlvl_feats)
+
+
+def _image_size_tensor(image_size: ImageSize, first) -> torch.Tensor:
+    """image_size as the (B, Ncam, 2) tensor of the schema. An (H, W) pair becomes a float64
+    tensor (exact for any pixel count) expanded over B and Ncam."""
+    batch, cams = (first.shape[0], first.shape[1]) if isinstance(first, torch.Tensor) and first.dim() == 5 else (1, 1)
+    if isinstance(image_size, torch.Tensor):
+        if tuple(image_size.shape) == (2,):
+            return image_size.reshape(1, 1, 2).expand(batch, cams, 2)
+        return image_size
+    if isinstance(image_size, (str, bytes)) or not isinstance(image_size, Sequence) or len(image_size) != 2:
+        raise ValueError(f"image_size must be an (H, W) pair or a tensor (B, Ncam, 2), got {image_size!r}")
+    values = []
+    for value in image_size:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
+            raise ValueError(f"image_size must be an (H, W) pair of positive finite numbers, got {image_size!r}")
+        values.append(float(value))
+    return torch.tensor(values, dtype=torch.float64, device=first.device).reshape(1, 1, 2).expand(batch, cams, 2)
+
+
+def _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps):
+    """The C++ checks (csrc/multi_camera_sample.cpp), for fake tensors."""
+    if len(mlvl_feats) == 0:
+        raise ValueError("mlvl_feats is empty; pass at least one feature level (B, Ncam, C, H_l, W_l)")
+    first = mlvl_feats[0]
+    for level, feat in enumerate(mlvl_feats):
+        name = f"mlvl_feats[{level}]"
+        if feat.dim() != 5:
+            raise ValueError(f"{name} must be 5-D (B, Ncam, C, H_l, W_l), got shape {tuple(feat.shape)}")
+        if not feat.dtype.is_floating_point:
+            raise TypeError(f"{name} must have a floating-point dtype, got {feat.dtype}")
+        if feat.dtype != first.dtype:
+            raise TypeError(f"{name} has dtype {feat.dtype} but mlvl_feats[0] has {first.dtype}; "
+                            "all levels must share one dtype")
+        if feat.device != first.device:
+            raise ValueError(f"{name} is on {feat.device} but mlvl_feats[0] is on {first.device}; "
+                             "all tensor arguments must be on one device")
+        if feat.shape[:3] != first.shape[:3]:
+            raise ValueError(f"{name} has (B, Ncam, C) = {tuple(feat.shape[:3])} but mlvl_feats[0] has "
+                             f"{tuple(first.shape[:3])}; levels may differ only in H_l and W_l")
+        if feat.shape[3] < 1 or feat.shape[4] < 1:
+            raise ValueError(f"{name} has an empty spatial size (H_l, W_l) = {tuple(feat.shape[3:])}")
+    batch, cams = first.shape[0], first.shape[1]
+    levels = len(mlvl_feats)
+    for t, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img"), (logits, "logits")):
+        if not t.dtype.is_floating_point:
+            raise TypeError(f"{name} must have a floating-point dtype, got {t.dtype}")
+        if t.device != first.device:
+            raise ValueError(f"{name} is on {t.device} but mlvl_feats[0] is on {first.device}; "
+                             "all tensor arguments must be on one device")
+    if reference_points.dim() != 3 or reference_points.shape[0] != batch or reference_points.shape[2] != 3:
+        raise ValueError(f"reference_points must be (B, Nq, 3) with B = {batch}, "
+                         f"got shape {tuple(reference_points.shape)}")
+    queries = reference_points.shape[1]
+    if tuple(lidar2img.shape) != (batch, cams, 4, 4):
+        raise ValueError(f"lidar2img must be (B, Ncam, 4, 4) = ({batch}, {cams}, 4, 4), "
+                         f"got shape {tuple(lidar2img.shape)}")
+    if logits.dim() != 3 or tuple(logits.shape[:2]) != (batch, queries):
+        raise ValueError(f"logits must be (B, Nq, Ncam * L) = ({batch}, {queries}, {cams * levels}), "
+                         f"got shape {tuple(logits.shape)}")
+    if logits.shape[2] != cams * levels:
+        raise ValueError(f"logits' last dim must be Ncam * L = {cams} * {levels} = {cams * levels} "
+                         f"(camera-major, level-minor), got {logits.shape[2]}")
+    if len(pc_range) != 6:
+        raise ValueError(f"pc_range must have 6 values, got {len(pc_range)}")
+    if not all(math.isfinite(v) for v in pc_range):
+        raise ValueError(f"pc_range must be 6 finite numbers (x_min, y_min, z_min, x_max, y_max, z_max), "
+                         f"got {list(pc_range)}")
+    if image_size.dtype == torch.bool or image_size.is_complex():
+        raise TypeError(f"image_size must hold real numbers, got dtype {image_size.dtype}")
+    if image_size.device != first.device:
+        raise ValueError(f"image_size is on {image_size.device} but mlvl_feats[0] is on {first.device}; "
+                         "all tensor arguments must be on one device")
+    if tuple(image_size.shape) != (batch, cams, 2):
+        raise ValueError(f"image_size must be a tensor (B, Ncam, 2) = ({batch}, {cams}, 2) of (H, W) per camera, "
+                         f"got shape {tuple(image_size.shape)}")
+    if not (math.isfinite(eps) and eps > 0):
+        raise ValueError(f"eps must be a positive finite number, got {eps}")
+    if weight_mode not in WEIGHT_MODES:
+        raise ValueError(f"weight_mode must be one of {WEIGHT_MODES}, got '{weight_mode}'")
+
+
+@torch.library.register_fake("livip3d::multi_camera_sample")
+def _multi_camera_sample_fake(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode,
+                              eps):
+    _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps)
+    batch, cams, channels = mlvl_feats[0].shape[:3]
+    queries = reference_points.shape[1]
+    out = mlvl_feats[0].new_empty((batch, queries, channels))
+    mask = mlvl_feats[0].new_empty((batch, queries, cams), dtype=torch.bool)
+    return out, mask
+
+
+@torch.library.register_fake("livip3d::_multi_camera_sample_backward")
+def _multi_camera_sample_backward_fake(grad_out, mlvl_feats, reference_points, lidar2img, logits, pc_range,
+                                       image_size, weight_mode, eps):
+    _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps)
+    return ([f.new_empty(f.shape) for f in mlvl_feats], reference_points.new_empty(reference_points.shape),
+            logits.new_empty(logits.shape))
+
+
+def _setup_context(ctx, inputs, output):
+    mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps = inputs
+    ctx.levels = len(mlvl_feats)
+    ctx.save_for_backward(*mlvl_feats, reference_points, lidar2img, logits, image_size)
+    ctx.args = (pc_range, weight_mode, eps)
+
+
+def _backward(ctx, grad_out, grad_mask):
+    saved = ctx.saved_tensors
+    feats, (reference_points, lidar2img, logits, image_size) = list(saved[:ctx.levels]), saved[ctx.levels:]
+    pc_range, weight_mode, eps = ctx.args
+    grad_feats, grad_ref, grad_logits = torch.ops.livip3d._multi_camera_sample_backward(
+        grad_out, feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps)
+    return list(grad_feats), grad_ref, None, grad_logits, None, None, None, None
+
+
+torch.library.register_autograd("livip3d::multi_camera_sample", _backward, setup_context=_setup_context)
+torch.library.register_autograd(
+    "livip3d::_multi_camera_sample_backward",
+    not_differentiable("multi_camera_sample's backward", "double backward is not implemented"),
+)
