@@ -151,9 +151,14 @@ def _bench_shape(original: ModuleType, queries: int, device: torch.device, quick
                      f"({valid_pairs / queries:.2f} cameras per query)")
     fused = hasattr(ops, "multi_camera_sample")
     skipped = []
-    if not fused:
+
+    def skip(reason: str) -> None:
+        _log(f"{context['cloud']}: drop-in skipped: {reason}")
         skipped.append(dict(op="detr3d cross-attn", variant="drop-in (fused op)", cloud=context["cloud"],
-                            skipped="livip3d.ops.multi_camera_sample is not built in this livip3d"))
+                            skipped=reason))
+
+    if not fused:
+        skip("livip3d.ops.multi_camera_sample is not built in this livip3d")
 
     def forward(module) -> Callable[[], torch.Tensor]:
         def fn() -> torch.Tensor:
@@ -177,12 +182,16 @@ def _bench_shape(original: ModuleType, queries: int, device: torch.device, quick
     fwd: dict[str, tuple] = {"DETR3D (pure torch)": (forward(theirs), None, None)}
     both: dict[str, tuple] = {"DETR3D (pure torch)": (step(theirs), None, None)}
     if fused:
-        expected = forward(theirs)()
-        agrees, err = _close(forward(ours)(), expected)
-        fwd["drop-in (fused op)"] = (forward(ours), agrees and bool(expected.abs().sum() > 0), err)
-        expected_all, got_all = step(theirs)(), step(ours)()
-        checks = [_close(g, e) for g, e in zip(got_all, expected_all)]
-        both["drop-in (fused op)"] = (step(ours), all(ok for ok, _ in checks), max(e for _, e in checks))
+        try:
+            got, got_all = forward(ours)(), step(ours)()
+        except (NotImplementedError, RuntimeError) as error:  # e.g. no kernel for this device yet
+            skip(f"the fused op failed on {device.type} ({type(error).__name__}: {str(error).splitlines()[0]})")
+        else:
+            expected = forward(theirs)()
+            agrees, err = _close(got, expected)
+            fwd["drop-in (fused op)"] = (forward(ours), agrees and bool(expected.abs().sum() > 0), err)
+            checks = [_close(g, e) for g, e in zip(got_all, step(theirs)())]
+            both["drop-in (fused op)"] = (step(ours), all(ok for ok, _ in checks), max(e for _, e in checks))
     rows += _rows_for("detr3d cross-attn (fwd)", fwd, context, device, quick, _bytes(inputs, theirs, valid_pairs, False))
     rows += _rows_for("detr3d cross-attn (fwd+bwd)", both, context, device, quick,
                       _bytes(inputs, theirs, valid_pairs, True))

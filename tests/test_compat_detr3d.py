@@ -120,7 +120,7 @@ def run(module, query, query_pos, feats, ref, metas, grad_out):
 
 
 def assert_same_module_results(theirs, ours, query, query_pos, feats, ref, metas, rng, tol):
-    grad_out = torch.from_numpy(rng.normal(size=tuple(query.shape))).to(query.dtype)
+    grad_out = torch.from_numpy(rng.normal(size=tuple(query.shape))).to(device=query.device, dtype=query.dtype)
     out_theirs, grads_theirs = run(theirs, query, query_pos, feats, ref, metas, grad_out)
     out_ours, grads_ours = run(ours, query, query_pos, feats, ref, metas, grad_out)
     assert out_ours.shape == out_theirs.shape == query.shape and out_ours.dtype == query.dtype
@@ -203,6 +203,21 @@ def test_cross_attention_six_cameras_four_levels(backend, num_points, np_rng):
     query, query_pos = queries_for(np_rng, feats, 50, torch.float32)
     assert_same_module_results(theirs, ours, query, query_pos, feats, ref, img_metas(lidar2img), np_rng,
                                tolerances(torch.float32))
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("num_points", [1, 5])
+def test_cross_attention_on_cuda_matches_detr3d(num_points, np_rng):
+    """The drop-in on the CUDA kernel against DETR3D's module on the same GPU, float32."""
+    feats, ref, lidar2img = problem(np_rng, batch=2, queries=200, cams=6, channels=32,
+                                    level_sizes=((24, 40), (12, 20), (6, 10), (3, 5)), dtype=torch.float32)
+    theirs = randomize(original.Detr3DCrossAtten(embed_dims=32, num_points=num_points, pc_range=PC_RANGE), np_rng)
+    ours = compat.Detr3DCrossAtten.from_module(theirs)
+    theirs, ours = theirs.cuda().eval(), ours.cuda().eval()
+    query, query_pos = queries_for(np_rng, feats, 200, torch.float32)
+    cuda = lambda t: t.cuda()
+    assert_same_module_results(theirs, ours, cuda(query), cuda(query_pos), [cuda(f) for f in feats], cuda(ref),
+                               img_metas(lidar2img), np_rng, tolerances(torch.float32))
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
