@@ -184,7 +184,7 @@ def test_cross_attention_matches_detr3d(backend, dtype, num_points, mode, np_rng
         module.train(mode != "eval")
     query, query_pos = queries_for(np_rng, feats, ref.shape[1], dtype)
     _, grads = assert_same_module_results(theirs, ours, query, query_pos, feats, ref, img_metas(lidar2img),
-                                            np_rng, tolerances(dtype))
+                                          np_rng, tolerances(dtype))
     # The comparison is not vacuous: the attended features and the reference-point gradient matter.
     assert grads["level0"].abs().sum() > 0 and grads["attention_weights.weight"].abs().sum() > 0
     assert grads["reference_points"].abs().sum() > 0
