@@ -18,11 +18,12 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from . import bench_pillars
+from . import bench_multi_camera, bench_pillars
 from .timing import environment, fmt_float, fmt_ms, fmt_str, print_table, write_json
 
 BENCHMARKS: dict[str, Callable[[torch.device, bool], list[dict[str, Any]]]] = {
     "pillars": bench_pillars.run,
+    "multi_camera": bench_multi_camera.run,
 }
 
 COLUMNS = [
