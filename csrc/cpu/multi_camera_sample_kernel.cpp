@@ -1,13 +1,14 @@
-// multi_camera_sample on the CPU.
-// Forward: one pass per (b, q), in parallel over queries: project into every camera, weight the
-// valid (camera, level) entries, and sum their bilinear samples channel by channel in opmath; the
-// invalid cameras are never sampled and no per-camera sample tensor exists.
+// multi_camera_sample and multi_camera_gather on the CPU.
+// First, per (b, q) in parallel: the projection into every camera, the mask and the entry weights
+// (no feature reads). Forward: in parallel over (channel block, b), camera by camera, every valid
+// (query, camera) pair samples its levels and adds alpha * sample in opmath; the invalid cameras
+// are never sampled and no per-camera sample tensor exists (the gather writes its samples out).
 // Backward, deterministic whatever the thread count:
-//   1. per (b, q): the projections and weights again (cheap: no feature reads);
+//   1. the per-query table again;
 //   2. per (channel block, b, camera), in parallel: walk the queries in order, scattering
-//      alpha * grad_out into that block of every level's gradient and summing, over the
-//      block's channels, d(loss)/d(alpha) and d(loss)/d(pixel) of each valid entry into a partial;
-//      a task owns its gradient planes, so no atomics and a fixed summation order;
+//      alpha * grad_out into that block of every level's gradient and summing, over the block's
+//      channels, d(loss)/d(alpha) and d(loss)/d(pixel) of each valid entry into a partial; a task
+//      owns its gradient planes, so no atomics and a fixed summation order;
 //   3. per (b, q): reduce the partials over channel blocks in block order, then the logit and the
 //      reference-point gradients through the weights and the projection.
 #include <ATen/Dispatch.h>
@@ -35,7 +36,8 @@ using camera::Projection;
 // order, and thus the result, is the same on every machine.
 constexpr int64_t kChannelBlock = 16;
 
-// The small inputs in the computation dtype, contiguous, with the sizes.
+// The small inputs in the computation dtype, contiguous, with the sizes. logits is undefined for
+// multi_camera_gather (no weights).
 template <typename acc_t>
 struct Problem {
   int64_t batch, cams, channels, queries, levels;
@@ -67,11 +69,11 @@ struct Problem {
     mode = weight_mode;
     ref_t = reference_points.to(t).contiguous();
     l2i_t = lidar2img_in.to(t).contiguous();
-    logits_t = logits_in.to(t).contiguous();
+    logits_t = logits_in.defined() ? logits_in.to(t).contiguous() : at::Tensor();
     size_t_ = image_size_in.to(t).contiguous();
     ref = ref_t.const_data_ptr<acc_t>();
     lidar2img = l2i_t.const_data_ptr<acc_t>();
-    logits = logits_t.const_data_ptr<acc_t>();
+    logits = logits_t.defined() ? logits_t.const_data_ptr<acc_t>() : nullptr;
     image_size = size_t_.const_data_ptr<acc_t>();
   }
   int64_t entries() const { return cams * levels; }
@@ -95,6 +97,7 @@ struct QueryState {
       proj[cam] = camera::project(point, finite, p.lidar2img + (b * p.cams + cam) * 16, p.eps, hw[0], hw[1]);
       valid[cam] = proj[cam].valid;
     }
+    if (p.logits == nullptr) return;
     const acc_t* z = p.logits + bq * p.entries();
     for (int64_t e = 0; e < p.entries(); ++e) weights[e] = z[e];
     camera::entry_weights(weights.data(), reinterpret_cast<const bool*>(valid.data()), p.cams, p.levels, p.mode);
@@ -124,7 +127,9 @@ struct QueryTable {
           g[(bq * p.cams + cam) * 2] = s.proj[cam].gx;
           g[(bq * p.cams + cam) * 2 + 1] = s.proj[cam].gy;
         }
-        for (int64_t e = 0; e < E; ++e) w[bq * E + e] = s.weights[e];
+        if (p.logits != nullptr) {
+          for (int64_t e = 0; e < E; ++e) w[bq * E + e] = s.weights[e];
+        }
       }
     });
     grid = g;
@@ -186,9 +191,53 @@ void forward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feat
   if (!std::is_same_v<scalar_t, acc_t>) out.copy_(sums);
 }
 
+// multi_camera_gather's forward, in parallel over (channel block, b) like forward_kernel: every
+// valid entry's sample, zeros for the invalid cameras.
 template <typename scalar_t, typename acc_t>
-void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats, const at::Tensor& grad_out,
-                     std::vector<at::Tensor>& grad_levels, at::Tensor& grad_ref, at::Tensor& grad_logits) {
+void gather_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats, at::Tensor& sampled,
+                   at::Tensor& mask) {
+  const int64_t C = p.channels, L = p.levels;
+  const QueryTable<acc_t> table(p, sampled.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
+  std::copy(table.valid.begin(), table.valid.end(), mask.mutable_data_ptr<bool>());
+  scalar_t* out = sampled.mutable_data_ptr<scalar_t>();
+  std::vector<const scalar_t*> level_data;
+  for (const at::Tensor& f : feats) level_data.push_back(f.const_data_ptr<scalar_t>());
+  const int64_t blocks = (C + kChannelBlock - 1) / kChannelBlock;
+  at::parallel_for(0, blocks * p.batch, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t block = task / p.batch, b = task % p.batch;
+      const int64_t c0 = block * kChannelBlock, nc = std::min(kChannelBlock, C - c0);
+      for (int64_t cam = 0; cam < p.cams; ++cam) {
+        const int64_t bc = b * p.cams + cam;
+        for (int64_t q = 0; q < p.queries; ++q) {
+          const int64_t bq = b * p.queries + q;
+          scalar_t* row = out + (bq * p.cams + cam) * L * C + c0;
+          if (!table.valid[bq * p.cams + cam]) {
+            for (int64_t l = 0; l < L; ++l) std::fill(row + l * C, row + l * C + nc, scalar_t(0));
+            continue;
+          }
+          const acc_t gx = table.grid[(bq * p.cams + cam) * 2], gy = table.grid[(bq * p.cams + cam) * 2 + 1];
+          for (int64_t l = 0; l < L; ++l) {
+            const int64_t plane = p.heights[l] * p.widths[l];
+            const Bilinear<acc_t> bil = camera::bilinear_zeros(gx, gy, p.heights[l], p.widths[l]);
+            const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
+            for (int64_t c = 0; c < nc; ++c) {
+              acc_t v[4];
+              camera::corner_values(bil, base + c * plane, v);
+              row[l * C + c] = static_cast<scalar_t>(camera::interpolate(bil, v));
+            }
+          }
+        }
+      }
+    }
+  });
+}
+
+// The backward of both ops. upstream is grad_out (B, Nq, C) for multi_camera_sample, and
+// grad_sampled (B, Nq, Ncam, L, C) for multi_camera_gather (kGather: no weights, no logits).
+template <typename scalar_t, typename acc_t, bool kGather>
+void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats, const at::Tensor& upstream,
+                     std::vector<at::Tensor>& grad_levels, at::Tensor& grad_ref, at::Tensor* grad_logits) {
   const int64_t C = p.channels, E = p.entries(), BQ = p.batch * p.queries;
   const auto acc_opts = grad_ref.options();
   // 1. Projections and weights of every query.
@@ -207,7 +256,7 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
     level_data.push_back(feats[l].const_data_ptr<scalar_t>());
     grad_data.push_back(grad_levels[l].mutable_data_ptr<acc_t>());
   }
-  const scalar_t* go = grad_out.const_data_ptr<scalar_t>();
+  const scalar_t* go = upstream.const_data_ptr<scalar_t>();
   const int64_t tasks = blocks * p.batch * p.cams;
   at::parallel_for(0, tasks, 1, [&](int64_t begin, int64_t end) {
     std::vector<acc_t> g(kChannelBlock);
@@ -221,12 +270,18 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
         const int64_t bq = b * p.queries + q;
         if (!valid[bq * p.cams + cam]) continue;
         const acc_t gx = grid[(bq * p.cams + cam) * 2], gy = grid[(bq * p.cams + cam) * 2 + 1];
-        for (int64_t c = 0; c < nc; ++c) g[c] = static_cast<acc_t>(go[bq * C + c0 + c]);
+        if (!kGather) {
+          for (int64_t c = 0; c < nc; ++c) g[c] = static_cast<acc_t>(go[bq * C + c0 + c]);
+        }
         for (int64_t l = 0; l < p.levels; ++l) {
           const int64_t plane = p.heights[l] * p.widths[l];
           const Bilinear<acc_t> bil = camera::bilinear_zeros(gx, gy, p.heights[l], p.widths[l]);
           const int64_t e = cam * p.levels + l;
-          const acc_t alpha = weights[bq * E + e];
+          if (kGather) {
+            const scalar_t* row = go + (bq * E + e) * C + c0;
+            for (int64_t c = 0; c < nc; ++c) g[c] = static_cast<acc_t>(row[c]);
+          }
+          const acc_t alpha = kGather ? acc_t(1) : weights[bq * E + e];
           const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
           acc_t* gbase = grad_data[l] + (bc * C + c0) * plane;
           acc_t g_alpha = acc_t(0), g_x = acc_t(0), g_y = acc_t(0);
@@ -237,7 +292,7 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
               const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
                                   static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
               acc_t dx, dy;
-              g_alpha += g[c] * camera::interpolate(bil, v);
+              if (!kGather) g_alpha += g[c] * camera::interpolate(bil, v);
               camera::interpolate_pixel_grad(bil, v, &dx, &dy);
               const acc_t gs = alpha * g[c];
               g_x += gs * dx;
@@ -252,7 +307,7 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
             for (int64_t c = 0; c < nc; ++c) {
               acc_t v[4], dx, dy;
               camera::corner_values(bil, base + c * plane, v);
-              g_alpha += g[c] * camera::interpolate(bil, v);
+              if (!kGather) g_alpha += g[c] * camera::interpolate(bil, v);
               camera::interpolate_pixel_grad(bil, v, &dx, &dy);
               const acc_t gs = alpha * g[c];
               g_x += gs * dx;
@@ -274,7 +329,7 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
 
   // 3. Logit and reference-point gradients.
   acc_t* gref = grad_ref.mutable_data_ptr<acc_t>();
-  acc_t* glog = grad_logits.mutable_data_ptr<acc_t>();
+  acc_t* glog = kGather ? nullptr : grad_logits->mutable_data_ptr<acc_t>();
   at::parallel_for(0, BQ, 64, [&](int64_t begin, int64_t end) {
     QueryState<acc_t> s(p);
     std::vector<acc_t> sums(E * 3);
@@ -286,10 +341,12 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
         const acc_t* part = partial + (block * BQ + bq) * E * 3;
         for (int64_t i = 0; i < E * 3; ++i) sums[i] += part[i];
       }
-      acc_t* gl = glog + bq * E;
-      for (int64_t e = 0; e < E; ++e) gl[e] = sums[e * 3];
-      camera::entry_weights_backward(gl, s.weights.data(), reinterpret_cast<const bool*>(s.valid.data()), p.cams,
-                                     p.levels, p.mode);
+      if (!kGather) {
+        acc_t* gl = glog + bq * E;
+        for (int64_t e = 0; e < E; ++e) gl[e] = sums[e * 3];
+        camera::entry_weights_backward(gl, s.weights.data(), reinterpret_cast<const bool*>(s.valid.data()),
+                                       p.cams, p.levels, p.mode);
+      }
       acc_t gpoint[3] = {acc_t(0), acc_t(0), acc_t(0)};
       for (int64_t cam = 0; cam < p.cams; ++cam) {
         if (!s.valid[cam]) continue;
@@ -389,10 +446,51 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
   at::Tensor grad_logits = at::empty(logits.sizes(), acc_opts);
   dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
     const Problem<acc_t> p(feats, reference_points, lidar2img, logits, pc_range, image_size, mode, eps);
-    backward_kernel<scalar_t, acc_t>(p, feats, grad_out, grad_levels, grad_ref, grad_logits);
+    backward_kernel<scalar_t, acc_t, false>(p, feats, grad_out, grad_levels, grad_ref, &grad_logits);
   });
   for (at::Tensor& g : grad_levels) g = g.to(feats[0].scalar_type());
   return {grad_levels, grad_ref.to(reference_points.scalar_type()), grad_logits.to(logits.scalar_type())};
+}
+
+std::tuple<at::Tensor, at::Tensor> multi_camera_gather_cpu(at::TensorList mlvl_feats,
+                                                           const at::Tensor& reference_points,
+                                                           const at::Tensor& lidar2img, at::ArrayRef<double> pc_range,
+                                                           const at::Tensor& image_size, double eps) {
+  check_multi_camera_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps);
+  const std::vector<at::Tensor> feats = contiguous_levels(mlvl_feats);
+  const int64_t batch = feats[0].size(0), cams = feats[0].size(1), channels = feats[0].size(2);
+  const int64_t queries = reference_points.size(1), levels = static_cast<int64_t>(feats.size());
+  at::Tensor sampled = at::empty({batch, queries, cams, levels, channels}, feats[0].options());
+  at::Tensor mask = at::empty({batch, queries, cams}, feats[0].options().dtype(at::kBool));
+  if (mask.numel() == 0) return {sampled, mask};
+  const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, at::Tensor());
+  dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
+    const Problem<acc_t> p(feats, reference_points, lidar2img, at::Tensor(), pc_range, image_size,
+                           camera::WeightMode::kSoftmax, eps);
+    gather_kernel<scalar_t, acc_t>(p, feats, sampled, mask);
+  });
+  return {sampled, mask};
+}
+
+std::tuple<std::vector<at::Tensor>, at::Tensor> multi_camera_gather_backward_cpu(
+    const at::Tensor& grad_sampled_in, at::TensorList mlvl_feats, const at::Tensor& reference_points,
+    const at::Tensor& lidar2img, at::ArrayRef<double> pc_range, const at::Tensor& image_size, double eps) {
+  check_multi_camera_gather_backward(grad_sampled_in, mlvl_feats, reference_points, lidar2img, pc_range, image_size,
+                                     eps);
+  const std::vector<at::Tensor> feats = contiguous_levels(mlvl_feats);
+  const at::Tensor grad_sampled = grad_sampled_in.contiguous();
+  const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, at::Tensor());
+  const auto acc_opts = feats[0].options().dtype(compute);
+  std::vector<at::Tensor> grad_levels;
+  for (const at::Tensor& f : feats) grad_levels.push_back(os_zeros(f.sizes(), acc_opts));
+  at::Tensor grad_ref = at::empty(reference_points.sizes(), acc_opts);
+  dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
+    const Problem<acc_t> p(feats, reference_points, lidar2img, at::Tensor(), pc_range, image_size,
+                           camera::WeightMode::kSoftmax, eps);
+    backward_kernel<scalar_t, acc_t, true>(p, feats, grad_sampled, grad_levels, grad_ref, nullptr);
+  });
+  for (at::Tensor& g : grad_levels) g = g.to(feats[0].scalar_type());
+  return {grad_levels, grad_ref.to(reference_points.scalar_type())};
 }
 
 }  // namespace
@@ -400,6 +498,8 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
 TORCH_LIBRARY_IMPL(livip3d, CPU, m) {
   m.impl("multi_camera_sample", &multi_camera_sample_cpu);
   m.impl("_multi_camera_sample_backward", &multi_camera_sample_backward_cpu);
+  m.impl("multi_camera_gather", &multi_camera_gather_cpu);
+  m.impl("_multi_camera_gather_backward", &multi_camera_gather_backward_cpu);
 }
 
 }  // namespace livip3d

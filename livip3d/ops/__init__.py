@@ -2,6 +2,7 @@
 from .._extension import cuda_available, cuda_compiled
 from .bev_deformable_attention import bev_deformable_attention
 from .hard_voxelize import hard_voxelize, hard_voxelize_static
+from .multi_camera_gather import multi_camera_gather
 from .multi_camera_sample import multi_camera_sample
 from .pillar_encode import pillar_encode
 from .pillar_features import pillar_features
@@ -13,6 +14,7 @@ __all__ = [
     "cuda_compiled",
     "hard_voxelize",
     "hard_voxelize_static",
+    "multi_camera_gather",
     "multi_camera_sample",
     "pillar_encode",
     "pillar_features",

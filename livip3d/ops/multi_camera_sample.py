@@ -105,8 +105,8 @@ def _image_size_tensor(image_size: ImageSize, first) -> torch.Tensor:
     return torch.tensor(values, dtype=torch.float64, device=first.device).reshape(1, 1, 2).expand(batch, cams, 2)
 
 
-def _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps):
-    """The C++ checks (csrc/multi_camera_sample.cpp), for fake tensors."""
+def _check_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps):
+    """The C++ checks both ops share (check_multi_camera_inputs), for fake tensors."""
     if len(mlvl_feats) == 0:
         raise ValueError("mlvl_feats is empty; pass at least one feature level (B, Ncam, C, H_l, W_l)")
     first = mlvl_feats[0]
@@ -128,8 +128,7 @@ def _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size
         if feat.shape[3] < 1 or feat.shape[4] < 1:
             raise ValueError(f"{name} has an empty spatial size (H_l, W_l) = {tuple(feat.shape[3:])}")
     batch, cams = first.shape[0], first.shape[1]
-    levels = len(mlvl_feats)
-    for t, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img"), (logits, "logits")):
+    for t, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img")):
         if not t.dtype.is_floating_point:
             raise TypeError(f"{name} must have a floating-point dtype, got {t.dtype}")
         if t.device != first.device:
@@ -138,16 +137,9 @@ def _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size
     if reference_points.dim() != 3 or reference_points.shape[0] != batch or reference_points.shape[2] != 3:
         raise ValueError(f"reference_points must be (B, Nq, 3) with B = {batch}, "
                          f"got shape {tuple(reference_points.shape)}")
-    queries = reference_points.shape[1]
     if tuple(lidar2img.shape) != (batch, cams, 4, 4):
         raise ValueError(f"lidar2img must be (B, Ncam, 4, 4) = ({batch}, {cams}, 4, 4), "
                          f"got shape {tuple(lidar2img.shape)}")
-    if logits.dim() != 3 or tuple(logits.shape[:2]) != (batch, queries):
-        raise ValueError(f"logits must be (B, Nq, Ncam * L) = ({batch}, {queries}, {cams * levels}), "
-                         f"got shape {tuple(logits.shape)}")
-    if logits.shape[2] != cams * levels:
-        raise ValueError(f"logits' last dim must be Ncam * L = {cams} * {levels} = {cams * levels} "
-                         f"(camera-major, level-minor), got {logits.shape[2]}")
     if len(pc_range) != 6:
         raise ValueError(f"pc_range must have 6 values, got {len(pc_range)}")
     if not all(math.isfinite(v) for v in pc_range):
@@ -163,6 +155,24 @@ def _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size
                          f"got shape {tuple(image_size.shape)}")
     if not (math.isfinite(eps) and eps > 0):
         raise ValueError(f"eps must be a positive finite number, got {eps}")
+
+
+def _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps):
+    """The C++ checks of multi_camera_sample (csrc/multi_camera_sample.cpp), for fake tensors."""
+    _check_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps)
+    first = mlvl_feats[0]
+    batch, cams, levels, queries = first.shape[0], first.shape[1], len(mlvl_feats), reference_points.shape[1]
+    if not logits.dtype.is_floating_point:
+        raise TypeError(f"logits must have a floating-point dtype, got {logits.dtype}")
+    if logits.device != first.device:
+        raise ValueError(f"logits is on {logits.device} but mlvl_feats[0] is on {first.device}; "
+                         "all tensor arguments must be on one device")
+    if logits.dim() != 3 or tuple(logits.shape[:2]) != (batch, queries):
+        raise ValueError(f"logits must be (B, Nq, Ncam * L) = ({batch}, {queries}, {cams * levels}), "
+                         f"got shape {tuple(logits.shape)}")
+    if logits.shape[2] != cams * levels:
+        raise ValueError(f"logits' last dim must be Ncam * L = {cams} * {levels} = {cams * levels} "
+                         f"(camera-major, level-minor), got {logits.shape[2]}")
     if weight_mode not in WEIGHT_MODES:
         raise ValueError(f"weight_mode must be one of {WEIGHT_MODES}, got '{weight_mode}'")
 

@@ -1,0 +1,94 @@
+"""Multi-camera projection with masked bilinear sampling, unweighted (SPEC §4): the per-camera,
+per-level samples that DETR3D's ``feature_sampling`` returns, from the same fused kernels and
+math as `multi_camera_sample`.
+"""
+from __future__ import annotations
+
+import numbers
+from typing import Sequence
+
+import torch
+
+from ._common import float_list, not_differentiable
+from .multi_camera_sample import ImageSize, _check_inputs, _image_size_tensor, _levels
+
+__all__ = ["multi_camera_gather"]
+
+
+def multi_camera_gather(
+    mlvl_feats: Sequence[torch.Tensor],
+    reference_points: torch.Tensor,
+    lidar2img: torch.Tensor,
+    pc_range: Sequence[float] | torch.Tensor,
+    image_size: ImageSize,
+    eps: float = 1e-5,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Projects reference points into every camera and samples every level there, unweighted.
+
+    Projection, validity and sampling are exactly those of `multi_camera_sample` (depth > eps,
+    strictly inside (-1, 1)^2, NaN / inf points invalid; ``F.grid_sample`` bilinear, zero padding,
+    align_corners=False). Invalid (query, camera) pairs are not sampled: their samples are zero.
+
+    Args:
+        mlvl_feats: L levels, each (B, Ncam, C, H_l, W_l), one floating dtype and device.
+        reference_points: (B, Nq, 3), normalized to [0, 1] over `pc_range`.
+        lidar2img: (B, Ncam, 4, 4), LiDAR frame (metres) to homogeneous image pixels.
+        pc_range: (x_min, y_min, z_min, x_max, y_max, z_max) in metres.
+        image_size: (H, W) in pixels, or a tensor (B, Ncam, 2) of (H, W) per camera.
+        eps: depth threshold, in the units of row 2 of `lidar2img`.
+
+    Returns:
+        sampled: (B, Nq, Ncam, L, C) in the levels' dtype (C contiguous); zeros where invalid.
+        mask: (B, Nq, Ncam) bool.
+        Gradients flow to every level and to `reference_points` (zero where invalid);
+        `lidar2img` and `image_size` are treated as constants.
+    """
+    feats = _levels(mlvl_feats)
+    for value, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img")):
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    pc_range = float_list(pc_range, "pc_range", 6)
+    sizes = _image_size_tensor(image_size, feats[0])
+    if isinstance(eps, bool) or not isinstance(eps, numbers.Real):
+        raise ValueError(f"eps must be a positive finite number, got {eps!r}")
+    return torch.ops.livip3d.multi_camera_gather(feats, reference_points, lidar2img, pc_range, sizes, float(eps))
+
+
+@torch.library.register_fake("livip3d::multi_camera_gather")
+def _multi_camera_gather_fake(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps):
+    _check_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps)
+    batch, cams, channels = mlvl_feats[0].shape[:3]
+    queries = reference_points.shape[1]
+    sampled = mlvl_feats[0].new_empty((batch, queries, cams, len(mlvl_feats), channels))
+    mask = mlvl_feats[0].new_empty((batch, queries, cams), dtype=torch.bool)
+    return sampled, mask
+
+
+@torch.library.register_fake("livip3d::_multi_camera_gather_backward")
+def _multi_camera_gather_backward_fake(grad_sampled, mlvl_feats, reference_points, lidar2img, pc_range, image_size,
+                                       eps):
+    _check_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps)
+    return [f.new_empty(f.shape) for f in mlvl_feats], reference_points.new_empty(reference_points.shape)
+
+
+def _setup_context(ctx, inputs, output):
+    mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps = inputs
+    ctx.levels = len(mlvl_feats)
+    ctx.save_for_backward(*mlvl_feats, reference_points, lidar2img, image_size)
+    ctx.args = (pc_range, eps)
+
+
+def _backward(ctx, grad_sampled, grad_mask):
+    saved = ctx.saved_tensors
+    feats, (reference_points, lidar2img, image_size) = list(saved[:ctx.levels]), saved[ctx.levels:]
+    pc_range, eps = ctx.args
+    grad_feats, grad_ref = torch.ops.livip3d._multi_camera_gather_backward(
+        grad_sampled, feats, reference_points, lidar2img, pc_range, image_size, eps)
+    return list(grad_feats), grad_ref, None, None, None, None
+
+
+torch.library.register_autograd("livip3d::multi_camera_gather", _backward, setup_context=_setup_context)
+torch.library.register_autograd(
+    "livip3d::_multi_camera_gather_backward",
+    not_differentiable("multi_camera_gather's backward", "double backward is not implemented"),
+)
