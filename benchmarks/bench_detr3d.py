@@ -143,7 +143,7 @@ def _bench_shape(original: ModuleType, queries: int, device: torch.device, quick
     inputs = _inputs(queries, device, generator)
     theirs, ours = _modules(original, device, generator)
     feats, ref, query, query_pos, metas = (inputs[k] for k in ("feats", "ref", "query", "query_pos", "img_metas"))
-    _, _, mask = compat.feature_sampling([f[..., :1, :1] for f in feats], ref, PC_RANGE, metas)
+    _, _, mask = original.feature_sampling([f[..., :1, :1] for f in feats], ref, PC_RANGE, metas)
     valid_pairs = int(mask.sum())
     context = dict(cloud=f"Nq={queries}")
     info = dict(info=f"Nq={queries}: B=1, {CAMS} cameras, levels {', '.join(f'{h}x{w}' for h, w in LEVEL_SIZES)}, "

@@ -2,10 +2,11 @@
 same outputs and gradients (inputs and every parameter), checkpoints loading both ways, swapping
 DETR3D's modules in a model.
 
-The drop-in runs on `livip3d.ops.multi_camera_sample`. Every comparison runs twice: on the fused
-op ("fused", skipped while the op is not built) and with the op replaced by its pure-torch
-reference ("reference"), which checks the compat layer's own math (the num_points aggregation,
-the metas, the layout) independently of the kernel.
+The drop-in module runs on `livip3d.ops.multi_camera_sample`. Every comparison of the module runs
+twice: on the fused op ("fused", skipped while the op is not built) and with the op replaced by
+its pure-torch reference ("reference"), which checks the compat layer's own math (the num_points
+aggregation, the metas, the layout) independently of the kernel. `feature_sampling` runs on the
+fused gather `livip3d.ops.multi_camera_gather`.
 """
 from __future__ import annotations
 
@@ -150,13 +151,19 @@ def test_feature_sampling_matches_detr3d(dtype, as_tensors, np_rng):
     ref3d_o, sampled_o, mask_o = original.feature_sampling(feats, ref, PC_RANGE, metas)
     batch, queries, cams, levels = ref.shape[0], ref.shape[1], lidar2img.shape[1], len(feats)
     assert sampled.shape == sampled_o.shape == (batch, feats[0].shape[2], queries, cams, 1, levels)
+    assert sampled.dtype == sampled_o.dtype == dtype
     assert mask.shape == mask_o.shape == (batch, 1, queries, cams, 1, 1) and mask.dtype == torch.bool
     assert torch.equal(mask, mask_o)
     assert mask.any() and (~mask).any()
     torch.testing.assert_close(ref3d, ref3d_o, rtol=0, atol=0, equal_nan=True)
     assert ref3d.data_ptr() != ref.data_ptr()  # a copy, as DETR3D's clone
-    torch.testing.assert_close(sampled, sampled_o, **tolerances(dtype), equal_nan=True)
-    assert torch.isnan(sampled).any()  # non-finite points give NaN samples, as in DETR3D
+    # Where the mask holds: DETR3D's samples. Elsewhere ours are 0 and DETR3D's are grid_sample at
+    # the raw projection (NaN for non-finite points): what DETR3D's caller makes of them agrees.
+    valid = mask.expand_as(sampled)
+    torch.testing.assert_close(sampled[valid], sampled_o[valid], **tolerances(dtype))
+    assert not sampled[~valid].any()
+    assert torch.isnan(sampled_o).any() and not torch.isnan(sampled).any()
+    torch.testing.assert_close(sampled * mask, torch.nan_to_num(sampled_o) * mask_o, **tolerances(dtype))
 
 
 def test_feature_sampling_gradients_match_detr3d(np_rng):
@@ -287,7 +294,7 @@ def test_residual_and_no_camera(backend, np_rng):
         with_residual = ours(query, None, feats, residual=residual, **args)
         torch.testing.assert_close(with_residual, plain - query + residual, rtol=1e-12, atol=1e-12)
         # A query seen by no camera gets output_proj(0) = its bias, plus residual and position.
-        _, _, mask = compat.feature_sampling(feats, ref, PC_RANGE, metas)
+        _, _, mask = original.feature_sampling(feats, ref, PC_RANGE, metas)
         unseen = ~mask.reshape(ref.shape[0], ref.shape[1], -1).any(-1)  # (B, Nq)
         assert unseen.any()
         pos = ours.position_encoder(compat.inverse_sigmoid(ref)).permute(1, 0, 2)
@@ -418,7 +425,7 @@ def test_runs_on_the_multi_camera_sample_op_in_sigmoid_mode(monkeypatch, np_rng)
         return reference_op.multi_camera_sample(*args, **kwargs)
 
     monkeypatch.setattr(ops, "multi_camera_sample", spy, raising=False)
-    monkeypatch.setattr(compat, "detr3d_feature_sampling", None)
+    monkeypatch.setattr(ops, "multi_camera_gather", None, raising=False)
     feats, ref, lidar2img = problem(np_rng, batch=2, queries=30, cams=4)
     _, ours = pair(np_rng, torch.float64, num_points=5)
     query, query_pos = queries_for(np_rng, feats, 30, torch.float64)

@@ -43,7 +43,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .. import ops
-from ..reference.multi_camera import detr3d_feature_sampling
 
 __all__ = ["Detr3DCrossAtten", "feature_sampling", "inverse_sigmoid", "swap_cross_attention"]
 
@@ -94,7 +93,8 @@ def feature_sampling(
     pc_range: Sequence[float],
     img_metas: Sequence[Mapping[str, Any]],
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """DETR3D's ``feature_sampling``, same signature and outputs.
+    """DETR3D's ``feature_sampling``, same signature and outputs, on the fused gather
+    `livip3d.ops.multi_camera_gather`.
 
     Args:
         mlvl_feats: L levels (B, Ncam, C, H_l, W_l).
@@ -106,18 +106,20 @@ def feature_sampling(
     Returns:
         reference_points_3d: (B, Nq, 3), a copy of the normalized input points;
         sampled: (B, C, Nq, Ncam, 1, L), ``F.grid_sample`` (bilinear, zeros, align_corners=False)
-            of every level at the projection; NaN where a point is not finite, and the raw sample
-            where the mask is False (DETR3D's callers ``nan_to_num`` it and multiply by the mask);
+            of every level at the projection where the mask is True, and 0 where it is False.
+            DETR3D leaves grid_sample's value at the raw projection there (NaN for a non-finite
+            point), which its callers ``nan_to_num`` and multiply by the mask: the products agree,
+            and so do their gradients;
         mask: (B, 1, Nq, Ncam, 1, 1) bool: depth > 1e-5 and strictly inside (-1, 1)^2.
 
-    Gradients flow to the levels and to the reference points (nothing is detached).
-
-    This materializes the (B, C, Nq, Ncam, 1, L) tensor by definition; `Detr3DCrossAtten` does not
-    need it and runs on the fused op.
+    Gradients flow to the levels and to the reference points (nothing is detached). The output is
+    a permuted view of the gather's (B, Nq, Ncam, L, C) samples (C contiguous), not a copy.
     """
-    # TODO(issue 3): a fused gather (livip3d.ops.multi_camera_gather) does not exist yet; until it
-    # does, this is the pure-torch reference gather, which is DETR3D's math exactly.
-    return detr3d_feature_sampling(mlvl_feats, reference_points, pc_range, img_metas)
+    lidar2img = _lidar2img(img_metas, reference_points)
+    sampled, mask = ops.multi_camera_gather(mlvl_feats, reference_points, lidar2img, pc_range,
+                                            _image_size(img_metas), eps=EPS)
+    sampled = sampled.permute(0, 4, 1, 2, 3).unsqueeze(4)  # (B, C, Nq, Ncam, 1, L)
+    return reference_points.clone(), sampled, mask[:, None, :, :, None, None]
 
 
 # ------------------------------------------------------------------------- cross attention
