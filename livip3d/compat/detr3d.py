@@ -10,7 +10,8 @@ What DETR3D computes per query q (its public ``detr3d_transformer.py``), and how
   every camera with ``img_metas[i]['lidar2img']``, keeps a (query, camera) pair when its depth
   exceeds 1e-5 and its pixel, divided by the size in ``img_metas[0]['img_shape'][0]`` (the first
   camera of the first sample, for all; the unpadded image in DETR3D's pipelines), falls strictly
-  inside (-1, 1)^2, and samples every level with ``F.grid_sample`` defaults.
+  inside (-1, 1)^2, and samples every level with ``F.grid_sample`` defaults. (Its
+  ``nan_to_num`` of the mask is a no-op on a bool tensor: NaN points already fail the tests.)
 * ``Detr3DCrossAtten`` views ``attention_weights(query + query_pos)`` as
   (B, 1, Nq, num_cams, num_points, num_levels) against samples (B, C, Nq, num_cams, 1, num_levels):
   there is ONE reference point per query, and the num_points axis only broadcasts. So the weight
@@ -31,6 +32,9 @@ Differences from DETR3D, all on purpose:
 * ``residual`` is used when given (DETR3D raises UnboundLocalError; its layers pass None);
 * bad arguments (num_cams or num_levels not matching the inputs, no ``img_metas``) raise an error
   that names them;
+* ``feature_sampling`` returns 0 where the mask is False (the fused gather does not sample
+  there; DETR3D returns grid_sample's value at the raw projection, NaN for a non-finite point,
+  which its callers zero with ``nan_to_num`` and the mask);
 * the (B, C, Nq, Ncam, num_points, L) product is never materialized (110 MB at paper shape).
 """
 from __future__ import annotations
