@@ -1,4 +1,5 @@
-// multi_camera_sample on the GPU: one block per (b, q), threads over the channels.
+// multi_camera_sample and multi_camera_gather on the GPU: one block per (b, q), threads over the
+// channels.
 // Each block first projects its query into every camera, computes the entry weights and the
 // bilinear corners of every valid (camera, level) entry into shared memory (once, not per
 // channel); then every thread sums its channels over the valid entries in registers (opmath),
@@ -41,7 +42,8 @@ struct GradLevels {
   grad_t* data[kMaxLevels];
 };
 
-// The small inputs in the computation dtype (contiguous, on the device) and the sizes.
+// The small inputs in the computation dtype (contiguous, on the device) and the sizes; logits is
+// null for multi_camera_gather.
 template <typename acc_t>
 struct Inputs {
   const acc_t *ref, *lidar2img, *logits, *image_size;
@@ -86,7 +88,7 @@ __device__ void setup_query(const Inputs<acc_t>& in, const Levels<scalar_t>& lv,
     s.valid[cam] = s.proj[cam].valid;
   }
   __syncthreads();
-  if (threadIdx.x == 0) {
+  if (threadIdx.x == 0 && in.logits != nullptr) {
     for (int64_t e = 0; e < E; ++e) s.weights[e] = in.logits[bq * E + e];
     camera::entry_weights(s.weights, s.valid, in.cams, in.levels, in.mode);
   }
@@ -124,15 +126,45 @@ __global__ void __launch_bounds__(kMaxThreads)
   }
 }
 
+// multi_camera_gather: every entry's sample, zeros for the invalid cameras; out is
+// (B * Nq, Ncam, L, C).
+template <typename scalar_t, typename acc_t>
+__global__ void __launch_bounds__(kMaxThreads)
+    gather_kernel(Inputs<acc_t> in, Levels<scalar_t> lv, scalar_t* __restrict__ out, bool* __restrict__ mask) {
+  extern __shared__ __align__(16) unsigned char shared_raw[];
+  const int64_t bq = blockIdx.x, b = bq / in.queries;
+  const int64_t E = in.cams * in.levels, C = in.channels;
+  Shared<acc_t> s(shared_raw, in.cams, E);
+  acc_t point[3];
+  bool finite;
+  setup_query(in, lv, b, bq, s, point, &finite);
+  for (int64_t cam = threadIdx.x; cam < in.cams; cam += blockDim.x) mask[bq * in.cams + cam] = s.valid[cam];
+  for (int64_t c = threadIdx.x; c < C; c += blockDim.x) {
+    for (int64_t e = 0; e < E; ++e) {
+      const int64_t cam = e / in.levels, l = e % in.levels;
+      acc_t value = acc_t(0);
+      if (s.valid[cam]) {
+        const int64_t plane = lv.height[l] * lv.width[l];
+        acc_t v[4];
+        camera::corner_values(s.bil[e], lv.data[l] + ((b * in.cams + cam) * C + c) * plane, v);
+        value = camera::interpolate(s.bil[e], v);
+      }
+      out[(bq * E + e) * C + c] = static_cast<scalar_t>(value);
+    }
+  }
+}
+
 template <typename acc_t>
 __device__ inline acc_t warp_sum(acc_t x) {
   for (int offset = 16; offset > 0; offset >>= 1) x += __shfl_down_sync(0xffffffffu, x, offset);
   return x;
 }
 
-template <typename scalar_t, typename acc_t, typename grad_t>
+// The backward of both ops: upstream is grad_out (B, Nq, C) of multi_camera_sample, or (kGather)
+// grad_sampled (B, Nq, Ncam, L, C) of multi_camera_gather (no weights, no logit gradient).
+template <typename scalar_t, typename acc_t, typename grad_t, bool kGather>
 __global__ void __launch_bounds__(kMaxThreads)
-    backward_kernel(Inputs<acc_t> in, Levels<scalar_t> lv, const scalar_t* __restrict__ grad_out,
+    backward_kernel(Inputs<acc_t> in, Levels<scalar_t> lv, const scalar_t* __restrict__ upstream,
                     GradLevels<grad_t> grad_levels, acc_t* __restrict__ grad_ref, acc_t* __restrict__ grad_logits) {
   extern __shared__ __align__(16) unsigned char shared_raw[];
   const int64_t bq = blockIdx.x, b = bq / in.queries;
@@ -150,7 +182,7 @@ __global__ void __launch_bounds__(kMaxThreads)
     for (int64_t l = 0; l < in.levels; ++l) {
       const int64_t e = cam * in.levels + l, plane = lv.height[l] * lv.width[l];
       const Bilinear<acc_t>& bil = s.bil[e];
-      const acc_t alpha = s.weights[e];
+      const acc_t alpha = kGather ? acc_t(1) : s.weights[e];
       acc_t g_alpha = acc_t(0), g_x = acc_t(0), g_y = acc_t(0);
       // Every thread of the block runs the same number of iterations (the shuffles need the full
       // warp); channels past C contribute zero.
@@ -160,8 +192,8 @@ __global__ void __launch_bounds__(kMaxThreads)
         const int64_t offset = ((b * in.cams + cam) * C + c) * plane;
         acc_t v[4], dx, dy;
         camera::corner_values(bil, lv.data[l] + offset, v);
-        const acc_t g = static_cast<acc_t>(grad_out[bq * C + c]);
-        g_alpha += g * camera::interpolate(bil, v);
+        const acc_t g = static_cast<acc_t>(upstream[(kGather ? bq * E + e : bq) * C + c]);
+        if (!kGather) g_alpha += g * camera::interpolate(bil, v);
         camera::interpolate_pixel_grad(bil, v, &dx, &dy);
         const acc_t gs = alpha * g;
         g_x += gs * dx;
@@ -185,7 +217,7 @@ __global__ void __launch_bounds__(kMaxThreads)
   __syncthreads();
   if (threadIdx.x != 0) return;
   // Warps reduced in warp order: the logit and point gradients do not depend on scheduling.
-  acc_t* gl = grad_logits + bq * E;
+  acc_t* gl = kGather ? nullptr : grad_logits + bq * E;
   acc_t grad_point[3] = {acc_t(0), acc_t(0), acc_t(0)};
   for (int64_t cam = 0; cam < in.cams; ++cam) {
     acc_t ggx = acc_t(0), ggy = acc_t(0);
@@ -197,7 +229,7 @@ __global__ void __launch_bounds__(kMaxThreads)
           for (int k = 0; k < 3; ++k) sums[k] += partial[(w * E + e) * 3 + k];
         }
       }
-      gl[e] = sums[0];
+      if (!kGather) gl[e] = sums[0];
       ggx += sums[1];
       ggy += sums[2];
     }
@@ -207,7 +239,7 @@ __global__ void __launch_bounds__(kMaxThreads)
                                grad_point);
     }
   }
-  camera::entry_weights_backward(gl, s.weights, s.valid, in.cams, in.levels, in.mode);
+  if (!kGather) camera::entry_weights_backward(gl, s.weights, s.valid, in.cams, in.levels, in.mode);
   for (int axis = 0; axis < 3; ++axis) grad_ref[bq * 3 + axis] = grad_point[axis] * in.range.extent[axis];
 }
 
@@ -226,11 +258,11 @@ struct Prepared {
     const auto t = c10::CppTypeToScalarType<acc_t>::value;
     ref = reference_points.to(t).contiguous();
     lidar2img = lidar2img_in.to(t).contiguous();
-    logits = logits_in.to(t).contiguous();
+    logits = logits_in.defined() ? logits_in.to(t).contiguous() : at::Tensor();
     image_size = image_size_in.to(t).contiguous();
     in.ref = ref.const_data_ptr<acc_t>();
     in.lidar2img = lidar2img.const_data_ptr<acc_t>();
-    in.logits = logits.const_data_ptr<acc_t>();
+    in.logits = logits.defined() ? logits.const_data_ptr<acc_t>() : nullptr;
     in.image_size = image_size.const_data_ptr<acc_t>();
     for (int axis = 0; axis < 3; ++axis) {
       in.range.extent[axis] = static_cast<acc_t>(pc_range[axis + 3] - pc_range[axis]);
@@ -273,7 +305,7 @@ std::vector<at::Tensor> prepare_levels(at::TensorList mlvl_feats, const at::Tens
                     " levels; the CUDA kernel takes at most ", kMaxLevels);
   check_cuda(reference_points, "reference_points");
   check_cuda(lidar2img, "lidar2img");
-  check_cuda(logits, "logits");
+  if (logits.defined()) check_cuda(logits, "logits");
   check_cuda(image_size, "image_size");
   return feats;
 }
@@ -350,7 +382,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
       const size_t shared = Shared<acc_t>::bytes(cams, entries) + 16 + (threads / 32) * entries * 3 * sizeof(acc_t);
       GradLevels<grad_t> grads{};
       for (size_t l = 0; l < grad_levels.size(); ++l) grads.data[l] = grad_levels[l].mutable_data_ptr<grad_t>();
-      backward_kernel<scalar_t, acc_t, grad_t><<<static_cast<unsigned int>(batch * queries), threads, shared,
+      backward_kernel<scalar_t, acc_t, grad_t, false><<<static_cast<unsigned int>(batch * queries), threads, shared,
                                                  stream>>>(prep.in, levels_of<scalar_t>(feats),
                                                            grad_out.const_data_ptr<scalar_t>(), grads,
                                                            grad_ref.mutable_data_ptr<acc_t>(),
@@ -362,12 +394,81 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
   return {grad_levels, grad_ref.to(reference_points.scalar_type()), grad_logits.to(logits.scalar_type())};
 }
 
+std::tuple<at::Tensor, at::Tensor> multi_camera_gather_cuda(at::TensorList mlvl_feats,
+                                                            const at::Tensor& reference_points,
+                                                            const at::Tensor& lidar2img, at::ArrayRef<double> pc_range,
+                                                            const at::Tensor& image_size, double eps) {
+  check_multi_camera_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps);
+  const c10::cuda::CUDAGuard guard(mlvl_feats[0].device());
+  const std::vector<at::Tensor> feats =
+      prepare_levels(mlvl_feats, reference_points, lidar2img, at::Tensor(), image_size);
+  const int64_t batch = feats[0].size(0), cams = feats[0].size(1), channels = feats[0].size(2);
+  const int64_t queries = reference_points.size(1), levels = static_cast<int64_t>(feats.size());
+  at::Tensor sampled = at::empty({batch, queries, cams, levels, channels}, feats[0].options());
+  at::Tensor mask = at::empty({batch, queries, cams}, feats[0].options().dtype(at::kBool));
+  if (batch * queries == 0) return {sampled, mask};
+  const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, at::Tensor());
+  cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+  dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
+    const Prepared<acc_t> prep(feats, reference_points, lidar2img, at::Tensor(), pc_range, image_size,
+                               camera::WeightMode::kSoftmax, eps);
+    const size_t shared = Shared<acc_t>::bytes(cams, cams * levels);
+    gather_kernel<scalar_t, acc_t><<<static_cast<unsigned int>(batch * queries), threads_for(channels), shared,
+                                     stream>>>(prep.in, levels_of<scalar_t>(feats),
+                                               sampled.mutable_data_ptr<scalar_t>(), mask.mutable_data_ptr<bool>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  return {sampled, mask};
+}
+
+std::tuple<std::vector<at::Tensor>, at::Tensor> multi_camera_gather_backward_cuda(
+    const at::Tensor& grad_sampled_in, at::TensorList mlvl_feats, const at::Tensor& reference_points,
+    const at::Tensor& lidar2img, at::ArrayRef<double> pc_range, const at::Tensor& image_size, double eps) {
+  check_multi_camera_gather_backward(grad_sampled_in, mlvl_feats, reference_points, lidar2img, pc_range, image_size,
+                                     eps);
+  const c10::cuda::CUDAGuard guard(mlvl_feats[0].device());
+  const std::vector<at::Tensor> feats =
+      prepare_levels(mlvl_feats, reference_points, lidar2img, at::Tensor(), image_size);
+  check_cuda(grad_sampled_in, "grad_sampled");
+  const at::Tensor grad_sampled = grad_sampled_in.contiguous();
+  const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, at::Tensor());
+  const at::ScalarType feat_dtype = feats[0].scalar_type();
+  const at::ScalarType grad_dtype = feat_dtype == at::kDouble ? at::kDouble : at::kFloat;
+  std::vector<at::Tensor> grad_levels;
+  for (const at::Tensor& f : feats) grad_levels.push_back(at::zeros(f.sizes(), f.options().dtype(grad_dtype)));
+  at::Tensor grad_ref = at::zeros(reference_points.sizes(), feats[0].options().dtype(compute));
+  const int64_t batch = feats[0].size(0), cams = feats[0].size(1), channels = feats[0].size(2);
+  const int64_t queries = reference_points.size(1);
+  if (batch * queries > 0) {
+    cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+    dispatch(feat_dtype, compute, [&]<typename scalar_t, typename acc_t>() {
+      using grad_t = std::conditional_t<std::is_same_v<scalar_t, double>, double, float>;
+      const Prepared<acc_t> prep(feats, reference_points, lidar2img, at::Tensor(), pc_range, image_size,
+                                 camera::WeightMode::kSoftmax, eps);
+      const int64_t entries = cams * prep.in.levels;
+      const int threads = threads_for(channels);
+      const size_t shared = Shared<acc_t>::bytes(cams, entries) + 16 + (threads / 32) * entries * 3 * sizeof(acc_t);
+      GradLevels<grad_t> grads{};
+      for (size_t l = 0; l < grad_levels.size(); ++l) grads.data[l] = grad_levels[l].mutable_data_ptr<grad_t>();
+      backward_kernel<scalar_t, acc_t, grad_t, true><<<static_cast<unsigned int>(batch * queries), threads, shared,
+                                                       stream>>>(prep.in, levels_of<scalar_t>(feats),
+                                                                 grad_sampled.const_data_ptr<scalar_t>(), grads,
+                                                                 grad_ref.mutable_data_ptr<acc_t>(), nullptr);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  }
+  for (at::Tensor& g : grad_levels) g = g.to(feat_dtype);
+  return {grad_levels, grad_ref.to(reference_points.scalar_type())};
+}
+
 }  // namespace
 }  // namespace cuda
 
 TORCH_LIBRARY_IMPL(livip3d, CUDA, m) {
   m.impl("multi_camera_sample", &cuda::multi_camera_sample_cuda);
   m.impl("_multi_camera_sample_backward", &cuda::multi_camera_sample_backward_cuda);
+  m.impl("multi_camera_gather", &cuda::multi_camera_gather_cuda);
+  m.impl("_multi_camera_gather_backward", &cuda::multi_camera_gather_backward_cuda);
 }
 
 }  // namespace livip3d
