@@ -10,6 +10,7 @@ import numbers
 from typing import Sequence, Union
 
 import torch
+from torch._subclasses.fake_tensor import FakeTensor
 
 from ._common import float_list, not_differentiable
 
@@ -102,7 +103,19 @@ def _image_size_tensor(image_size: ImageSize, first) -> torch.Tensor:
         if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
             raise ValueError(f"image_size must be an (H, W) pair of positive finite numbers, got {image_size!r}")
         values.append(float(value))
-    return torch.tensor(values, dtype=torch.float64, device=first.device).reshape(1, 1, 2).expand(batch, cams, 2)
+    if first.device.type != "cuda" or torch.compiler.is_compiling() or isinstance(first, FakeTensor):
+        pair = torch.tensor(values, dtype=torch.float64, device=first.device)
+    else:
+        # Cached on GPUs: building it from Python numbers is a blocking host-to-device copy per
+        # call (and not allowed while capturing a CUDA graph).
+        key = (values[0], values[1], first.device)
+        pair = _IMAGE_SIZES.get(key)
+        if pair is None:
+            pair = _IMAGE_SIZES[key] = torch.tensor(values, dtype=torch.float64, device=first.device)
+    return pair.reshape(1, 1, 2).expand(batch, cams, 2)
+
+
+_IMAGE_SIZES: dict[tuple, torch.Tensor] = {}
 
 
 def _check_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps):
