@@ -310,6 +310,21 @@ std::vector<at::Tensor> prepare_levels(at::TensorList mlvl_feats, const at::Tens
   return feats;
 }
 
+// Zeroed gradient buffers shaped like the levels, views of one allocation: one memset launch for
+// all levels (the ~190 MB of it is most of the backward's time at paper scale).
+std::vector<at::Tensor> zeroed_like(const std::vector<at::Tensor>& feats, at::ScalarType dtype) {
+  int64_t total = 0;
+  for (const at::Tensor& f : feats) total += f.numel();
+  const at::Tensor flat = at::zeros({total}, feats[0].options().dtype(dtype));
+  std::vector<at::Tensor> out;
+  int64_t start = 0;
+  for (const at::Tensor& f : feats) {
+    out.push_back(flat.narrow(0, start, f.numel()).view(f.sizes()));
+    start += f.numel();
+  }
+  return out;
+}
+
 // Calls fn.template operator()<scalar_t, acc_t>() for the features' dtype and the computation dtype.
 template <typename Fn>
 void dispatch(at::ScalarType feat_dtype, at::ScalarType compute, Fn&& fn) {
@@ -366,10 +381,10 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
   const at::ScalarType feat_dtype = feats[0].scalar_type();
   // atomicAdd targets: float32 for half / bfloat16 (cast at the end), the levels' dtype otherwise.
   const at::ScalarType grad_dtype = feat_dtype == at::kDouble ? at::kDouble : at::kFloat;
-  std::vector<at::Tensor> grad_levels;
-  for (const at::Tensor& f : feats) grad_levels.push_back(at::zeros(f.sizes(), f.options().dtype(grad_dtype)));
-  at::Tensor grad_ref = at::zeros(reference_points.sizes(), feats[0].options().dtype(compute));
-  at::Tensor grad_logits = at::zeros(logits.sizes(), feats[0].options().dtype(compute));
+  std::vector<at::Tensor> grad_levels = zeroed_like(feats, grad_dtype);
+  // Written whole by the kernel.
+  at::Tensor grad_ref = at::empty(reference_points.sizes(), feats[0].options().dtype(compute));
+  at::Tensor grad_logits = at::empty(logits.sizes(), feats[0].options().dtype(compute));
   const int64_t batch = feats[0].size(0), cams = feats[0].size(1), channels = feats[0].size(2);
   const int64_t queries = reference_points.size(1);
   if (batch * queries > 0) {
@@ -434,9 +449,8 @@ std::tuple<std::vector<at::Tensor>, at::Tensor> multi_camera_gather_backward_cud
   const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, at::Tensor());
   const at::ScalarType feat_dtype = feats[0].scalar_type();
   const at::ScalarType grad_dtype = feat_dtype == at::kDouble ? at::kDouble : at::kFloat;
-  std::vector<at::Tensor> grad_levels;
-  for (const at::Tensor& f : feats) grad_levels.push_back(at::zeros(f.sizes(), f.options().dtype(grad_dtype)));
-  at::Tensor grad_ref = at::zeros(reference_points.sizes(), feats[0].options().dtype(compute));
+  std::vector<at::Tensor> grad_levels = zeroed_like(feats, grad_dtype);
+  at::Tensor grad_ref = at::empty(reference_points.sizes(), feats[0].options().dtype(compute));  // written whole
   const int64_t batch = feats[0].size(0), cams = feats[0].size(1), channels = feats[0].size(2);
   const int64_t queries = reference_points.size(1);
   if (batch * queries > 0) {

@@ -10,7 +10,7 @@ from typing import Sequence
 import torch
 
 from ._common import float_list, not_differentiable
-from .multi_camera_sample import ImageSize, _check_inputs, _image_size_tensor, _levels
+from .multi_camera_sample import ImageSize, _check_inputs, _compute_dtype, _image_size_tensor, _levels
 
 __all__ = ["multi_camera_gather"]
 
@@ -48,7 +48,7 @@ def multi_camera_gather(
         if not isinstance(value, torch.Tensor):
             raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
     pc_range = float_list(pc_range, "pc_range", 6)
-    sizes = _image_size_tensor(image_size, feats[0])
+    sizes = _image_size_tensor(image_size, feats[0], _compute_dtype(feats[0], reference_points, lidar2img))
     if isinstance(eps, bool) or not isinstance(eps, numbers.Real):
         raise ValueError(f"eps must be a positive finite number, got {eps!r}")
     return torch.ops.livip3d.multi_camera_gather(feats, reference_points, lidar2img, pc_range, sizes, float(eps))

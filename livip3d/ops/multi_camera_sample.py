@@ -67,7 +67,7 @@ def multi_camera_sample(
         if not isinstance(value, torch.Tensor):
             raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
     pc_range = float_list(pc_range, "pc_range", 6)
-    sizes = _image_size_tensor(image_size, feats[0])
+    sizes = _image_size_tensor(image_size, feats[0], _compute_dtype(feats[0], reference_points, lidar2img, logits))
     if weight_mode not in WEIGHT_MODES:
         raise ValueError(f"weight_mode must be one of {WEIGHT_MODES}, got {weight_mode!r}")
     if isinstance(eps, bool) or not isinstance(eps, numbers.Real):
@@ -88,9 +88,16 @@ def _levels(mlvl_feats) -> list[torch.Tensor]:
     return list(mlvl_feats)
 
 
-def _image_size_tensor(image_size: ImageSize, first) -> torch.Tensor:
-    """image_size as the (B, Ncam, 2) tensor of the schema. An (H, W) pair becomes a float64
-    tensor (exact for any pixel count) expanded over B and Ncam."""
+def _compute_dtype(*tensors) -> torch.dtype:
+    """The kernels' computation dtype (as the reference's): float64 if any input is, else float32."""
+    return torch.float64 if any(isinstance(t, torch.Tensor) and t.dtype == torch.float64 for t in tensors) \
+        else torch.float32
+
+
+def _image_size_tensor(image_size: ImageSize, first, dtype: torch.dtype) -> torch.Tensor:
+    """image_size as the (B, Ncam, 2) tensor of the schema. An (H, W) pair becomes a contiguous
+    tensor of the computation dtype (rounded once from the Python numbers, as the reference
+    rounds them), so that the kernels need no conversion launch."""
     batch, cams = (first.shape[0], first.shape[1]) if isinstance(first, torch.Tensor) and first.dim() == 5 else (1, 1)
     if isinstance(image_size, torch.Tensor):
         if tuple(image_size.shape) == (2,):
@@ -104,15 +111,15 @@ def _image_size_tensor(image_size: ImageSize, first) -> torch.Tensor:
             raise ValueError(f"image_size must be an (H, W) pair of positive finite numbers, got {image_size!r}")
         values.append(float(value))
     if first.device.type != "cuda" or torch.compiler.is_compiling() or isinstance(first, FakeTensor):
-        pair = torch.tensor(values, dtype=torch.float64, device=first.device)
-    else:
-        # Cached on GPUs: building it from Python numbers is a blocking host-to-device copy per
-        # call (and not allowed while capturing a CUDA graph).
-        key = (values[0], values[1], first.device)
-        pair = _IMAGE_SIZES.get(key)
-        if pair is None:
-            pair = _IMAGE_SIZES[key] = torch.tensor(values, dtype=torch.float64, device=first.device)
-    return pair.reshape(1, 1, 2).expand(batch, cams, 2)
+        return torch.tensor(values, dtype=dtype, device=first.device).reshape(1, 1, 2).expand(batch, cams, 2)
+    # Cached on GPUs: building it from Python numbers is a blocking host-to-device copy per call
+    # (and not allowed while capturing a CUDA graph). Read only: nothing writes to it.
+    key = (values[0], values[1], batch, cams, dtype, first.device)
+    sizes = _IMAGE_SIZES.get(key)
+    if sizes is None:
+        pair = torch.tensor(values, dtype=dtype, device=first.device)
+        sizes = _IMAGE_SIZES[key] = pair.reshape(1, 1, 2).expand(batch, cams, 2).contiguous()
+    return sizes
 
 
 _IMAGE_SIZES: dict[tuple, torch.Tensor] = {}
