@@ -92,7 +92,8 @@ def test_matches_detr3d_feature_sampling_where_valid(dtype, np_rng):
     ref[0, 3] = math.nan
     feats = [torch.from_numpy(np_rng.normal(size=(2, 6, 4, h, w))).to(dtype) for h, w in [(29, 50), (15, 25)]]
     sampled, mask = ops.multi_camera_gather(feats, ref, lidar2img, NUSCENES_RANGE, (900, 1600))
-    _, detr3d, detr3d_mask = detr3d_feature_sampling(feats, ref, NUSCENES_RANGE, detr3d_img_metas(lidar2img, (900, 1600)))
+    img_metas = detr3d_img_metas(lidar2img, (900, 1600))
+    _, detr3d, detr3d_mask = detr3d_feature_sampling(feats, ref, NUSCENES_RANGE, img_metas)
     assert torch.equal(mask, detr3d_mask.reshape(2, 50, 6)) and mask.any()
     ours = sampled.permute(0, 4, 1, 2, 3).unsqueeze(4)  # (B, C, Nq, Ncam, 1, L)
     theirs = torch.nan_to_num(detr3d) * detr3d_mask

@@ -288,6 +288,13 @@ Levels<scalar_t> levels_of(const std::vector<at::Tensor>& feats) {
   return lv;
 }
 
+// The set-up lives in the default 48 KiB of shared memory; that covers far more cameras x levels
+// than any rig has (6 x 8 entries take ~10 KiB in float64).
+void check_shared_memory(size_t bytes, int64_t cams, int64_t levels) {
+  TORCH_CHECK_VALUE(bytes <= 48 * 1024, "multi_camera_sample on CUDA: Ncam * L = ", cams, " * ", levels,
+                    " entries need ", bytes, " bytes of shared memory per block, more than the 48 KiB the kernel uses");
+}
+
 int threads_for(int64_t channels) {
   const int64_t rounded = (channels + 31) / 32 * 32;
   return static_cast<int>(std::max<int64_t>(32, std::min<int64_t>(kMaxThreads, rounded)));
@@ -358,6 +365,7 @@ std::tuple<at::Tensor, at::Tensor> multi_camera_sample_cuda(at::TensorList mlvl_
   dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
     const Prepared<acc_t> prep(feats, reference_points, lidar2img, logits, pc_range, image_size, mode, eps);
     const size_t shared = Shared<acc_t>::bytes(cams, cams * prep.in.levels);
+    check_shared_memory(shared, cams, static_cast<int64_t>(feats.size()));
     forward_kernel<scalar_t, acc_t><<<static_cast<unsigned int>(batch * queries), threads_for(channels), shared,
                                       stream>>>(prep.in, levels_of<scalar_t>(feats),
                                                 out.mutable_data_ptr<scalar_t>(), mask.mutable_data_ptr<bool>());
@@ -395,6 +403,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
       const int64_t entries = cams * prep.in.levels;
       const int threads = threads_for(channels);
       const size_t shared = Shared<acc_t>::bytes(cams, entries) + 16 + (threads / 32) * entries * 3 * sizeof(acc_t);
+      check_shared_memory(shared, cams, static_cast<int64_t>(feats.size()));
       GradLevels<grad_t> grads{};
       for (size_t l = 0; l < grad_levels.size(); ++l) grads.data[l] = grad_levels[l].mutable_data_ptr<grad_t>();
       backward_kernel<scalar_t, acc_t, grad_t, false><<<static_cast<unsigned int>(batch * queries), threads, shared,
@@ -428,6 +437,7 @@ std::tuple<at::Tensor, at::Tensor> multi_camera_gather_cuda(at::TensorList mlvl_
     const Prepared<acc_t> prep(feats, reference_points, lidar2img, at::Tensor(), pc_range, image_size,
                                camera::WeightMode::kSoftmax, eps);
     const size_t shared = Shared<acc_t>::bytes(cams, cams * levels);
+    check_shared_memory(shared, cams, static_cast<int64_t>(feats.size()));
     gather_kernel<scalar_t, acc_t><<<static_cast<unsigned int>(batch * queries), threads_for(channels), shared,
                                      stream>>>(prep.in, levels_of<scalar_t>(feats),
                                                sampled.mutable_data_ptr<scalar_t>(), mask.mutable_data_ptr<bool>());
@@ -462,6 +472,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor> multi_camera_gather_backward_cud
       const int64_t entries = cams * prep.in.levels;
       const int threads = threads_for(channels);
       const size_t shared = Shared<acc_t>::bytes(cams, entries) + 16 + (threads / 32) * entries * 3 * sizeof(acc_t);
+      check_shared_memory(shared, cams, static_cast<int64_t>(feats.size()));
       GradLevels<grad_t> grads{};
       for (size_t l = 0; l < grad_levels.size(); ++l) grads.data[l] = grad_levels[l].mutable_data_ptr<grad_t>();
       backward_kernel<scalar_t, acc_t, grad_t, true><<<static_cast<unsigned int>(batch * queries), threads, shared,
