@@ -216,23 +216,9 @@ def _multi_camera_sample_backward_fake(grad_out, mlvl_feats, reference_points, l
             logits.new_empty(logits.shape))
 
 
-def _setup_context(ctx, inputs, output):
-    mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps = inputs
-    ctx.levels = len(mlvl_feats)
-    ctx.save_for_backward(*mlvl_feats, reference_points, lidar2img, logits, image_size)
-    ctx.args = (pc_range, weight_mode, eps)
-
-
-def _backward(ctx, grad_out, grad_mask):
-    saved = ctx.saved_tensors
-    feats, (reference_points, lidar2img, logits, image_size) = list(saved[:ctx.levels]), saved[ctx.levels:]
-    pc_range, weight_mode, eps = ctx.args
-    grad_feats, grad_ref, grad_logits = torch.ops.livip3d._multi_camera_sample_backward(
-        grad_out, feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps)
-    return list(grad_feats), grad_ref, None, grad_logits, None, None, None, None
-
-
-torch.library.register_autograd("livip3d::multi_camera_sample", _backward, setup_context=_setup_context)
+# The autograd of multi_camera_sample is registered in C++ (csrc/multi_camera_sample.cpp): a Python
+# registration would cost more host time per call than the CUDA kernels take. Its backward op
+# refuses to be differentiated again:
 torch.library.register_autograd(
     "livip3d::_multi_camera_sample_backward",
     not_differentiable("multi_camera_sample's backward", "double backward is not implemented"),
