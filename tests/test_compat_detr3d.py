@@ -222,8 +222,11 @@ def test_cross_attention_on_cuda_matches_detr3d(num_points, np_rng):
     theirs, ours = theirs.cuda().eval(), ours.cuda().eval()
     query, query_pos = queries_for(np_rng, feats, 200, torch.float32)
     cuda = lambda t: t.cuda()
+    # On the GPU both modules' float32 sums run in other orders than on the CPU (cuBLAS, grid_sample's
+    # kernel, the fused op's registers): measured on an H200 (2026-12-12), the largest differences were
+    # 3.8e-6 and 5.7e-6 of the output's largest magnitude for 1 and 5 points (the CPU test: 2e-7).
     assert_same_module_results(theirs, ours, cuda(query), cuda(query_pos), [cuda(f) for f in feats], cuda(ref),
-                               img_metas(lidar2img), np_rng, tolerances(torch.float32))
+                               img_metas(lidar2img), np_rng, dict(rtol=2e-5, atol=2e-5))
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
