@@ -1,0 +1,194 @@
+"""Backbones and necks: the LiDAR BEV backbone + neck of SPEC §3 and the image backbone + FPN.
+
+All modules are plain convolutions, BatchNorm and ReLU, so they run unchanged on
+``torch.channels_last`` inputs (nothing reshapes or views the feature maps).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["BEVBackbone", "BEVNeck", "FPN", "SmallImageBackbone", "ResNet50Backbone", "ImageEncoder",
+           "build_image_backbone"]
+
+
+def _conv_bn_relu(in_channels: int, out_channels: int, stride: int, eps: float = 1e-3) -> list[nn.Module]:
+    return [nn.Conv2d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
+            nn.BatchNorm2d(out_channels, eps=eps, momentum=0.01), nn.ReLU(inplace=True)]
+
+
+class BEVBackbone(nn.Module):
+    """SECOND-style BEV backbone (SPEC §3): stages of 3x3 conv (no bias) + BN(eps 1e-3) + ReLU.
+
+    Stage i starts with one conv of stride ``strides[i]`` to ``out_channels[i]`` and adds
+    ``blocks[i]`` stride-1 convs (mmdet3d's ``layer_nums`` meaning).
+
+    Input: (B, in_channels, H, W) pillar canvas. Output: a list of the stage outputs, stage i of
+    shape (B, out_channels[i], H / prod(strides[:i+1]), W / ...).
+    """
+
+    def __init__(self, in_channels: int = 64, out_channels: Sequence[int] = (64, 128, 256),
+                 blocks: Sequence[int] = (2, 4, 4), strides: Sequence[int] = (2, 2, 2)) -> None:
+        super().__init__()
+        if not len(out_channels) == len(blocks) == len(strides):
+            raise ValueError(f"out_channels, blocks and strides must have one entry per stage, got "
+                             f"{tuple(out_channels)}, {tuple(blocks)}, {tuple(strides)}")
+        stages = []
+        previous = in_channels
+        for width, count, stride in zip(out_channels, blocks, strides):
+            layers = _conv_bn_relu(previous, width, stride)
+            for _ in range(count):
+                layers += _conv_bn_relu(width, width, 1)
+            stages.append(nn.Sequential(*layers))
+            previous = width
+        self.stages = nn.ModuleList(stages)
+        self.out_channels = tuple(out_channels)
+
+    def forward(self, canvas: torch.Tensor) -> list[torch.Tensor]:
+        outputs = []
+        x = canvas
+        for stage in self.stages:
+            x = stage(x)
+            outputs.append(x)
+        return outputs
+
+
+class BEVNeck(nn.Module):
+    """SECOND FPN neck (SPEC §3): per stage a ConvTranspose2d (kernel = stride, no bias) + BN + ReLU
+    to a common resolution, concatenated along channels.
+
+    Input: the `BEVBackbone` outputs. Output: (B, sum(out_channels), H', W'), H' = the first stage's
+    height times ``upsample_strides[0]`` (paper: 256 channels at 256 x 256, 0.4 m cells).
+    """
+
+    def __init__(self, in_channels: Sequence[int] = (64, 128, 256), out_channels: Sequence[int] = (64, 96, 96),
+                 upsample_strides: Sequence[int] = (1, 2, 4)) -> None:
+        super().__init__()
+        if not len(in_channels) == len(out_channels) == len(upsample_strides):
+            raise ValueError("in_channels, out_channels and upsample_strides must have one entry per stage")
+        self.blocks = nn.ModuleList(
+            nn.Sequential(nn.ConvTranspose2d(cin, cout, stride, stride=stride, bias=False),
+                          nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01), nn.ReLU(inplace=True))
+            for cin, cout, stride in zip(in_channels, out_channels, upsample_strides))
+        self.out_channels = sum(out_channels)
+
+    def forward(self, features: Sequence[torch.Tensor]) -> torch.Tensor:
+        return torch.cat([block(x) for block, x in zip(self.blocks, features)], dim=1)
+
+
+class FPN(nn.Module):
+    """Feature pyramid: 1x1 laterals, top-down nearest upsampling and add, 3x3 output convs, and
+    extra levels by stride-2 3x3 convs on the last output (mmdet ``add_extra_convs='on_output'``).
+
+    Input: C_i maps (N, in_channels[i], H_i, W_i), finest first. Output: ``num_outs`` maps
+    (N, out_channels, H_l, W_l), finest first.
+    """
+
+    def __init__(self, in_channels: Sequence[int], out_channels: int = 256, num_outs: int = 4) -> None:
+        super().__init__()
+        if num_outs < len(in_channels):
+            raise ValueError(f"num_outs = {num_outs} is fewer than the {len(in_channels)} input levels")
+        self.laterals = nn.ModuleList(nn.Conv2d(c, out_channels, 1) for c in in_channels)
+        self.outputs = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in in_channels)
+        self.extras = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, stride=2, padding=1)
+                                    for _ in range(num_outs - len(in_channels)))
+
+    def forward(self, features: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        laterals = [conv(x) for conv, x in zip(self.laterals, features)]
+        for i in range(len(laterals) - 1, 0, -1):
+            laterals[i - 1] = laterals[i - 1] + F.interpolate(laterals[i], size=laterals[i - 1].shape[-2:],
+                                                              mode="nearest")
+        outs = [conv(x) for conv, x in zip(self.outputs, laterals)]
+        for i, conv in enumerate(self.extras):
+            outs.append(conv(outs[-1] if i == 0 else F.relu(outs[-1])))
+        return outs
+
+
+class SmallImageBackbone(nn.Module):
+    """A small CNN for CPU runs: a stride-4 stem, then stages at strides 8, 16, 32 (widths
+    ``widths``), each conv-BN-ReLU twice. Output: 3 maps at strides 8/16/32, finest first."""
+
+    def __init__(self, widths: Sequence[int] = (32, 64, 128), stem: int = 16) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(*_conv_bn_relu(3, stem, 2, 1e-5), *_conv_bn_relu(stem, stem, 2, 1e-5))
+        stages, previous = [], stem
+        for width in widths:
+            stages.append(nn.Sequential(*_conv_bn_relu(previous, width, 2, 1e-5), *_conv_bn_relu(width, width, 1, 1e-5)))
+            previous = width
+        self.stages = nn.ModuleList(stages)
+        self.out_channels = tuple(widths)
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        x = self.stem(images)
+        outs = []
+        for stage in self.stages:
+            x = stage(x)
+            outs.append(x)
+        return outs
+
+
+class ResNet50Backbone(nn.Module):
+    """torchvision's ResNet-50 (random init, no weights downloaded), C3..C5 at strides 8/16/32
+    with 512/1024/2048 channels. Needs torchvision (an optional dependency)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        try:
+            import torchvision
+        except ImportError as error:  # optional extra
+            raise ImportError("the resnet50 image backbone needs torchvision; install it or use 'small'") from error
+        net = torchvision.models.resnet50(weights=None)
+        self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1)
+        self.stages = nn.ModuleList([net.layer2, net.layer3, net.layer4])
+        self.out_channels = (512, 1024, 2048)
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        x = self.stem(images)
+        outs = []
+        for stage in self.stages:
+            x = stage(x)
+            outs.append(x)
+        return outs
+
+
+def build_image_backbone(name: str, **kwargs) -> nn.Module:
+    """"small" (`SmallImageBackbone`, kwargs passed on) or "resnet50" (`ResNet50Backbone`)."""
+    if name == "small":
+        return SmallImageBackbone(**kwargs)
+    if name == "resnet50":
+        return ResNet50Backbone()
+    raise ValueError(f"image backbone must be 'small' or 'resnet50', got {name!r}")
+
+
+class ImageEncoder(nn.Module):
+    """Multi-camera image features: backbone + FPN, L levels at strides 8/16/32/64.
+
+    Input: (B, Ncam, 3, H, W) images in [0, 1]; they are normalized per channel and zero padded at
+    the bottom/right to a multiple of ``pad_divisor`` (paper: 900 -> 928). Output: L tensors
+    (B, Ncam, C, H_l, W_l) (paper: 116x200, 58x100, 29x50, 15x25 with C = 256), and the padded
+    (H, W).
+    """
+
+    def __init__(self, backbone: str = "small", out_channels: int = 256, num_levels: int = 4,
+                 pad_divisor: int = 32, **backbone_kwargs) -> None:
+        super().__init__()
+        self.backbone = build_image_backbone(backbone, **backbone_kwargs)
+        self.neck = FPN(self.backbone.out_channels, out_channels, num_levels)
+        self.pad_divisor = pad_divisor
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> tuple[list[torch.Tensor], tuple[int, int]]:
+        if images.dim() != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be (B, Ncam, 3, H, W), got shape {tuple(images.shape)}")
+        batch, cams, _, height, width = images.shape
+        x = (images.reshape(batch * cams, 3, height, width) - self.mean.to(images.dtype)) / self.std.to(images.dtype)
+        pad_h = -height % self.pad_divisor
+        pad_w = -width % self.pad_divisor
+        if pad_h or pad_w:
+            x = F.pad(x, (0, pad_w, 0, pad_h))
+        levels = self.neck(self.backbone(x))
+        return [lvl.reshape(batch, cams, *lvl.shape[1:]) for lvl in levels], (height + pad_h, width + pad_w)

@@ -1,0 +1,201 @@
+"""Tracking by queries (ViP3D / MOTR, SPEC §6): learned detection queries plus the queries of the
+active tracks, a per-track FIFO memory bank with temporal attention to each track's own history,
+and the birth / death rules.
+
+The state between frames is a `TrackState` (one sample; the model runs batch 1 per clip).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Sequence
+
+import torch
+from torch import nn
+
+__all__ = ["TrackState", "TemporalMemoryAttention", "Tracker", "propagate_reference_points"]
+
+
+@dataclass
+class TrackState:
+    """The active tracks of one sample. T = number of tracks, M = memory length.
+
+    Attributes:
+        query, query_pos: (T, E) the query and positional embedding each track brings to the next frame.
+        reference_points: (T, 3) in [0, 1] over the point-cloud range, already moved into the next
+            frame (see `propagate_reference_points`).
+        track_ids: (T,) int64, unique within a clip.
+        misses: (T,) int64, consecutive frames with a score below the death threshold.
+        memory: (T, M, E) past output embeddings, oldest first; memory_valid: (T, M) bool.
+        gt_ids: (T,) int64, the ground-truth track id a track is assigned to in training (-1: none).
+        next_id: the id the next new track gets.
+    """
+
+    query: torch.Tensor
+    query_pos: torch.Tensor
+    reference_points: torch.Tensor
+    track_ids: torch.Tensor
+    misses: torch.Tensor
+    memory: torch.Tensor
+    memory_valid: torch.Tensor
+    gt_ids: torch.Tensor
+    next_id: int = 0
+
+    @staticmethod
+    def empty(embed_dims: int, memory_length: int, device=None, dtype=torch.float32) -> "TrackState":
+        """No tracks."""
+        z = torch.zeros(0, embed_dims, device=device, dtype=dtype)
+        ids = torch.zeros(0, dtype=torch.int64, device=device)
+        return TrackState(z, z.clone(), torch.zeros(0, 3, device=device, dtype=dtype), ids, ids.clone(),
+                          torch.zeros(0, memory_length, embed_dims, device=device, dtype=dtype),
+                          torch.zeros(0, memory_length, dtype=torch.bool, device=device), ids.clone())
+
+    def __len__(self) -> int:
+        return int(self.track_ids.shape[0])
+
+    def select(self, keep: torch.Tensor) -> "TrackState":
+        """The tracks where `keep` (T,) bool is True (or the given indices)."""
+        return replace(self, query=self.query[keep], query_pos=self.query_pos[keep],
+                       reference_points=self.reference_points[keep], track_ids=self.track_ids[keep],
+                       misses=self.misses[keep], memory=self.memory[keep], memory_valid=self.memory_valid[keep],
+                       gt_ids=self.gt_ids[keep])
+
+
+def propagate_reference_points(reference_points: torch.Tensor, velocity: torch.Tensor, dt: float,
+                               pose_from: torch.Tensor, pose_to: torch.Tensor,
+                               pc_range: Sequence[float]) -> torch.Tensor:
+    """Moves reference points into the next frame: constant velocity for `dt` seconds, then the
+    ego motion from the LiDAR frame of `pose_from` to that of `pose_to`.
+
+    Args:
+        reference_points: (T, 3) in [0, 1] over pc_range; velocity: (T, 2) m/s in the old frame.
+        pose_from, pose_to: (4, 4) LiDAR-to-global poses of the two frames.
+    Returns: (T, 3) in [0, 1] (clamped), same dtype.
+    """
+    low = reference_points.new_tensor(pc_range[:3])
+    extent = reference_points.new_tensor(pc_range[3:]) - low
+    xyz = reference_points * extent + low
+    xyz = torch.cat([xyz[:, :2] + velocity * dt, xyz[:, 2:]], dim=-1)
+    transform = (torch.linalg.inv(pose_to.double()) @ pose_from.double()).to(xyz.dtype)
+    moved = xyz @ transform[:3, :3].T + transform[:3, 3]
+    return ((moved - low) / extent).clamp(0, 1)
+
+
+class TemporalMemoryAttention(nn.Module):
+    """Each query attends to its own past embeddings only (never to other tracks):
+    MHA (Hh heads) with the query as the single target and its M memory slots as keys/values ->
+    residual + LN -> FFN -> residual + LN. Queries with an empty memory pass through unchanged.
+
+    Forward: embedding (T, E), memory (T, M, E), memory_valid (T, M) bool. Returns (T, E).
+    """
+
+    def __init__(self, embed_dims: int, num_heads: int = 8, ffn_dims: int = 512, dropout: float = 0.1) -> None:
+        super().__init__()
+        self.attention = nn.MultiheadAttention(embed_dims, num_heads, dropout=dropout, batch_first=True)
+        self.norm1 = nn.LayerNorm(embed_dims)
+        self.ffn = nn.Sequential(nn.Linear(embed_dims, ffn_dims), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                 nn.Linear(ffn_dims, embed_dims))
+        self.norm2 = nn.LayerNorm(embed_dims)
+
+    def forward(self, embedding: torch.Tensor, memory: torch.Tensor, memory_valid: torch.Tensor) -> torch.Tensor:
+        has_memory = memory_valid.any(dim=1)
+        if not bool(has_memory.any()):
+            return embedding
+        rows = has_memory.nonzero().squeeze(1)
+        target = embedding[rows][:, None]  # (T', 1, E): batch = track, so no attention across tracks
+        attended = self.attention(target, memory[rows], memory[rows], key_padding_mask=~memory_valid[rows],
+                                  need_weights=False)[0]
+        x = self.norm1(target + attended)
+        x = self.norm2(x + self.ffn(x)).squeeze(1)
+        return embedding.index_put((rows,), x)
+
+
+class Tracker(nn.Module):
+    """Learned queries, the track memory and the track life cycle.
+
+    Args:
+        embed_dims: E; num_queries: learned detection queries (paper 300).
+        memory_length: FIFO length of the memory bank (4).
+        birth_score: a learned query becomes a track at score >= 0.4 (inference).
+        death_score, max_misses: a track with score < 0.35 for 5 consecutive frames is dropped.
+
+    In training the life cycle follows the ground truth instead (MOTR): a learned query matched to
+    a ground-truth agent becomes a track assigned to it, a track keeps its assignment while its
+    agent is annotated and is dropped when it is not.
+    """
+
+    def __init__(self, embed_dims: int = 256, num_queries: int = 300, memory_length: int = 4, num_heads: int = 8,
+                 ffn_dims: int = 512, dropout: float = 0.1, birth_score: float = 0.4, death_score: float = 0.35,
+                 max_misses: int = 5) -> None:
+        super().__init__()
+        self.embed_dims, self.num_queries, self.memory_length = embed_dims, num_queries, memory_length
+        self.birth_score, self.death_score, self.max_misses = birth_score, death_score, max_misses
+        self.query_embedding = nn.Embedding(num_queries, 2 * embed_dims)
+        self.reference_points = nn.Linear(embed_dims, 3)
+        self.memory_attention = TemporalMemoryAttention(embed_dims, num_heads, ffn_dims, dropout)
+        # MOTR's query update: the output embedding becomes the next frame's query
+        self.query_update = nn.Sequential(nn.Linear(embed_dims, ffn_dims), nn.ReLU(inplace=True),
+                                          nn.Linear(ffn_dims, embed_dims))
+        self.query_norm = nn.LayerNorm(embed_dims)
+
+    def empty_state(self, device=None, dtype=torch.float32) -> TrackState:
+        return TrackState.empty(self.embed_dims, self.memory_length, device, dtype)
+
+    def queries(self, state: TrackState) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The decoder input: tracks first, then the learned queries.
+
+        Returns query, query_pos (Nq, 1, E) and reference_points (1, Nq, 3), Nq = T + num_queries."""
+        pos, feature = self.query_embedding.weight.split(self.embed_dims, dim=1)
+        reference = torch.sigmoid(self.reference_points(pos))
+        query = torch.cat([state.query.to(feature.dtype), feature])
+        query_pos = torch.cat([state.query_pos.to(pos.dtype), pos])
+        reference = torch.cat([state.reference_points.to(reference.dtype), reference])
+        return query[:, None], query_pos[:, None], reference[None]
+
+    def memory_of_queries(self, state: TrackState, num_query: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Nq, M, E) memory and (Nq, M) validity of all decoder queries (learned ones: empty)."""
+        extra = num_query - len(state)
+        memory = torch.cat([state.memory, state.memory.new_zeros(extra, *state.memory.shape[1:])])
+        valid = torch.cat([state.memory_valid, state.memory_valid.new_zeros(extra, self.memory_length)])
+        return memory, valid
+
+    def update(self, state: TrackState, embedding: torch.Tensor, query_pos: torch.Tensor,
+               next_reference_points: torch.Tensor, scores: torch.Tensor,
+               assigned_gt_ids: torch.Tensor | None = None) -> tuple[TrackState, torch.Tensor]:
+        """The tracks after one frame, and each query's track id.
+
+        Args:
+            state: the tracks that entered the frame (their queries are the first T decoder queries).
+            embedding: (Nq, E) output embeddings (after the memory attention).
+            query_pos: (Nq, E) the queries' positional embeddings.
+            next_reference_points: (Nq, 3) the refined reference points moved into the next frame.
+            scores: (Nq,) detection confidences.
+            assigned_gt_ids: training only, (Nq,) the ground-truth track id each query is matched to
+                in this frame (-1: none). None: inference rules (score thresholds).
+        Returns:
+            the next `TrackState`, and (Nq,) int64 track ids (-1 for queries that are not tracks).
+        """
+        num_tracks, num_query = len(state), embedding.shape[0]
+        is_track = torch.arange(num_query, device=embedding.device) < num_tracks
+        misses = torch.cat([state.misses, state.misses.new_zeros(num_query - num_tracks)])
+        if assigned_gt_ids is None:
+            low = scores < self.death_score
+            misses = torch.where(low, misses + 1, torch.zeros_like(misses))
+            keep = torch.where(is_track, misses < self.max_misses, scores >= self.birth_score)
+            gt_ids = torch.full((num_query,), -1, dtype=torch.int64, device=embedding.device)
+        else:
+            keep = assigned_gt_ids >= 0
+            misses = torch.zeros_like(misses)
+            gt_ids = assigned_gt_ids
+        ids = torch.full((num_query,), -1, dtype=torch.int64, device=embedding.device)
+        ids[:num_tracks] = state.track_ids
+        born = keep & ~is_track
+        num_born = int(born.sum())
+        ids[born] = torch.arange(state.next_id, state.next_id + num_born, device=ids.device)
+        ids = torch.where(keep, ids, torch.full_like(ids, -1))
+        memory, valid = self.memory_of_queries(state, num_query)
+        memory = torch.cat([memory[:, 1:], embedding[:, None]], dim=1)
+        valid = torch.cat([valid[:, 1:], valid.new_ones(num_query, 1)], dim=1)
+        next_query = self.query_norm(embedding + self.query_update(embedding))
+        full = TrackState(next_query, query_pos, next_reference_points, ids, misses, memory, valid, gt_ids,
+                          state.next_id + num_born)
+        return full.select(keep), ids

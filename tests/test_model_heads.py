@@ -1,0 +1,103 @@
+"""Decoder, tracking and prediction modules on tiny shapes."""
+import math
+
+import torch
+
+from livip3d.models.decoder import Decoder, decode_boxes, encode_boxes
+from livip3d.models.prediction import MapFreeInteraction, TrajectoryDecoder
+from livip3d.models.qgdf import QGDF
+from livip3d.models.tracking import TemporalMemoryAttention, Tracker, propagate_reference_points
+
+PC_RANGE = (-10.0, -10.0, -3.0, 10.0, 10.0, 3.0)
+
+
+def test_box_code_round_trip():
+    boxes = torch.tensor([[1.0, -2.0, 0.5, 1.8, 4.5, 1.6, 0.7, 3.0, -1.0], [-9.0, 9.0, -2.0, 0.6, 0.7, 1.7, -3.0, 0, 0]])
+    torch.testing.assert_close(decode_boxes(encode_boxes(boxes, PC_RANGE), PC_RANGE), boxes, rtol=1e-5, atol=1e-5)
+
+
+def test_decoder_refines_and_outputs_per_layer():
+    torch.manual_seed(0)
+    qgdf = QGDF(32, num_cameras=2, num_levels=1, pc_range=PC_RANGE, num_heads=4, dropout=0.0)
+    decoder = Decoder(qgdf, num_layers=3, num_heads=4, ffn_dims=64, dropout=0.0)
+    query, pos = torch.randn(5, 1, 32), torch.randn(5, 1, 32)
+    ref = torch.rand(1, 5, 3)
+    out = decoder(query, pos, ref, dict(bev=torch.randn(1, 32, 8, 8)))
+    assert out["cls_logits"].shape == (3, 1, 5, 7) and out["box_code"].shape == (3, 1, 5, 10)
+    assert out["gates"].shape == (3, 1, 5, 2) and out["hidden"].shape == (3, 1, 5, 32)
+    assert not out["reference_points"].requires_grad
+    torch.testing.assert_close(out["reference_points"], out["box_code"][-1][..., [0, 1, 4]].detach())
+    assert decoder.layers[1].cross_attn is not decoder.layers[0].cross_attn
+    out["box_code"].sum().backward()
+    assert decoder.reg_branches[0][0].weight.grad is not None
+
+
+def test_memory_attention_sees_only_own_history():
+    torch.manual_seed(0)
+    attention = TemporalMemoryAttention(16, 4, 32, dropout=0.0).eval()
+    embedding = torch.randn(3, 16)
+    memory = torch.randn(3, 4, 16)
+    valid = torch.tensor([[False, False, True, True], [False] * 4, [True] * 4])
+    out = attention(embedding, memory, valid)
+    torch.testing.assert_close(out[1], embedding[1])  # no history: unchanged
+    changed = memory.clone()
+    changed[2] += 5.0  # another track's history
+    changed[0, 0] += 5.0  # a masked slot of its own
+    out2 = attention(embedding, changed, valid)
+    torch.testing.assert_close(out2[0], out[0])
+
+
+def test_tracker_birth_death_and_fifo():
+    torch.manual_seed(0)
+    tracker = Tracker(16, num_queries=4, memory_length=2, num_heads=4, ffn_dims=32, max_misses=2)
+    state = tracker.empty_state()
+    query, pos, ref = tracker.queries(state)
+    assert query.shape == (4, 1, 16) and ref.shape == (1, 4, 3)
+    emb, ref2 = torch.randn(4, 16), torch.rand(4, 3)
+    state, ids = tracker.update(state, emb, pos[:, 0], ref2, torch.tensor([0.9, 0.1, 0.45, 0.3]))
+    assert ids.tolist() == [0, -1, 1, -1] and len(state) == 2 and state.next_id == 2
+    assert state.memory_valid.tolist() == [[False, True], [False, True]]
+    # two frames with low scores kill track 0 (max_misses = 2); track 1 stays
+    for frame in range(2):
+        query, pos, _ = tracker.queries(state)
+        scores = torch.tensor([0.1, 0.9, 0.0, 0.0, 0.0, 0.0])
+        state, ids = tracker.update(state, torch.randn(6, 16), pos[:, 0], torch.rand(6, 3), scores)
+        if frame == 0:
+            assert ids[:2].tolist() == [0, 1] and state.memory_valid.all()
+    assert state.track_ids.tolist() == [1]
+
+
+def test_tracker_training_follows_assignment():
+    tracker = Tracker(16, num_queries=3, memory_length=4, num_heads=4, ffn_dims=32)
+    state = tracker.empty_state()
+    _, pos, _ = tracker.queries(state)
+    state, ids = tracker.update(state, torch.randn(3, 16), pos[:, 0], torch.rand(3, 3), torch.zeros(3),
+                                assigned_gt_ids=torch.tensor([-1, 7, 4]))
+    assert state.gt_ids.tolist() == [7, 4] and ids.tolist() == [-1, 0, 1]
+
+
+def test_propagate_reference_points_ego_motion():
+    ref = torch.tensor([[0.5, 0.5, 0.5]])
+    pose_from = torch.eye(4, dtype=torch.float64)
+    pose_to = torch.eye(4, dtype=torch.float64)
+    pose_to[0, 3] = 2.0  # ego moved 2 m forward: a static point is 2 m closer
+    moved = propagate_reference_points(ref, torch.tensor([[1.0, 0.0]]), 0.5, pose_from, pose_to, PC_RANGE)
+    torch.testing.assert_close(moved, torch.tensor([[0.5 + (0.5 - 2.0) / 20, 0.5, 0.5]]))
+
+
+def test_prediction_shapes_and_mask():
+    torch.manual_seed(0)
+    interaction = MapFreeInteraction(16, 4, 32, 0.0, max_history=4).eval()
+    decoder = TrajectoryDecoder(16, 6, 12)
+    current, history = torch.randn(3, 16), torch.randn(3, 4, 16)
+    valid = torch.tensor([[False, False, True, True], [False] * 4, [True] * 4])
+    features = interaction(current, history, valid)
+    assert features.shape == (3, 16)
+    trajectories, logits = decoder(features)
+    assert trajectories.shape == (3, 6, 12, 2) and logits.shape == (3, 6)
+    changed = history.clone()
+    changed[1] += 3.0  # masked everywhere for agent 1
+    changed[0, :2] += 3.0
+    torch.testing.assert_close(interaction(current, changed, valid), features)
+    assert interaction(torch.zeros(0, 16), torch.zeros(0, 4, 16), torch.zeros(0, 4, dtype=torch.bool)).shape == (0, 16)
+    assert math.isfinite(float(trajectories.detach().sum()))

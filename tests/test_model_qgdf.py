@@ -1,0 +1,123 @@
+"""QGDF: shapes, gradients to every parameter, ablations, absent modalities, backends agree."""
+import pytest
+import torch
+
+from livip3d.models.qgdf import QGDF, GateSchedule
+
+PC_RANGE = (-10.0, -10.0, -3.0, 10.0, 10.0, 3.0)
+IMAGE_SIZE = (32, 48)
+
+
+def camera_rig(batch: int) -> torch.Tensor:
+    """(B, 2, 4, 4): a forward- and a backward-looking pinhole camera, f = 24 px."""
+    intrinsics = torch.tensor([[24.0, 0, 24.0, 0], [0, 24.0, 16.0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    forward = torch.tensor([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+    backward = torch.tensor([[0.0, 1, 0, 0], [0, 0, -1, 0], [-1, 0, 0, 0], [0, 0, 0, 1]])
+    return torch.stack([intrinsics @ forward, intrinsics @ backward]).expand(batch, 2, 4, 4).clone()
+
+
+def inputs(batch=2, num_query=7, embed=32, dtype=torch.float32, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    levels = [torch.randn(batch, 2, embed, h, w, generator=gen, dtype=dtype) for h, w in ((8, 12), (4, 6))]
+    return dict(
+        query=torch.randn(num_query, batch, embed, generator=gen, dtype=dtype),
+        query_pos=torch.randn(num_query, batch, embed, generator=gen, dtype=dtype),
+        reference_points=torch.rand(batch, num_query, 3, generator=gen, dtype=dtype),
+        mlvl_feats=levels, lidar2img=camera_rig(batch).to(dtype), image_size=IMAGE_SIZE,
+        bev=torch.randn(batch, embed, 10, 12, generator=gen, dtype=dtype))
+
+
+def make(embed=32, **kwargs):
+    torch.manual_seed(1)
+    return QGDF(embed, num_cameras=2, num_levels=2, pc_range=PC_RANGE, num_heads=4, dropout=0.0, **kwargs)
+
+
+def test_shapes_and_gate_range():
+    module = make()
+    out, gates = module(**inputs())
+    assert out.shape == (7, 2, 32) and gates.shape == (2, 7, 2)
+    torch.testing.assert_close(gates.sum(-1), torch.ones(2, 7))
+    assert (gates >= 0.1 - 1e-6).all() and (gates <= 0.9 + 1e-6).all()
+
+
+def test_gradients_reach_every_parameter():
+    module = make()
+    for p in module.parameters():  # leave the zero initialisation, which blocks nothing but is a special point
+        torch.nn.init.normal_(p, std=0.1) if p.dim() > 1 else None
+    args = inputs()
+    out, gates = module(**args)
+    (out.square().sum() + gates[..., 1].sum()).backward()
+    missing = [name for name, p in module.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert not missing, missing
+
+
+def test_no_gating_is_equal_weights():
+    out, gates = make(use_gating=False)(**inputs())
+    assert torch.equal(gates, torch.full_like(gates, 0.5))
+
+
+def test_no_offsets_is_centre_only():
+    module = make(use_offsets=False)
+    args = inputs()
+    out, _ = module(**args)
+    with torch.no_grad():
+        module.offsets.weight.normal_()
+        module.offsets.bias.normal_()
+        module.attention_fc1.weight.normal_()
+    out2, _ = module(**args)
+    torch.testing.assert_close(out2, out)
+    full = make()
+    full.load_state_dict(module.state_dict())
+    assert not torch.allclose(full(**args)[0], out)
+
+
+def test_absent_modalities_are_zero_features():
+    module = make()
+    args = inputs()
+    q = (args["query"] + args["query_pos"]).transpose(0, 1)
+    assert torch.equal(module.image_feature(q, args["reference_points"], None, None, None), torch.zeros_like(q))
+    assert torch.equal(module.lidar_feature(q, args["reference_points"], None), torch.zeros_like(q))
+    no_lidar, _ = module(**{**args, "bev": None})
+    no_camera, _ = module(**{**args, "mlvl_feats": None, "lidar2img": None})
+    neither, _ = module(**{**args, "bev": None, "mlvl_feats": None, "lidar2img": None})
+    assert no_lidar.shape == no_camera.shape == neither.shape == (7, 2, 32)
+    assert torch.isfinite(neither).all()
+
+
+def test_bad_calibration_is_a_clear_error():
+    args = inputs()
+    with pytest.raises(ValueError, match="lidar2img"):
+        make()(**{**args, "lidar2img": args["lidar2img"][:, :1]})
+    with pytest.raises(ValueError, match="bev"):
+        make()(**{**args, "bev": args["bev"][:, :16]})
+
+
+def test_gate_schedule_is_saved_state():
+    module = make()
+    assert module.gate_schedule.current() == (4.0, 0.1)
+    module.gate_schedule.set_step(28000)
+    assert module.gate_schedule.current() == (1.0, 0.0)
+    fresh = make()
+    fresh.load_state_dict(module.state_dict())
+    assert fresh.gate_schedule.current() == (1.0, 0.0)
+    _, gates = fresh(**inputs())
+    assert ((gates >= 0) & (gates <= 1)).all()
+    schedule = GateSchedule(switch_step=5)
+    schedule.set_step(4)
+    assert schedule.current() == (4.0, 0.1)
+
+
+def test_fused_and_reference_backends_agree_float64():
+    module = make(backend="reference").double()
+    args = inputs(dtype=torch.float64)
+    for p in module.parameters():
+        torch.nn.init.normal_(p, std=0.2) if p.dim() > 1 else None
+    out_ref, gates_ref = module(**args)
+    grads_ref = torch.autograd.grad(out_ref.sum(), list(module.parameters()))
+    module.backend = "fused"
+    out_fused, gates_fused = module(**args)
+    grads_fused = torch.autograd.grad(out_fused.sum(), list(module.parameters()))
+    torch.testing.assert_close(out_fused, out_ref, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(gates_fused, gates_ref, rtol=1e-9, atol=1e-9)
+    for a, b in zip(grads_fused, grads_ref):
+        torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)
