@@ -1,0 +1,252 @@
+"""Li-ViP3D++: end-to-end camera + LiDAR detection, tracking and trajectory prediction (SPEC §6).
+
+Per frame of a clip: LiDAR points -> `PillarEncoder` -> `BEVBackbone` + `BEVNeck` -> BEV map
+(1, E, H, W); 6 images -> `ImageEncoder` -> L levels (1, 6, E, H_l, W_l); track queries + learned
+queries -> `Decoder` (QGDF cross-attention) -> memory attention over each track's own history ->
+map-free interaction -> K trajectories; the tracks are carried to the next frame (`Tracker`).
+One sample at a time (batch 1): the number of tracks differs per sample.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from .backbones import BEVBackbone, BEVNeck, ImageEncoder
+from .backend import check_backend
+from .decoder import Decoder, decode_boxes
+from .losses import assign_queries
+from .pillar_encoder import PillarEncoder
+from .prediction import MapFreeInteraction, TrajectoryDecoder
+from .qgdf import QGDF, GateSchedule
+from .tracking import Tracker, propagate_reference_points
+
+__all__ = ["ModelConfig", "LiViP3D", "build_model", "TINY", "PAPER"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every size of the model. Lengths in metres, angles in radians.
+
+    The BEV neck's output width (sum of ``neck_channels``) and the FPN width must equal
+    ``embed_dims``: both are sampled by QGDF as E-channel maps.
+    """
+
+    embed_dims: int = 256
+    num_heads: int = 8
+    num_layers: int = 6
+    num_queries: int = 300
+    ffn_dims: int = 512
+    dropout: float = 0.1
+    num_classes: int = 7
+    num_cameras: int = 6
+    num_levels: int = 4
+    point_cloud_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    voxel_size: tuple[float, float, float] = (0.2, 0.2, 8.0)
+    max_points: int = 32
+    max_voxels: int = 20000
+    point_channels: int = 5
+    pillar_channels: int = 64
+    bev_channels: tuple[int, ...] = (64, 128, 256)
+    bev_blocks: tuple[int, ...] = (2, 4, 4)
+    bev_strides: tuple[int, ...] = (2, 2, 2)
+    neck_channels: tuple[int, ...] = (64, 96, 96)
+    neck_strides: tuple[int, ...] = (1, 2, 4)
+    image_backbone: str = "resnet50"
+    image_backbone_kwargs: dict = field(default_factory=dict)
+    pad_divisor: int = 32
+    num_points: int = 4
+    offset_scale: float = 1.5
+    camera_weight_mode: str = "softmax"
+    use_gating: bool = True
+    use_offsets: bool = True
+    gate_switch_step: int = 28000
+    memory_length: int = 4
+    birth_score: float = 0.4
+    death_score: float = 0.35
+    max_misses: int = 5
+    num_modes: int = 6
+    num_steps: int = 12
+    frame_interval: float = 0.5
+
+
+PAPER = ModelConfig()
+TINY = ModelConfig(embed_dims=64, num_layers=2, num_queries=24, ffn_dims=128, dropout=0.0, voxel_size=(0.8, 0.8, 8.0),
+                   max_voxels=8000, pillar_channels=16, bev_channels=(16, 32, 64), bev_blocks=(1, 1, 1),
+                   neck_channels=(16, 24, 24), image_backbone="small",
+                   image_backbone_kwargs=dict(widths=(16, 32, 64), stem=8), gate_switch_step=2000)
+
+
+class LiViP3D(nn.Module):
+    """The Li-ViP3D++ model (see the module docstring).
+
+    Args:
+        config: a `ModelConfig`.
+        backend: "fused" (livip3d.ops) or "reference" (pure-torch references) for every op;
+            change it later with `set_backend`.
+
+    ``forward(frames, use_ground_truth=None, modalities=("camera", "lidar"))`` runs a clip (a
+    `livip3d.data.Clip` or a list of `Frame`) and returns one dict per frame; Nq = active tracks
+    entering the frame + learned queries, K modes, T steps:
+
+    * boxes (Nq, 9) x, y, z, w, l, h, yaw, vx, vy (m, rad, m/s; the frame's LiDAR frame),
+      labels (Nq,), scores (Nq,) sigmoid confidence of the label,
+    * track_ids (Nq,) int64, -1 for queries that are not (or no longer) tracks after this frame,
+    * trajectories (Nq, K, T, 2) absolute xy m (relative_trajectories: the same minus the box
+      centre), trajectory_probs (Nq, K), mode_logits (Nq, K),
+    * gates (layers, Nq, 2) modality weights (camera, LiDAR) of every decoder layer,
+    * cls_logits (layers, Nq, C), box_code (layers, Nq, 10): per-layer head outputs for the loss,
+    * gt_index (Nq,) when ground truth is used: the row of the matched agent in ``frame.boxes``.
+
+    With ``use_ground_truth`` (default: ``self.training``) the tracks follow the ground-truth
+    assignment (training); else the score thresholds decide. ``modalities`` may drop "camera" or
+    "lidar" (that branch's feature is zero: the paper's single-modality ablations).
+    """
+
+    def __init__(self, config: ModelConfig = PAPER, backend: str = "fused") -> None:
+        super().__init__()
+        c = config
+        if sum(c.neck_channels) != c.embed_dims:
+            raise ValueError(f"the BEV neck gives {sum(c.neck_channels)} channels but embed_dims = {c.embed_dims}")
+        self.config = c
+        self.backend = check_backend(backend)
+        self.pc_range = tuple(float(v) for v in c.point_cloud_range)
+        self.pillars = PillarEncoder(c.point_channels, c.pillar_channels, c.voxel_size, c.point_cloud_range,
+                                     c.max_points, c.max_voxels, backend)
+        self.bev_backbone = BEVBackbone(c.pillar_channels, c.bev_channels, c.bev_blocks, c.bev_strides)
+        self.bev_neck = BEVNeck(c.bev_channels, c.neck_channels, c.neck_strides)
+        self.image_encoder = ImageEncoder(c.image_backbone, c.embed_dims, c.num_levels, c.pad_divisor,
+                                          **c.image_backbone_kwargs)
+        self.gate_schedule = GateSchedule(switch_step=c.gate_switch_step)
+        qgdf = QGDF(c.embed_dims, c.num_cameras, c.num_levels, c.point_cloud_range, c.num_heads, c.num_points,
+                    c.offset_scale, camera_weight_mode=c.camera_weight_mode, use_gating=c.use_gating,
+                    use_offsets=c.use_offsets, dropout=c.dropout, gate_schedule=self.gate_schedule, backend=backend)
+        self.decoder = Decoder(qgdf, c.num_layers, c.num_heads, c.ffn_dims, c.dropout, c.num_classes)
+        for layer in self.decoder.layers:  # one shared schedule (deepcopy made copies)
+            layer.cross_attn.gate_schedule = self.gate_schedule
+        self.tracker = Tracker(c.embed_dims, c.num_queries, c.memory_length, c.num_heads, c.ffn_dims, c.dropout,
+                               c.birth_score, c.death_score, c.max_misses)
+        self.interaction = MapFreeInteraction(c.embed_dims, c.num_heads, c.ffn_dims, c.dropout, c.memory_length)
+        self.trajectory = TrajectoryDecoder(c.embed_dims, c.num_modes, c.num_steps)
+
+    def set_backend(self, backend: str) -> None:
+        """Switches every op of the model to "fused" or "reference"."""
+        self.backend = check_backend(backend)
+        self.pillars.backend = backend
+        for layer in self.decoder.layers:
+            layer.cross_attn.backend = backend
+
+    def set_training_step(self, step: int) -> None:
+        """Sets the step the modality gate's temperature / floor schedule reads (saved in state_dict)."""
+        self.gate_schedule.set_step(step)
+
+    # ------------------------------------------------------------------------------- sensors
+    def encode_lidar(self, points: torch.Tensor) -> torch.Tensor:
+        """(N, C) points (N may be 0) -> BEV map (1, E, H, W)."""
+        if points.dim() != 2 or points.shape[1] != self.config.point_channels:
+            raise ValueError(f"points must be (N, {self.config.point_channels}), got shape {tuple(points.shape)}")
+        dtype = self.bev_neck.blocks[0][0].weight.dtype
+        return self.bev_neck(self.bev_backbone(self.pillars(points.to(dtype))))
+
+    def encode_images(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """(Ncam, 3, H, W) images in [0, 1] -> L levels (1, Ncam, E, H_l, W_l)."""
+        if images.dim() != 4 or images.shape[0] != self.config.num_cameras or images.shape[1] != 3:
+            raise ValueError(f"images must be ({self.config.num_cameras}, 3, H, W), got shape {tuple(images.shape)}")
+        dtype = self.decoder.reg_branches[0][0].weight.dtype
+        return self.image_encoder(images[None].to(dtype))[0]
+
+    def sensors(self, frame, modalities: Sequence[str]) -> dict:
+        """The QGDF sensor inputs of one frame (None for a dropped modality)."""
+        unknown = set(modalities) - {"camera", "lidar"}
+        if unknown:
+            raise ValueError(f"modalities must be drawn from ('camera', 'lidar'), got {tuple(modalities)}")
+        out = dict(mlvl_feats=None, lidar2img=None, image_size=None, bev=None)
+        if "camera" in modalities:
+            if tuple(frame.lidar2img.shape) != (self.config.num_cameras, 4, 4):
+                raise ValueError(f"lidar2img must be ({self.config.num_cameras}, 4, 4), got {tuple(frame.lidar2img.shape)}")
+            out["mlvl_feats"] = self.encode_images(frame.images)
+            out["lidar2img"] = frame.lidar2img[None]
+            # DETR3D normalizes pixels by the unpadded image size (SPEC §4)
+            out["image_size"] = tuple(float(v) for v in frame.image_size.tolist())
+        if "lidar" in modalities:
+            out["bev"] = self.encode_lidar(frame.points)
+        return out
+
+    # -------------------------------------------------------------------------------- frames
+    def forward_frame(self, frame, state, next_pose: torch.Tensor | None, use_ground_truth: bool,
+                      modalities: Sequence[str] = ("camera", "lidar")):
+        """One frame: (output dict, see the class docstring; the next `TrackState`)."""
+        sensors = self.sensors(frame, modalities)
+        query, query_pos, reference = self.tracker.queries(state)
+        decoded = self.decoder(query, query_pos, reference, sensors)
+        hidden = decoded["hidden"][-1, 0]  # (Nq, E)
+        memory, memory_valid = self.tracker.memory_of_queries(state, hidden.shape[0])
+        embedding = self.tracker.memory_attention(hidden, memory, memory_valid)
+        agents = self.interaction(embedding, memory, memory_valid)
+        relative, mode_logits = self.trajectory(agents)
+        cls_logits, box_code = decoded["cls_logits"][:, 0], decoded["box_code"][:, 0]
+        boxes = decode_boxes(box_code[-1], self.pc_range)
+        scores, labels = torch.sigmoid(cls_logits[-1]).max(dim=-1)
+        # trajectories hang on the detected centre; the centre is trained by the box loss only
+        trajectories = relative + boxes[:, None, None, :2].detach()
+        out = dict(boxes=boxes, labels=labels, scores=scores, trajectories=trajectories,
+                   relative_trajectories=relative,
+                   trajectory_probs=torch.softmax(mode_logits, dim=-1), mode_logits=mode_logits,
+                   gates=decoded["gates"][:, 0], cls_logits=cls_logits, box_code=box_code)
+        assigned = None
+        if use_ground_truth:
+            gt_index = assign_queries(cls_logits[-1], box_code[-1], state.gt_ids, frame.boxes, frame.labels,
+                                      frame.track_ids, self.pc_range)
+            out["gt_index"] = gt_index
+            assigned = torch.where(gt_index >= 0, frame.track_ids[gt_index.clamp(min=0)] if len(frame.track_ids)
+                                   else gt_index, torch.full_like(gt_index, -1))
+        next_reference = decoded["reference_points"][0]
+        if next_pose is not None:
+            next_reference = propagate_reference_points(next_reference, boxes[:, 7:9].detach(),
+                                                        self.config.frame_interval, frame.ego_pose, next_pose,
+                                                        self.pc_range)
+        state, track_ids = self.tracker.update(state, embedding, query_pos[:, 0], next_reference, scores.detach(),
+                                               assigned)
+        out["track_ids"] = track_ids
+        return out, state
+
+    def forward(self, frames, use_ground_truth: bool | None = None,
+                modalities: Sequence[str] = ("camera", "lidar"), state=None) -> list[dict]:
+        frames = list(getattr(frames, "frames", frames))
+        if not frames:
+            raise ValueError("a clip needs at least one frame")
+        use_ground_truth = self.training if use_ground_truth is None else use_ground_truth
+        dtype = self.decoder.reg_branches[0][0].weight.dtype
+        device = self.decoder.reg_branches[0][0].weight.device
+        state = self.tracker.empty_state(device, dtype) if state is None else state
+        outputs = []
+        for index, frame in enumerate(frames):
+            next_pose = frames[index + 1].ego_pose if index + 1 < len(frames) else None
+            out, state = self.forward_frame(frame, state, next_pose, use_ground_truth, modalities)
+            outputs.append(out)
+        self.last_state = state
+        return outputs
+
+
+def detections(output: dict, tracks_only: bool = True) -> dict:
+    """One frame's output in the input format of `livip3d.metrics.end_to_end_metrics`:
+    centers (N, 2) m, scores (N,), labels (N,), trajs (N, K, T, 2) m, traj_scores (N, K) as numpy,
+    keeping the queries that are tracks after the frame (or all queries)."""
+    keep = output["track_ids"] >= 0 if tracks_only else torch.ones_like(output["scores"], dtype=torch.bool)
+    return dict(centers=output["boxes"][keep, :2].detach().cpu().numpy(),
+                scores=output["scores"][keep].detach().cpu().numpy(),
+                labels=output["labels"][keep].cpu().numpy(),
+                trajs=output["trajectories"][keep].detach().cpu().numpy(),
+                traj_scores=output["trajectory_probs"][keep].detach().cpu().numpy())
+
+
+def build_model(name: str = "tiny", backend: str = "fused", **overrides) -> LiViP3D:
+    """A `LiViP3D` by name: "tiny" (CPU: E = 64, 2 layers, 24 queries, 0.8 m pillars, small CNN) or
+    "paper" (SPEC §2: E = 256, 6 layers, 300 queries, 0.2 m pillars, ResNet-50 + FPN; needs
+    torchvision unless ``image_backbone="small"`` is passed). `overrides` replace `ModelConfig` fields."""
+    configs = {"tiny": TINY, "paper": PAPER}
+    if name not in configs:
+        raise ValueError(f"model name must be one of {tuple(configs)}, got {name!r}")
+    return LiViP3D(replace(configs[name], **overrides), backend=backend)

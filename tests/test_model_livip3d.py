@@ -1,0 +1,103 @@
+"""The tiny Li-ViP3D++ end to end on a synthetic clip (CPU): forward, backward, backends, training."""
+import dataclasses
+
+import pytest
+import torch
+
+from livip3d.data.scenes import clip, make_scene, tiny_config
+from livip3d.metrics import end_to_end_metrics
+from livip3d.models import build_model, clip_loss, detections
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return clip(make_scene(tiny_config(), seed=0)).frames
+
+
+def test_tiny_forward_backward(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny").train()
+    outputs = model(frames)
+    assert len(outputs) == 3
+    num_queries = model.config.num_queries
+    for out in outputs:
+        nq = out["scores"].shape[0]
+        assert nq >= num_queries
+        assert out["boxes"].shape == (nq, 9) and out["trajectories"].shape == (nq, 6, 12, 2)
+        assert out["trajectory_probs"].shape == (nq, 6) and out["gates"].shape == (2, nq, 2)
+        assert out["track_ids"].shape == (nq,) and out["gt_index"].shape == (nq,)
+    # matched learned queries become tracks, which enter the next frame
+    assert outputs[1]["scores"].shape[0] == num_queries + int((outputs[0]["track_ids"] >= 0).sum())
+    losses = clip_loss(outputs, frames, model.pc_range)
+    assert torch.isfinite(losses["total"])
+    losses["total"].backward()
+    no_grad = [n for n, p in model.named_parameters() if p.grad is None]
+    assert not [n for n in no_grad if not n.startswith("tracker.query_update") and "query_norm" not in n], no_grad
+
+
+def test_tiny_inference_tracks_and_metrics(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny", birth_score=0.0).eval()
+    with torch.no_grad():
+        outputs = model(frames)
+    first = outputs[0]["track_ids"]
+    assert (first >= 0).all()  # birth score 0: every learned query is born
+    assert outputs[1]["track_ids"][: len(first)].tolist() == first.tolist()  # ids persist
+    metrics = end_to_end_metrics([detections(o) for o in outputs],
+                                 [dict(centers=f.boxes[:, :2].numpy(), labels=f.labels.numpy(),
+                                       future=f.future.numpy(), future_valid=f.future_valid.numpy()) for f in frames])
+    assert "EPA" in metrics and "mAP" in metrics
+
+
+def test_missing_modalities_and_bad_input(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny").eval()
+    with torch.no_grad():
+        for modalities in (("camera",), ("lidar",)):
+            out = model(frames[:1], modalities=modalities)[0]
+            assert torch.isfinite(out["boxes"]).all()
+        empty = dataclasses.replace(frames[0], points=frames[0].points[:0])
+        assert torch.isfinite(model([empty])[0]["boxes"]).all()
+        with pytest.raises(ValueError, match="images"):
+            model([dataclasses.replace(frames[0], images=frames[0].images[:5])])
+        with pytest.raises(ValueError, match="lidar2img"):
+            model([dataclasses.replace(frames[0], lidar2img=frames[0].lidar2img[:, :3])])
+        with pytest.raises(ValueError, match="points"):
+            model([dataclasses.replace(frames[0], points=frames[0].points[:, :4])])
+
+
+def test_fused_and_reference_backends_agree(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny", backend="reference").double().eval()
+    short = frames[:2]
+    with torch.no_grad():
+        ref = model(short, use_ground_truth=True)
+        model.set_backend("fused")
+        fused = model(short, use_ground_truth=True)
+    for a, b in zip(ref, fused):
+        for key in ("boxes", "scores", "trajectories", "gates"):
+            torch.testing.assert_close(b[key], a[key], rtol=1e-7, atol=1e-7)
+        assert torch.equal(a["track_ids"], b["track_ids"])
+
+
+def test_paper_model_builds():
+    model = build_model("paper", image_backbone="small", image_backbone_kwargs=dict(widths=(64, 128, 256)))
+    assert model.config.embed_dims == 256 and len(model.decoder.layers) == 6
+    assert model.tracker.num_queries == 300 and model.pillars.grid_size == (512, 512)
+
+
+def test_few_steps_reduce_loss(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny", num_queries=12).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    history = []
+    for step in range(6):
+        model.set_training_step(step)
+        losses = clip_loss(model(frames[:1]), frames[:1], model.pc_range)
+        optimizer.zero_grad()
+        losses["total"].backward()
+        optimizer.step()
+        history.append({key: float(value.detach()) for key, value in losses.items()})
+    assert history[-1]["total"] < 0.8 * history[0]["total"], history
+    assert history[-1]["classification"] < history[0]["classification"], history
+    assert history[-1]["box"] < history[0]["box"], history
