@@ -80,6 +80,22 @@ def test_fused_and_reference_backends_agree(frames):
         assert torch.equal(a["track_ids"], b["track_ids"])
 
 
+def test_backends_agree_on_gradients_in_training(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny", backend="reference", num_queries=8).double().train()
+    short = frames[:2]
+    grads = {}
+    for backend in ("reference", "fused"):
+        model.set_backend(backend)
+        model.zero_grad()
+        outputs = model(short)
+        clip_loss(outputs, short, model.pc_range)["total"].backward()
+        grads[backend] = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    assert grads["fused"].keys() == grads["reference"].keys()
+    for name, grad in grads["reference"].items():
+        torch.testing.assert_close(grads["fused"][name], grad, rtol=1e-6, atol=1e-8, msg=name)
+
+
 def test_paper_model_builds():
     model = build_model("paper", image_backbone="small", image_backbone_kwargs=dict(widths=(64, 128, 256)))
     assert model.config.embed_dims == 256 and len(model.decoder.layers) == 6

@@ -49,9 +49,16 @@ class GateSchedule(nn.Module):
         self.step.fill_(int(step))
 
     def current(self) -> tuple[float, float]:
-        """(temperature, floor) at the current step."""
+        """(temperature, floor) at the current step, as Python floats (reads the buffers: a host
+        sync on a GPU; the forward pass uses `current_tensors`)."""
         late = int(self.step >= self.switch_step)
         return float(self.temperatures[late]), float(self.floors[late])
+
+    def current_tensors(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """(temperature, floor) at the current step as 0-d tensors of `dtype` on the buffers'
+        device, chosen without leaving the device (no host sync inside the decoder)."""
+        late = (self.step >= self.switch_step).long()
+        return self.temperatures[late].to(dtype), self.floors[late].to(dtype)
 
 
 class QGDF(nn.Module):
@@ -182,7 +189,7 @@ class QGDF(nn.Module):
         """(B, Nq, 2) modality weights (camera, LiDAR), each in [floor, 1 - floor], summing to 1."""
         if not self.use_gating:
             return q.new_full((*q.shape[:2], 2), 0.5)
-        temperature, floor = self.gate_schedule.current()
+        temperature, floor = self.gate_schedule.current_tensors(q.dtype)
         logits = self.modality_gate(torch.cat([img, lidar, q.detach()], dim=-1)).clamp(-10, 10)
         return torch.softmax(logits / temperature, dim=-1) * (1 - 2 * floor) + floor
 
