@@ -6,7 +6,7 @@ import torch
 
 from livip3d.data.scenes import clip, make_scene, tiny_config
 from livip3d.metrics import end_to_end_metrics
-from livip3d.models import build_model, clip_loss, detections
+from livip3d.models import build_model, clip_loss, detections, mean_lidar_weight
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +47,22 @@ def test_tiny_inference_tracks_and_metrics(frames):
                                  [dict(centers=f.boxes[:, :2].numpy(), labels=f.labels.numpy(),
                                        future=f.future.numpy(), future_valid=f.future_valid.numpy()) for f in frames])
     assert "EPA" in metrics and "mAP" in metrics
+    assert 0.1 <= mean_lidar_weight(outputs) <= 0.9  # the early gate floor is 0.1
+
+
+def test_state_dict_round_trip_keeps_schedule(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny", image_size_mode="padded").eval()
+    model.set_training_step(5000)
+    assert model.decoder.layers[1].cross_attn.gate_schedule.current() == (1.0, 0.0)
+    fresh = build_model("tiny", image_size_mode="padded").eval()
+    fresh.load_state_dict(model.state_dict())
+    assert fresh.decoder.layers[0].cross_attn.gate_schedule.current() == (1.0, 0.0)
+    with torch.no_grad():
+        a, b = model(frames[:1])[0], fresh(frames[:1])[0]
+    torch.testing.assert_close(a["boxes"], b["boxes"])
+    with pytest.raises(ValueError, match="image_size_mode"):
+        build_model("tiny", image_size_mode="cropped")
 
 
 def test_missing_modalities_and_bad_input(frames):

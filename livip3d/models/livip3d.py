@@ -23,7 +23,7 @@ from .prediction import MapFreeInteraction, TrajectoryDecoder
 from .qgdf import QGDF, GateSchedule
 from .tracking import Tracker, propagate_reference_points
 
-__all__ = ["ModelConfig", "LiViP3D", "build_model", "TINY", "PAPER"]
+__all__ = ["ModelConfig", "LiViP3D", "build_model", "detections", "mean_lidar_weight", "TINY", "PAPER"]
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,9 @@ class ModelConfig:
     """Every size of the model. Lengths in metres, angles in radians.
 
     The BEV neck's output width (sum of ``neck_channels``) and the FPN width must equal
-    ``embed_dims``: both are sampled by QGDF as E-channel maps.
+    ``embed_dims``: both are sampled by QGDF as E-channel maps. ``image_size_mode`` is the size
+    projected pixels are normalized by (SPEC §4): "unpadded" (the image, as DETR3D and the public
+    code do) or "padded" (the padded input the features come from).
     """
 
     embed_dims: int = 256
@@ -57,6 +59,7 @@ class ModelConfig:
     image_backbone: str = "resnet50"
     image_backbone_kwargs: dict = field(default_factory=dict)
     pad_divisor: int = 32
+    image_size_mode: str = "unpadded"
     num_points: int = 4
     offset_scale: float = 1.5
     camera_weight_mode: str = "softmax"
@@ -108,6 +111,8 @@ class LiViP3D(nn.Module):
     def __init__(self, config: ModelConfig = PAPER, backend: str = "fused") -> None:
         super().__init__()
         c = config
+        if c.image_size_mode not in ("unpadded", "padded"):
+            raise ValueError(f"image_size_mode must be 'unpadded' or 'padded', got {c.image_size_mode!r}")
         if sum(c.neck_channels) != c.embed_dims:
             raise ValueError(f"the BEV neck gives {sum(c.neck_channels)} channels but embed_dims = {c.embed_dims}")
         self.config = c
@@ -150,12 +155,12 @@ class LiViP3D(nn.Module):
         dtype = self.bev_neck.blocks[0][0].weight.dtype
         return self.bev_neck(self.bev_backbone(self.pillars(points.to(dtype))))
 
-    def encode_images(self, images: torch.Tensor) -> list[torch.Tensor]:
-        """(Ncam, 3, H, W) images in [0, 1] -> L levels (1, Ncam, E, H_l, W_l)."""
+    def encode_images(self, images: torch.Tensor) -> tuple[list[torch.Tensor], tuple[int, int]]:
+        """(Ncam, 3, H, W) images in [0, 1] -> L levels (1, Ncam, E, H_l, W_l) and the padded (H, W)."""
         if images.dim() != 4 or images.shape[0] != self.config.num_cameras or images.shape[1] != 3:
             raise ValueError(f"images must be ({self.config.num_cameras}, 3, H, W), got shape {tuple(images.shape)}")
         dtype = self.decoder.reg_branches[0][0].weight.dtype
-        return self.image_encoder(images[None].to(dtype))[0]
+        return self.image_encoder(images[None].to(dtype))
 
     def sensors(self, frame, modalities: Sequence[str]) -> dict:
         """The QGDF sensor inputs of one frame (None for a dropped modality)."""
@@ -166,10 +171,10 @@ class LiViP3D(nn.Module):
         if "camera" in modalities:
             if tuple(frame.lidar2img.shape) != (self.config.num_cameras, 4, 4):
                 raise ValueError(f"lidar2img must be ({self.config.num_cameras}, 4, 4), got {tuple(frame.lidar2img.shape)}")
-            out["mlvl_feats"] = self.encode_images(frame.images)
+            out["mlvl_feats"], padded = self.encode_images(frame.images)
             out["lidar2img"] = frame.lidar2img[None]
-            # DETR3D normalizes pixels by the unpadded image size (SPEC §4)
-            out["image_size"] = tuple(float(v) for v in frame.image_size.tolist())
+            unpadded = tuple(float(v) for v in frame.image_size.tolist())
+            out["image_size"] = unpadded if self.config.image_size_mode == "unpadded" else tuple(map(float, padded))
         if "lidar" in modalities:
             out["bev"] = self.encode_lidar(frame.points)
         return out
@@ -240,6 +245,15 @@ def detections(output: dict, tracks_only: bool = True) -> dict:
                 labels=output["labels"][keep].cpu().numpy(),
                 trajs=output["trajectories"][keep].detach().cpu().numpy(),
                 traj_scores=output["trajectory_probs"][keep].detach().cpu().numpy())
+
+
+def mean_lidar_weight(outputs: Sequence[dict], tracks_only: bool = True) -> float:
+    """The mean LiDAR weight of the modality gate (last decoder layer) over the queries of a
+    clip's frame outputs that are tracks (or over all queries): the paper's modality-reliance
+    figure (about 0.46 for the trained model). NaN when there is no such query."""
+    weights = [o["gates"][-1, :, 1][o["track_ids"] >= 0] if tracks_only else o["gates"][-1, :, 1] for o in outputs]
+    flat = torch.cat(weights).detach() if weights else torch.zeros(0)
+    return float(flat.mean()) if flat.numel() else float("nan")
 
 
 def build_model(name: str = "tiny", backend: str = "fused", **overrides) -> LiViP3D:
