@@ -133,3 +133,20 @@ def test_few_steps_reduce_loss(frames):
     assert history[-1]["total"] < 0.8 * history[0]["total"], history
     assert history[-1]["classification"] < history[0]["classification"], history
     assert history[-1]["box"] < history[0]["box"], history
+
+
+def test_training_on_degenerate_frames(frames):
+    """A frame without ground truth and a frame without LiDAR points train without error."""
+    torch.manual_seed(0)
+    model = build_model("tiny", num_queries=8).train()
+    first = frames[0]
+    no_truth = dataclasses.replace(first, boxes=first.boxes[:0], labels=first.labels[:0],
+                                   track_ids=first.track_ids[:0], future=first.future[:0],
+                                   future_valid=first.future_valid[:0])
+    no_points = dataclasses.replace(frames[1], points=frames[1].points[:0])
+    short = [no_truth, no_points]
+    outputs = model(short)
+    assert (outputs[0]["gt_index"] == -1).all() and (outputs[0]["track_ids"] == -1).all()
+    losses = clip_loss(outputs, short, model.pc_range)
+    losses["total"].backward()
+    assert torch.isfinite(losses["total"])

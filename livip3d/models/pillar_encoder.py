@@ -81,7 +81,7 @@ class PillarEncoder(nn.Module):
                                                        self.max_points, self.max_voxels)
         features = impl.pillar_features(voxels, num_points, coors, self.voxel_size, self.point_cloud_range)
         m, p, width = features.shape
-        x = self.norm(self.linear(features).view(m * p, -1)).view(m, p, -1)
+        x = self.norm(self.linear(features).view(m * p, self.linear.out_features)).view(m, p, self.linear.out_features)
         pillars = F.relu(x).amax(dim=1)
         batch_size = 1 if isinstance(points, torch.Tensor) else len(clouds)
         return impl.pillar_scatter(pillars, coors, self.grid_size, batch_size)
