@@ -72,3 +72,13 @@ def test_resnet50_without_torchvision_says_so(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", fake_import)
     with pytest.raises(ImportError, match="torchvision"):
         ResNet50Backbone()
+
+
+def test_ops_for_takes_fused_multi_camera_once_merged(monkeypatch):
+    def fused_stand_in(*args, **kwargs):
+        return reference.multi_camera_sample(*args, **kwargs)
+
+    monkeypatch.setattr(ops, "multi_camera_sample", fused_stand_in, raising=False)
+    chosen = ops_for("fused")
+    assert chosen.multi_camera_sample is fused_stand_in and chosen.fused_multi_camera
+    assert ops_for("reference").multi_camera_sample is reference.multi_camera_sample

@@ -103,6 +103,9 @@ class LiViP3D(nn.Module):
     * cls_logits (layers, Nq, C), box_code (layers, Nq, 10): per-layer head outputs for the loss,
     * gt_index (Nq,) when ground truth is used: the row of the matched agent in ``frame.boxes``.
 
+    ``state``: a `TrackState` to continue from (default: no tracks); the state after the last
+    frame is kept in ``self.last_state``, so a long sequence can be run clip by clip.
+
     With ``use_ground_truth`` (default: ``self.training``) the tracks follow the ground-truth
     assignment (training); else the score thresholds decide. ``modalities`` may drop "camera" or
     "lidar" (that branch's feature is zero: the paper's single-modality ablations).
