@@ -32,6 +32,13 @@ def make(embed=32, **kwargs):
     return QGDF(embed, num_cameras=2, num_levels=2, pc_range=PC_RANGE, num_heads=4, dropout=0.0, **kwargs)
 
 
+def randomize_weights(module, std):
+    with torch.no_grad():
+        for p in module.parameters():
+            if p.dim() > 1:
+                p.normal_(std=std)
+
+
 def test_shapes_and_gate_range():
     module = make()
     out, gates = module(**inputs())
@@ -42,8 +49,7 @@ def test_shapes_and_gate_range():
 
 def test_gradients_reach_every_parameter():
     module = make()
-    for p in module.parameters():  # leave the zero initialisation, which blocks nothing but is a special point
-        torch.nn.init.normal_(p, std=0.1) if p.dim() > 1 else None
+    randomize_weights(module, 0.1)  # the zero-initialized ones would give zero grads downstream
     args = inputs()
     out, gates = module(**args)
     (out.square().sum() + gates[..., 1].sum()).backward()
@@ -110,8 +116,7 @@ def test_gate_schedule_is_saved_state():
 def test_fused_and_reference_backends_agree_float64():
     module = make(backend="reference").double()
     args = inputs(dtype=torch.float64)
-    for p in module.parameters():
-        torch.nn.init.normal_(p, std=0.2) if p.dim() > 1 else None
+    randomize_weights(module, 0.2)
     out_ref, gates_ref = module(**args)
     grads_ref = torch.autograd.grad(out_ref.sum(), list(module.parameters()))
     module.backend = "fused"

@@ -138,6 +138,7 @@ class Tracker(nn.Module):
         self.query_norm = nn.LayerNorm(embed_dims)
 
     def empty_state(self, device=None, dtype=torch.float32) -> TrackState:
+        """A `TrackState` without tracks (the start of a clip)."""
         return TrackState.empty(self.embed_dims, self.memory_length, device, dtype)
 
     def queries(self, state: TrackState) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
