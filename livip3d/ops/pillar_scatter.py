@@ -59,22 +59,8 @@ def _pillar_scatter_backward_fake(grad_canvas, coors, cell_rows, num_pillars):
     return grad_canvas.new_empty(num_pillars, grad_canvas.shape[1])
 
 
-def _setup_context(ctx, inputs, output):
-    _, coors, _, _, _ = inputs
-    _, cell_rows = output
-    ctx.save_for_backward(coors, cell_rows)
-    ctx.num_pillars = inputs[0].shape[0]
-
-
-def _backward(ctx, grad_canvas, _grad_cell_rows):
-    coors, cell_rows = ctx.saved_tensors
-    grad = torch.ops.livip3d._pillar_scatter_backward(grad_canvas, coors, cell_rows, ctx.num_pillars)
-    return grad, None, None, None, None
-
-
-torch.library.register_autograd("livip3d::pillar_scatter", _backward, setup_context=_setup_context)
-
-
+# The autograd of pillar_scatter is registered in C++ (csrc/pillar_scatter.cpp), for host time; the
+# backward op's own autograd (the scatter again, so double backward works) stays here.
 def _setup_backward_context(ctx, inputs, output):
     _, coors, cell_rows, _ = inputs
     ctx.save_for_backward(coors, cell_rows)
