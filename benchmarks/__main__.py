@@ -44,6 +44,7 @@ COLUMNS = [
     ("peak_mib", "peak MiB", fmt_float(1)),
     ("agrees", "agrees", lambda v: "ref/n.a." if v is None else fmt_str(v)),
 ]
+GRAPH_COLUMN = ("cuda_graph", "graph", lambda v: "-" if v is None else ("yes" if v else "no"))
 
 
 def resolve_device(choice: str) -> torch.device:
@@ -68,6 +69,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=None, metavar="N",
                         help="torch intra-op threads for CPU runs (default: torch's choice, all cores); "
                              "1 is far less sensitive to other processes on a shared machine")
+    parser.add_argument("--cuda-graphs", action="store_true",
+                        help="time CUDA variants as replays of a captured CUDA graph (GPU time without the "
+                             "host's launch and autograd overhead); variants that cannot be captured run eagerly")
     parser.add_argument("--ops", default=",".join(BENCHMARKS),
                         help=f"comma-separated benchmarks to run, from: {', '.join(BENCHMARKS)}")
     args = parser.parse_args(argv)
@@ -85,16 +89,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.threads < 1:
             raise SystemExit("--threads must be at least 1")
         torch.set_num_threads(args.threads)
+    if args.cuda_graphs:
+        from . import timing as timing_module
+
+        timing_module.CUDA_GRAPHS = True
     meta = environment(device)
     launcher = "python -m livip3d.bench" if sys.argv[0].endswith("__main__.py") else "livip3d-bench"
     meta.update(command=" ".join([launcher] + list(sys.argv[1:] if argv is None else argv)),
-                quick=args.quick, ops=args.ops)
+                quick=args.quick, ops=args.ops, cuda_graphs=args.cuda_graphs)
     print(f"livip3d microbenchmarks  {meta['date']}")
     print(f"device:  {meta['device']} ({device.type})")
     print(f"torch {meta['torch']}" + (f", CUDA {meta['cuda']}" if meta["cuda"] else "")
           + f", livip3d {meta['livip3d']}" + (f" (git {meta['git']})" if meta.get("git") else "")
           + f", python {meta['python']}")
     timing = "CUDA events per call, L2 flushed before each" if device.type == "cuda" else "perf_counter per call"
+    if args.cuda_graphs and device.type == "cuda":
+        timing += "; CUDA-graph replays where capturable (column 'graph')"
     load = meta.get("load_avg_1min_at_start")
     if load is not None:
         busy = device.type == "cpu" and load > 0.5
@@ -120,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     timed = [r for r in rows if "median_ms" in r]
     for r in timed:
         r["mbytes"] = r["bytes"] / 1e6
-    print_table(timed, COLUMNS)
+    print_table(timed, COLUMNS + ([GRAPH_COLUMN] if args.cuda_graphs and device.type == "cuda" else []))
     print()
     for r in rows:
         if "info" in r:

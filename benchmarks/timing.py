@@ -122,6 +122,37 @@ class _NoGC:
             gc.enable()
 
 
+#: Set by ``--cuda-graphs``: CUDA variants are captured into a CUDA graph once and timed as graph
+#: replays, which removes the host's launch and autograd overhead from the figure (the GPU time of
+#: the call). A variant that cannot be captured (a host sync, a peer library) is timed eagerly.
+CUDA_GRAPHS = False
+
+
+def graphed(fn: Callable[[], Any], device: torch.device) -> Callable[[], Any] | None:
+    """fn captured into a CUDA graph (after warm-up calls on a side stream), as a replay callable;
+    None when the capture fails. The graph keeps its outputs and inputs alive."""
+    try:
+        stream = torch.cuda.Stream(device)
+        stream.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(stream):
+            for _ in range(3):
+                fn()
+        torch.cuda.current_stream(device).wait_stream(stream)
+        torch.cuda.synchronize(device)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            keep = fn()
+    except Exception:  # not capturable: a host sync, an unsupported call
+        torch.cuda.synchronize(device)
+        return None
+
+    def replay() -> Any:
+        graph.replay()
+        return keep
+
+    return replay
+
+
 def measure_interleaved(
     fns: Mapping[str, Callable[[], Any]],
     *,
@@ -145,6 +176,11 @@ def measure_interleaved(
     device = torch.device(device)
     s = _settings(device, quick, warmup=warmup, repeats=repeats, min_time_s=min_time_s, max_repeats=max_repeats)
     flush = flush_l2 and device.type == "cuda"
+    graph_state: dict[str, bool] = {}
+    if CUDA_GRAPHS and device.type == "cuda":
+        replays = {name: graphed(fn, device) for name, fn in fns.items()}
+        graph_state = {name: replay is not None for name, replay in replays.items()}
+        fns = {name: replays[name] or fn for name, fn in fns.items()}
     estimates = {name: _warm(fn, device, s["warmup"]) for name, fn in fns.items()}
     slowest = max(estimates.values())
     burst_cap = max(1, int(s["max_repeats"]) // max(int(s["repeats"]), 1))
@@ -157,7 +193,8 @@ def measure_interleaved(
         for _ in range(rounds):
             for name, fn in fns.items():
                 times[name] += _time_calls(fn, device, per_round[name], flush)
-    return {name: _summary(t) for name, t in times.items()}
+    return {name: dict(_summary(t), **({"cuda_graph": graph_state[name]} if graph_state else {}))
+            for name, t in times.items()}
 
 
 def peak_memory_mib(fn: Callable[[], Any], device: torch.device | str) -> float | None:
