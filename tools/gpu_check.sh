@@ -3,7 +3,8 @@
 # builds livip3d with its CUDA kernels, runs the whole test suite (CUDA tests included) and the
 # benchmarks, and writes logs and JSON to $OUT (default ./gpu-out). A few minutes on an H100.
 #
-#   tools/gpu_check.sh              build, tests, benchmarks
+#   tools/gpu_check.sh              build, tests, benchmarks (eager, then the differentiable ops as
+#                                   CUDA-graph replays: their GPU time without the host's overhead)
 #   tools/gpu_check.sh --sanitize   also the CUDA tests under compute-sanitizer (memcheck, racecheck)
 #   tools/gpu_check.sh --no-bench   skip the benchmarks
 #   tools/gpu_check.sh --quick      only the CUDA tests, and the quick benchmarks
@@ -49,6 +50,10 @@ if [ "$bench" = 1 ]; then
   step "benchmarks"
   [ -f .peers/activate.sh ] && source .peers/activate.sh
   python -m benchmarks "${bench_args[@]}" --json "$out/bench.json" 2>&1 | tee "$out/bench.log"
+  [ "${PIPESTATUS[0]}" = 0 ] || status=1
+  step "benchmarks of the differentiable ops as CUDA-graph replays (GPU time without host overhead)"
+  python -m benchmarks "${bench_args[@]}" --ops multi_camera,bev --cuda-graphs --json "$out/bench-graphs.json" \
+    2>&1 | tee "$out/bench-graphs.log" | grep -v '^\['
   [ "${PIPESTATUS[0]}" = 0 ] || status=1
 fi
 
