@@ -1,0 +1,617 @@
+// The hot loops of bev_deformable_attention on the CPU, written once over GCC / Clang vector
+// extension types of LIVIP3D_BEV_VEC_BYTES bytes and included once per instruction set by
+// bev_deformable_attention_kernel.cpp (no include guard on purpose): a portable build (16-byte
+// vectors: SSE2 / NEON) and, on x86-64 with GCC, an AVX2 + FMA build (32-byte vectors) chosen at run
+// time. LIVIP3D_BEV_FMA selects explicit fused multiply-adds (the including file turns automatic
+// contraction off, so every rounding below is the one written). Everything the including file
+// declares before it (Sizes, MlpPacked, the bev:: math) is used from here; this file includes nothing.
+//
+// Layouts (MlpPacked): the hidden units are padded to hp (a multiple of 64 bytes) and the head's
+// channels to dp; the padding weights are zero, so padded pre-activations are 0, their ReLU is 0
+// and w2's padding is 0: they contribute nothing.
+
+template <typename T>
+struct Vecs {
+  typedef T Vec __attribute__((vector_size(LIVIP3D_BEV_VEC_BYTES)));
+  static constexpr int64_t kWidth = LIVIP3D_BEV_VEC_BYTES / static_cast<int64_t>(sizeof(T));
+  static inline Vec load(const T* p) {
+    Vec v;
+    std::memcpy(&v, p, sizeof(Vec));
+    return v;
+  }
+  static inline void store(T* p, Vec v) { std::memcpy(p, &v, sizeof(Vec)); }
+  static inline Vec splat(T x) { return x - Vec{}; }  // x - 0 is x (also -0 and NaN)
+  static inline Vec relu(Vec v) { return v > Vec{} ? v : Vec{}; }
+  // a * b + c
+  static inline Vec madd(Vec a, Vec b, Vec c) {
+#if LIVIP3D_BEV_FMA && LIVIP3D_BEV_VEC_BYTES == 64
+    if constexpr (std::is_same_v<T, float>) {
+      return reinterpret_cast<Vec>(_mm512_fmadd_ps(reinterpret_cast<__m512>(a), reinterpret_cast<__m512>(b),
+                                                   reinterpret_cast<__m512>(c)));
+    } else {
+      return reinterpret_cast<Vec>(_mm512_fmadd_pd(reinterpret_cast<__m512d>(a), reinterpret_cast<__m512d>(b),
+                                                   reinterpret_cast<__m512d>(c)));
+    }
+#elif LIVIP3D_BEV_FMA && LIVIP3D_BEV_VEC_BYTES == 32
+    if constexpr (std::is_same_v<T, float>) {
+      return reinterpret_cast<Vec>(_mm256_fmadd_ps(reinterpret_cast<__m256>(a), reinterpret_cast<__m256>(b),
+                                                   reinterpret_cast<__m256>(c)));
+    } else {
+      return reinterpret_cast<Vec>(_mm256_fmadd_pd(reinterpret_cast<__m256d>(a), reinterpret_cast<__m256d>(b),
+                                                   reinterpret_cast<__m256d>(c)));
+    }
+#else
+    return a * b + c;
+#endif
+  }
+  static inline T hsum(Vec v) {
+    T s = v[0];
+    for (int64_t i = 1; i < kWidth; ++i) s += v[i];
+    return s;
+  }
+};
+
+// Scalar a * b + c with the rounding of Vecs::madd (one rounding where FMA is used).
+template <typename T>
+inline T madd1(T a, T b, T c) {
+#if LIVIP3D_BEV_FMA
+  if constexpr (std::is_same_v<T, float>) {
+    return __builtin_fmaf(a, b, c);
+  } else {
+    return __builtin_fma(a, b, c);
+  }
+#else
+  return a * b + c;
+#endif
+}
+
+// Vectors per pass over the hidden units (or channels): the most, up to kMaxPass, that divide n / W.
+template <typename T>
+inline int pass_vectors(int64_t n) {
+  constexpr int kMaxPass = LIVIP3D_BEV_VEC_BYTES >= 64 ? 4 : 2;
+  const int64_t v = n / Vecs<T>::kWidth;
+  for (int r = kMaxPass; r > 1; r /= 2) {
+    if (v % r == 0) return r;
+  }
+  return 1;
+}
+
+// Per-thread scratch of one (b, q, h): everything the backward needs of the forward. samples is
+// P x dp (the channel padding stays 0), pre is P x hp.
+template <typename acc_t>
+struct Scratch {
+  std::vector<acc_t> query, base, samples, pre, weights, tx, ty, dx, dy, gux, guy;
+  std::vector<bev::Bilinear<acc_t>> points;
+  bev::Bilinear<acc_t> centre;
+  acc_t cx, cy;
+  Scratch(const Sizes<acc_t>& s, int64_t hp, int64_t dp)
+      : query(dp), base(hp), samples(s.num_points * dp), pre(s.num_points * hp), weights(s.num_points),
+        tx(s.num_points), ty(s.num_points), dx(s.num_points), dy(s.num_points), gux(s.num_points),
+        guy(s.num_points), points(s.num_points) {}
+};
+
+// The D channels of one head at one bilinear sample: out[d] = sum over the valid neighbours k (in
+// order) of weight[k] * value, the same arithmetic for every layout (vectorized where the channels
+// are contiguous: channels-last).
+template <typename scalar_t, typename acc_t>
+inline void sample_head(const bev::Bilinear<acc_t>& bil, const scalar_t* vh, int64_t channel_stride, int64_t d_n,
+                        acc_t* out) {
+  int64_t d0 = 0;
+  if constexpr (std::is_same_v<scalar_t, acc_t>) {
+    using V = Vecs<acc_t>;
+    if (channel_stride == 1) {
+      typename V::Vec w[4];
+      for (int k = 0; k < 4; ++k) w[k] = V::splat(bil.weight[k]);
+      for (; d0 + V::kWidth <= d_n; d0 += V::kWidth) {
+        typename V::Vec acc = {};
+        for (int k = 0; k < 4; ++k) {
+          if (bil.valid[k]) acc = V::madd(w[k], V::load(vh + bil.offset[k] + d0), acc);
+        }
+        V::store(out + d0, acc);
+      }
+    }
+  }
+  for (int64_t d = d0; d < d_n; ++d) {
+    const scalar_t* plane = vh + d * channel_stride;
+    acc_t acc = acc_t(0);
+    for (int k = 0; k < 4; ++k) {
+      if (bil.valid[k]) acc = madd1(bil.weight[k], static_cast<acc_t>(plane[bil.offset[k]]), acc);
+    }
+    out[d] = acc;
+  }
+}
+
+// base[j] = b1[j] + sum_d w1[j, D + d] * query[d], JV vectors of hidden units per pass.
+template <typename acc_t, int JV>
+inline void mlp_base_pass(const MlpPacked<acc_t>& m, const acc_t* query, int64_t d_n, acc_t* base) {
+  using V = Vecs<acc_t>;
+  constexpr int64_t W = V::kWidth;
+  for (int64_t j0 = 0; j0 < m.hp; j0 += JV * W) {
+    typename V::Vec a[JV];
+    for (int r = 0; r < JV; ++r) a[r] = V::load(m.b1.data() + j0 + r * W);
+    for (int64_t d = 0; d < d_n; ++d) {
+      const acc_t* row = m.wq_t.data() + d * m.hp + j0;
+      const typename V::Vec qv = V::splat(query[d]);
+      for (int r = 0; r < JV; ++r) a[r] = V::madd(V::load(row + r * W), qv, a[r]);
+    }
+    for (int r = 0; r < JV; ++r) V::store(base + j0 + r * W, a[r]);
+  }
+}
+
+// The MLP of NP points of a head at once (each w1 column load serves the NP points): pre[p][j] =
+// base[j] + sum_d w1[j, d] * sample[p][d] + w1[j, 2D] * dx[p] + w1[j, 2D + 1] * dy[p] and
+// logit[p] = b2 + sum_j w2[j] * relu(pre[p][j]).
+template <typename acc_t, int NP, int JV>
+inline void mlp_points_pass(const MlpPacked<acc_t>& m, const acc_t* base, const acc_t* samples, int64_t dp,
+                            const acc_t* dx, const acc_t* dy, int64_t d_n, acc_t* pre, acc_t* logit) {
+  using V = Vecs<acc_t>;
+  using Vec = typename V::Vec;
+  constexpr int64_t W = V::kWidth;
+  const int64_t hp = m.hp;
+  Vec lacc[NP];
+  for (int p = 0; p < NP; ++p) lacc[p] = Vec{};
+  for (int64_t j0 = 0; j0 < hp; j0 += JV * W) {
+    Vec a[NP][JV];
+    for (int r = 0; r < JV; ++r) {
+      const Vec b = V::load(base + j0 + r * W);
+      for (int p = 0; p < NP; ++p) a[p][r] = b;
+    }
+    for (int64_t d = 0; d < d_n; ++d) {
+      const acc_t* row = m.ws_t.data() + d * hp + j0;
+      Vec w[JV];
+      for (int r = 0; r < JV; ++r) w[r] = V::load(row + r * W);
+      for (int p = 0; p < NP; ++p) {
+        const Vec sv = V::splat(samples[p * dp + d]);
+        for (int r = 0; r < JV; ++r) a[p][r] = V::madd(w[r], sv, a[p][r]);
+      }
+    }
+    Vec wx[JV], wy[JV], w2[JV];
+    for (int r = 0; r < JV; ++r) {
+      wx[r] = V::load(m.wx.data() + j0 + r * W);
+      wy[r] = V::load(m.wy.data() + j0 + r * W);
+      w2[r] = V::load(m.w2.data() + j0 + r * W);
+    }
+    for (int p = 0; p < NP; ++p) {
+      const Vec xv = V::splat(dx[p]), yv = V::splat(dy[p]);
+      for (int r = 0; r < JV; ++r) {
+        a[p][r] = V::madd(wx[r], xv, a[p][r]);
+        a[p][r] = V::madd(wy[r], yv, a[p][r]);
+        V::store(pre + p * hp + j0 + r * W, a[p][r]);
+        lacc[p] = V::madd(V::relu(a[p][r]), w2[r], lacc[p]);
+      }
+    }
+  }
+  for (int p = 0; p < NP; ++p) logit[p] = m.b2 + V::hsum(lacc[p]);
+}
+
+template <typename acc_t, int JV>
+inline void mlp_points_all(const MlpPacked<acc_t>& m, Scratch<acc_t>& k, int64_t p_n, int64_t d_n, int64_t dp) {
+  int64_t p = 0;
+  const acc_t* base = k.base.data();
+  auto run = [&](auto np) {
+    constexpr int NP = decltype(np)::value;
+    mlp_points_pass<acc_t, NP, JV>(m, base, k.samples.data() + p * dp, dp, k.dx.data() + p, k.dy.data() + p, d_n,
+                                   k.pre.data() + p * m.hp, k.weights.data() + p);
+    p += NP;
+  };
+  while (p_n - p >= 4) run(std::integral_constant<int, 4>{});
+  switch (p_n - p) {
+    case 3: run(std::integral_constant<int, 3>{}); break;
+    case 2: run(std::integral_constant<int, 2>{}); break;
+    case 1: run(std::integral_constant<int, 1>{}); break;
+    default: break;
+  }
+}
+
+// Asks the cache for the value lines a bilinear sample of the head's D channels will read (and, in
+// the backward, for the value-gradient lines it will update).
+template <typename T, typename acc_t>
+inline void prefetch_sample(const bev::Bilinear<acc_t>& bil, const T* vh, int64_t channel_stride, int64_t d_n) {
+  constexpr int64_t kLine = 64 / sizeof(T);
+  for (int c = 0; c < 4; ++c) {
+    if (!bil.valid[c]) continue;
+    const T* src = vh + bil.offset[c];
+    if (channel_stride == 1) {
+      for (int64_t d = 0; d < d_n; d += kLine) __builtin_prefetch(src + d);
+      __builtin_prefetch(src + d_n - 1);
+    } else {
+      for (int64_t d = 0; d < d_n; ++d) __builtin_prefetch(src + d * channel_stride);
+    }
+  }
+}
+
+template <typename T, typename acc_t>
+inline void prefetch_sample_write(const bev::Bilinear<acc_t>& bil, T* gh, int64_t channel_stride, int64_t d_n) {
+  constexpr int64_t kLine = 64 / sizeof(T);
+  for (int c = 0; c < 4; ++c) {
+    if (!bil.valid[c]) continue;
+    T* dst = gh + bil.offset[c];
+    if (channel_stride == 1) {
+      for (int64_t d = 0; d < d_n; d += kLine) __builtin_prefetch(dst + d, 1);
+      __builtin_prefetch(dst + d_n - 1, 1);
+    } else {
+      for (int64_t d = 0; d < d_n; ++d) __builtin_prefetch(dst + d * channel_stride, 1);
+    }
+  }
+}
+
+// First half of the forward of one (b, q, h): the sampling locations (centre and P points) and
+// their deltas, and a prefetch of the value they read (and of the value gradient where gv is given).
+// It runs a few tasks ahead of head_finish so the gathers of the next tasks overlap the MLP of this
+// one: the op is bound by memory latency.
+template <typename scalar_t, typename acc_t>
+inline void head_locate(const Sizes<acc_t>& s, const scalar_t* value, const scalar_t* ref, const scalar_t* offsets,
+                        int64_t b, int64_t q, int64_t h, Scratch<acc_t>& k, acc_t* gv = nullptr) {
+  const acc_t limit = bev::grid_clamp_limit<acc_t>();
+  const int64_t d_n = s.head_dim, p_n = s.num_points;
+  const scalar_t* r = ref + (b * s.num_query + q) * 2;
+  const int64_t head_offset = b * s.map.batch + h * d_n * s.map.channel;
+  const scalar_t* vh = value + head_offset;
+  k.cx = acc_t(2) * static_cast<acc_t>(r[0]) - acc_t(1);
+  k.cy = acc_t(2) * static_cast<acc_t>(r[1]) - acc_t(1);
+  k.centre = bev::bilinear_border(bev::clamp(k.cx, -limit, limit), bev::clamp(k.cy, -limit, limit), s.height,
+                                  s.width, s.map.row, s.map.col);
+  prefetch_sample(k.centre, vh, s.map.channel, d_n);
+  if (gv != nullptr) prefetch_sample_write(k.centre, gv + head_offset, s.map.channel, d_n);
+  const scalar_t* off = offsets + ((b * s.num_query + q) * s.num_heads + h) * p_n * 2;
+  for (int64_t p = 0; p < p_n; ++p) {
+    k.dx[p] = bev::bounded_offset(static_cast<acc_t>(off[2 * p]), s.offset_scale, s.per_axis_x, &k.tx[p]);
+    k.dy[p] = bev::bounded_offset(static_cast<acc_t>(off[2 * p + 1]), s.offset_scale, s.per_axis_y, &k.ty[p]);
+    k.gux[p] = k.cx + k.dx[p];
+    k.guy[p] = k.cy + k.dy[p];
+    k.points[p] = bev::bilinear_border(bev::clamp(k.gux[p], -limit, limit), bev::clamp(k.guy[p], -limit, limit),
+                                       s.height, s.width, s.map.row, s.map.col);
+    prefetch_sample(k.points[p], vh, s.map.channel, d_n);
+    if (gv != nullptr) prefetch_sample_write(k.points[p], gv + head_offset, s.map.channel, d_n);
+  }
+}
+
+// Second half: the P samples, the MLP pre-activations and the softmax weights.
+template <typename scalar_t, typename acc_t>
+inline void head_finish(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const scalar_t* value,
+                        const scalar_t* query, int64_t b, int64_t q, int64_t h, Scratch<acc_t>& k) {
+  const int64_t d_n = s.head_dim, p_n = s.num_points, dp = m.dp;
+  const scalar_t* vh = value + b * s.map.batch + h * d_n * s.map.channel;
+  for (int64_t p = 0; p < p_n; ++p) sample_head(k.points[p], vh, s.map.channel, d_n, k.samples.data() + p * dp);
+  const scalar_t* qh = query + (b * s.num_query + q) * s.channels + h * d_n;
+  for (int64_t d = 0; d < d_n; ++d) k.query[d] = static_cast<acc_t>(qh[d]);
+  switch (pass_vectors<acc_t>(m.hp)) {
+    case 4:
+      mlp_base_pass<acc_t, 4>(m, k.query.data(), d_n, k.base.data());
+      mlp_points_all<acc_t, 4>(m, k, p_n, d_n, dp);
+      break;
+    case 2:
+      mlp_base_pass<acc_t, 2>(m, k.query.data(), d_n, k.base.data());
+      mlp_points_all<acc_t, 2>(m, k, p_n, d_n, dp);
+      break;
+    default:
+      mlp_base_pass<acc_t, 1>(m, k.query.data(), d_n, k.base.data());
+      mlp_points_all<acc_t, 1>(m, k, p_n, d_n, dp);
+      break;
+  }
+  bev::softmax_t(k.weights.data(), p_n, s.temperature);
+}
+
+// Tasks (b, q, h) first .. last - 1 of the forward (h fastest).
+template <typename scalar_t, typename acc_t>
+void forward_range(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const scalar_t* pv, const scalar_t* pr,
+                   const scalar_t* po, const scalar_t* pq, scalar_t* out_centre, scalar_t* out_context,
+                   int64_t first, int64_t last) {
+  constexpr int64_t kAhead = LIVIP3D_BEV_AHEAD;  // tasks located (and prefetched) ahead
+  const int64_t d_n = s.head_dim, p_n = s.num_points, dp = m.dp;
+  std::vector<Scratch<acc_t>> ring;
+  ring.reserve(kAhead + 1);
+  for (int64_t i = 0; i <= kAhead; ++i) ring.emplace_back(s, m.hp, dp);
+  std::vector<acc_t> centre_sample(dp), ctx(dp);
+  auto locate = [&](int64_t t) {
+    const int64_t bq = t / s.num_heads;
+    head_locate(s, pv, pr, po, bq / s.num_query, bq % s.num_query, t % s.num_heads, ring[t % (kAhead + 1)]);
+  };
+  for (int64_t t = first; t < last && t < first + kAhead; ++t) locate(t);
+  for (int64_t t = first; t < last; ++t) {
+    if (t + kAhead < last) locate(t + kAhead);
+    Scratch<acc_t>& k = ring[t % (kAhead + 1)];
+    const int64_t bq = t / s.num_heads, b = bq / s.num_query, q = bq % s.num_query, h = t % s.num_heads;
+    head_finish(s, m, pv, pq, b, q, h, k);
+    sample_head(k.centre, pv + b * s.map.batch + h * d_n * s.map.channel, s.map.channel, d_n, centre_sample.data());
+    for (int64_t d = 0; d < d_n; ++d) ctx[d] = acc_t(0);
+    for (int64_t p = 0; p < p_n; ++p) {
+      const acc_t w = k.weights[p];
+      const acc_t* sp = k.samples.data() + p * dp;
+      for (int64_t d = 0; d < d_n; ++d) ctx[d] = madd1(w, sp[d], ctx[d]);
+    }
+    scalar_t* oc = out_centre + bq * s.channels + h * d_n;
+    scalar_t* ox = out_context + bq * s.channels + h * d_n;
+    for (int64_t d = 0; d < d_n; ++d) {
+      oc[d] = static_cast<scalar_t>(centre_sample[d]);
+      ox[d] = static_cast<scalar_t>(ctx[d]);
+    }
+  }
+}
+
+// Backward of one bilinear sample of the head's D channels: scatters grads[d] * weight into the value
+// gradient and returns d(loss)/d(normalized grid) (zero along an axis where the border clamp
+// is active).
+template <typename scalar_t, typename acc_t>
+inline void sample_backward(const bev::Bilinear<acc_t>& bil, const scalar_t* vh, acc_t* gvh, const acc_t* grads,
+                            int64_t d_n, int64_t channel_stride, acc_t* ggx, acc_t* ggy) {
+  acc_t gix = acc_t(0), giy = acc_t(0);
+  int64_t d0 = 0;
+  if constexpr (std::is_same_v<scalar_t, acc_t>) {
+    using V = Vecs<acc_t>;
+    using Vec = typename V::Vec;
+    if (channel_stride == 1 && d_n >= V::kWidth) {
+      Vec w[4];
+      for (int c = 0; c < 4; ++c) w[c] = V::splat(bil.weight[c]);
+      const Vec wx0 = V::splat(bil.ax.w0), wx1 = V::splat(bil.ax.w1), wy0 = V::splat(bil.ay.w0),
+                wy1 = V::splat(bil.ay.w1);
+      Vec gxv = {}, gyv = {};
+      for (; d0 + V::kWidth <= d_n; d0 += V::kWidth) {
+        const Vec g = V::load(grads + d0);
+        Vec v[4];
+        for (int c = 0; c < 4; ++c) {
+          if (bil.valid[c]) {
+            acc_t* gp = gvh + bil.offset[c] + d0;
+            V::store(gp, V::madd(w[c], g, V::load(gp)));
+            v[c] = V::load(vh + bil.offset[c] + d0);
+          } else {
+            v[c] = Vec{};
+          }
+        }
+        gxv = V::madd(g, (v[1] - v[0]) * wy0 + (v[3] - v[2]) * wy1, gxv);
+        gyv = V::madd(g, (v[2] - v[0]) * wx0 + (v[3] - v[1]) * wx1, gyv);
+      }
+      gix = V::hsum(gxv);
+      giy = V::hsum(gyv);
+    }
+  }
+  for (int c = 0; c < 4; ++c) {
+    if (!bil.valid[c]) continue;
+    acc_t* gp = gvh + bil.offset[c];
+    const acc_t w = bil.weight[c];
+    for (int64_t d = d0; d < d_n; ++d) gp[d * channel_stride] = madd1(w, grads[d], gp[d * channel_stride]);
+  }
+  for (int64_t d = d0; d < d_n; ++d) {
+    bev::sample_channel_pixel_grad(bil, vh + d * channel_stride, grads[d], &gix, &giy);
+  }
+  *ggx = gix * bil.ax.grad_mult;
+  *ggy = giy * bil.ay.grad_mult;
+}
+
+// Per-head-task accumulators of the MLP parameter gradients, padded: gws (hp x dp) the sample
+// columns of w1, gwq (hp x dp) the query columns, gwx / gwy (hp) the delta columns, gb1, gw2 (hp).
+template <typename acc_t>
+struct MlpGrads {
+  std::vector<acc_t> gws, gwq, gwx, gwy, gb1, gw2;
+  acc_t gb2 = acc_t(0);
+  MlpGrads(int64_t hp, int64_t dp)
+      : gws(hp * dp), gwq(hp * dp), gwx(hp), gwy(hp), gb1(hp), gw2(hp) {}
+  void clear() {
+    for (auto* v : {&gws, &gwq, &gwx, &gwy, &gb1, &gw2}) std::fill(v->begin(), v->end(), acc_t(0));
+    gb2 = acc_t(0);
+  }
+};
+
+// gs[p][d] += sum_j gp[p][j] * w1[j, d] (gs already holds the direct part), NP points x DV vectors
+// of channels per pass.
+template <typename acc_t, int NP, int DV>
+inline void mlp_back_samples(const MlpPacked<acc_t>& m, const acc_t* gp, int64_t hidden, acc_t* gs) {
+  using V = Vecs<acc_t>;
+  using Vec = typename V::Vec;
+  constexpr int64_t W = V::kWidth;
+  const int64_t hp = m.hp, dp = m.dp;
+  for (int64_t d0 = 0; d0 < dp; d0 += DV * W) {
+    Vec a[NP][DV];
+    for (int p = 0; p < NP; ++p) {
+      for (int r = 0; r < DV; ++r) a[p][r] = V::load(gs + p * dp + d0 + r * W);
+    }
+    for (int64_t j = 0; j < hidden; ++j) {
+      const acc_t* row = m.ws.data() + j * dp + d0;
+      Vec w[DV];
+      for (int r = 0; r < DV; ++r) w[r] = V::load(row + r * W);
+      for (int p = 0; p < NP; ++p) {
+        const Vec g = V::splat(gp[p * hp + j]);
+        for (int r = 0; r < DV; ++r) a[p][r] = V::madd(g, w[r], a[p][r]);
+      }
+    }
+    for (int p = 0; p < NP; ++p) {
+      for (int r = 0; r < DV; ++r) V::store(gs + p * dp + d0 + r * W, a[p][r]);
+    }
+  }
+}
+
+// gws[j][d] += sum_p gp[p][j] * sample[p][d]: the samples of NP points (DV vectors each) stay in
+// registers across the hidden units.
+template <typename acc_t, int NP, int DV>
+inline void mlp_back_weights(const MlpPacked<acc_t>& m, const acc_t* gp, const acc_t* samples, int64_t hidden,
+                             acc_t* gws) {
+  using V = Vecs<acc_t>;
+  using Vec = typename V::Vec;
+  constexpr int64_t W = V::kWidth;
+  const int64_t hp = m.hp, dp = m.dp;
+  for (int64_t d0 = 0; d0 < dp; d0 += DV * W) {
+    Vec sv[NP][DV];
+    for (int p = 0; p < NP; ++p) {
+      for (int r = 0; r < DV; ++r) sv[p][r] = V::load(samples + p * dp + d0 + r * W);
+    }
+    for (int64_t j = 0; j < hidden; ++j) {
+      acc_t* row = gws + j * dp + d0;
+      Vec a[DV];
+      for (int r = 0; r < DV; ++r) a[r] = V::load(row + r * W);
+      for (int p = 0; p < NP; ++p) {
+        const Vec g = V::splat(gp[p * hp + j]);
+        for (int r = 0; r < DV; ++r) a[r] = V::madd(g, sv[p][r], a[r]);
+      }
+      for (int r = 0; r < DV; ++r) V::store(row + r * W, a[r]);
+    }
+  }
+}
+
+template <typename acc_t, int DV>
+inline void mlp_back_points(const MlpPacked<acc_t>& m, const acc_t* gp, const acc_t* samples, int64_t p_n,
+                            int64_t hidden, acc_t* gs, acc_t* gws) {
+  const int64_t hp = m.hp, dp = m.dp;
+  int64_t p = 0;
+  auto run = [&](auto np) {
+    constexpr int NP = decltype(np)::value;
+    mlp_back_samples<acc_t, NP, DV>(m, gp + p * hp, hidden, gs + p * dp);
+    mlp_back_weights<acc_t, NP, DV>(m, gp + p * hp, samples + p * dp, hidden, gws);
+    p += NP;
+  };
+  while (p_n - p >= 4) run(std::integral_constant<int, 4>{});
+  switch (p_n - p) {
+    case 3: run(std::integral_constant<int, 3>{}); break;
+    case 2: run(std::integral_constant<int, 2>{}); break;
+    case 1: run(std::integral_constant<int, 1>{}); break;
+    default: break;
+  }
+}
+
+// Head tasks begin .. end - 1 of the backward (task = b * heads + h): the forward recomputed per q,
+// then its backward; the MLP gradients of a task go to its row of pgmlp (reduced by the caller in
+// task order).
+template <typename scalar_t, typename acc_t>
+void backward_range(const BackwardArgs<scalar_t, acc_t>& a, int64_t begin, int64_t end) {
+  using V = Vecs<acc_t>;
+  using Vec = typename V::Vec;
+  constexpr int64_t W = V::kWidth;
+  constexpr int64_t kAhead = LIVIP3D_BEV_AHEAD;
+  const Sizes<acc_t>& s = *a.s;
+  const MlpPacked<acc_t>& m = *a.m;
+  const acc_t limit = bev::grid_clamp_limit<acc_t>();
+  const int64_t d_n = s.head_dim, p_n = s.num_points, hid = s.hidden, width1 = 2 * d_n + 2;
+  const int64_t hp = m.hp, dp = m.dp;
+  const int dv = pass_vectors<acc_t>(dp);
+  std::vector<Scratch<acc_t>> ring;
+  ring.reserve(kAhead + 1);
+  for (int64_t i = 0; i <= kAhead; ++i) ring.emplace_back(s, hp, dp);
+  std::vector<acc_t> gs(p_n * dp), gctx(dp), gcen(dp), gqh(dp), gw(p_n), glogit(p_n), gp(p_n * hp), gps(hp),
+      gdx(p_n), gdy(p_n);
+  MlpGrads<acc_t> g(hp, dp);
+  for (int64_t task = begin; task < end; ++task) {
+    const int64_t b = task / s.num_heads, h = task % s.num_heads;
+    g.clear();
+    const int64_t head_offset = b * s.map.batch + h * d_n * s.map.channel;
+    const scalar_t* vh = a.pv + head_offset;
+    acc_t* gvh = a.pgv + head_offset;
+    auto locate = [&](int64_t q) { head_locate(s, a.pv, a.pr, a.po, b, q, h, ring[q % (kAhead + 1)], a.pgv); };
+    for (int64_t q = 0; q < s.num_query && q < kAhead; ++q) locate(q);
+    for (int64_t q = 0; q < s.num_query; ++q) {
+      if (q + kAhead < s.num_query) locate(q + kAhead);
+      Scratch<acc_t>& k = ring[q % (kAhead + 1)];
+      head_finish(s, m, a.pv, a.pq, b, q, h, k);
+      const int64_t row = (b * s.num_query + q) * s.channels + h * d_n;
+      for (int64_t d = 0; d < d_n; ++d) {
+        gctx[d] = static_cast<acc_t>(a.pgx[row + d]);
+        gcen[d] = static_cast<acc_t>(a.pgc[row + d]);
+      }
+      // Weighted sum: d/d(weight) and the direct part of d/d(sample).
+      acc_t dot = acc_t(0);
+      for (int64_t p = 0; p < p_n; ++p) {
+        const acc_t* sp = k.samples.data() + p * dp;
+        acc_t* gsp = gs.data() + p * dp;
+        Vec acc = {};
+        const Vec wv = V::splat(k.weights[p]);
+        for (int64_t d0 = 0; d0 < dp; d0 += W) {
+          const Vec gv = V::load(gctx.data() + d0);
+          acc = V::madd(gv, V::load(sp + d0), acc);
+          V::store(gsp + d0, wv * gv);
+        }
+        gw[p] = V::hsum(acc);
+        dot = madd1(k.weights[p], gw[p], dot);
+      }
+      // Softmax of logit / T, then the MLP: gp[p][j] = d(loss)/d(pre[p][j]).
+      for (int64_t p = 0; p < p_n; ++p) {
+        glogit[p] = k.weights[p] * (gw[p] - dot) / s.temperature;
+        g.gb2 += glogit[p];
+      }
+      for (int64_t j0 = 0; j0 < hp; j0 += W) {
+        const Vec w2 = V::load(m.w2.data() + j0);
+        Vec sum = {}, gx = V::load(g.gwx.data() + j0), gy = V::load(g.gwy.data() + j0),
+            g2 = V::load(g.gw2.data() + j0);
+        for (int64_t p = 0; p < p_n; ++p) {
+          const Vec pre = V::load(k.pre.data() + p * hp + j0);
+          const Vec gl = V::splat(glogit[p]);
+          const Vec gpv = pre > Vec{} ? gl * w2 : Vec{};
+          V::store(gp.data() + p * hp + j0, gpv);
+          sum += gpv;
+          g2 = V::madd(gl, V::relu(pre), g2);
+          gx = V::madd(gpv, V::splat(k.dx[p]), gx);
+          gy = V::madd(gpv, V::splat(k.dy[p]), gy);
+        }
+        V::store(gps.data() + j0, sum);
+        V::store(g.gb1.data() + j0, V::load(g.gb1.data() + j0) + sum);
+        V::store(g.gwx.data() + j0, gx);
+        V::store(g.gwy.data() + j0, gy);
+        V::store(g.gw2.data() + j0, g2);
+      }
+      for (int64_t p = 0; p < p_n; ++p) {
+        Vec ax = {}, ay = {};
+        for (int64_t j0 = 0; j0 < hp; j0 += W) {
+          const Vec gpv = V::load(gp.data() + p * hp + j0);
+          ax = V::madd(gpv, V::load(m.wx.data() + j0), ax);
+          ay = V::madd(gpv, V::load(m.wy.data() + j0), ay);
+        }
+        gdx[p] = V::hsum(ax);
+        gdy[p] = V::hsum(ay);
+      }
+      switch (dv) {
+        case 4: mlp_back_points<acc_t, 4>(m, gp.data(), k.samples.data(), p_n, hid, gs.data(), g.gws.data()); break;
+        case 2: mlp_back_points<acc_t, 2>(m, gp.data(), k.samples.data(), p_n, hid, gs.data(), g.gws.data()); break;
+        default: mlp_back_points<acc_t, 1>(m, gp.data(), k.samples.data(), p_n, hid, gs.data(), g.gws.data()); break;
+      }
+      // The query part: gqh = sum_j gps[j] * w1[j, D:2D] and gwq[j] += gps[j] * query.
+      for (int64_t d0 = 0; d0 < dp; d0 += W) {
+        Vec acc = {};
+        const Vec qv = V::load(k.query.data() + d0);
+        for (int64_t j = 0; j < hid; ++j) {
+          const Vec gj = V::splat(gps[j]);
+          acc = V::madd(gj, V::load(m.wq.data() + j * dp + d0), acc);
+          acc_t* gr = g.gwq.data() + j * dp + d0;
+          V::store(gr, V::madd(gj, qv, V::load(gr)));
+        }
+        V::store(gqh.data() + d0, acc);
+      }
+      acc_t gcx = acc_t(0), gcy = acc_t(0);
+      acc_t* goff_h = a.pgoff + ((b * s.num_query + q) * s.num_heads + h) * p_n * 2;
+      for (int64_t p = 0; p < p_n; ++p) {
+        // The sample: value scatter and the grid, through the grid clamp.
+        acc_t ggx, ggy;
+        sample_backward(k.points[p], vh, gvh, gs.data() + p * dp, d_n, s.map.channel, &ggx, &ggy);
+        if (!bev::clamp_passes(k.gux[p], -limit, limit)) ggx = acc_t(0);
+        if (!bev::clamp_passes(k.guy[p], -limit, limit)) ggy = acc_t(0);
+        gcx += ggx;
+        gcy += ggy;
+        const acc_t tdx = gdx[p] + ggx, tdy = gdy[p] + ggy;
+        // delta = (tanh(raw) * scale) * per_axis.
+        goff_h[2 * p] = ((tdx * s.per_axis_x) * s.offset_scale) * (acc_t(1) - k.tx[p] * k.tx[p]);
+        goff_h[2 * p + 1] = ((tdy * s.per_axis_y) * s.offset_scale) * (acc_t(1) - k.ty[p] * k.ty[p]);
+      }
+      acc_t ggx, ggy;
+      sample_backward(k.centre, vh, gvh, gcen.data(), d_n, s.map.channel, &ggx, &ggy);
+      if (bev::clamp_passes(k.cx, -limit, limit)) gcx += ggx;
+      if (bev::clamp_passes(k.cy, -limit, limit)) gcy += ggy;
+      acc_t* gr = a.pgref + ((b * s.num_query + q) * s.num_heads + h) * 2;
+      gr[0] = acc_t(2) * gcx;
+      gr[1] = acc_t(2) * gcy;
+      for (int64_t d = 0; d < d_n; ++d) a.pgq[row + d] = gqh[d];
+    }
+    // This task's MLP gradients, unpadded: w1 (hidden x 2D + 2), b1, w2, b2.
+    acc_t* gw1 = a.pgmlp + task * a.mlp_size;
+    acc_t* gb1 = gw1 + hid * width1;
+    acc_t* gw2 = gb1 + hid;
+    acc_t* gb2 = gw2 + hid;
+    for (int64_t j = 0; j < hid; ++j) {
+      acc_t* r = gw1 + j * width1;
+      for (int64_t d = 0; d < d_n; ++d) {
+        r[d] = g.gws[j * dp + d];
+        r[d_n + d] = g.gwq[j * dp + d];
+      }
+      r[2 * d_n] = g.gwx[j];
+      r[2 * d_n + 1] = g.gwy[j];
+      gb1[j] = g.gb1[j];
+      gw2[j] = g.gw2[j];
+    }
+    *gb2 = g.gb2;
+  }
+}
