@@ -10,9 +10,13 @@
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
+#include <ATen/ops/from_blob.h>
+#include <ATen/ops/zeros_like.h>
 #include <torch/library.h>
 
 #include <algorithm>
+#include <cstdint>
+#include <cstdlib>
 #include <cstring>
 #include <type_traits>
 #include <utility>
@@ -20,6 +24,10 @@
 
 #include "../bev_deformable_attention.h"
 #include "../common/bev_math.h"
+
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 #define LIVIP3D_BEV_X86 1
@@ -107,6 +115,30 @@ struct MlpPacked {
   }
 };
 
+// A zero tensor with the sizes and strides of the dense map value, for its gradient. A large one comes
+// straight from an anonymous mapping, which the kernel hands out zeroed (no fill pass over it), with
+// transparent huge pages asked for: the first touches then fault in 2 MiB pages instead of 4 KiB ones
+// (a 64 MiB gradient: 32 faults instead of 16 Ki, which cost more than the fill), and the scatter's
+// random updates miss the TLB less.
+at::Tensor zeros_like_map(const at::Tensor& value, const at::TensorOptions& options) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  const size_t bytes = static_cast<size_t>(value.numel()) * c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
+  constexpr size_t kHuge = size_t(2) << 20;
+  if (bytes >= 4 * kHuge) {
+    const size_t length = bytes + kHuge;  // room to start on a huge-page boundary
+    void* base = mmap(nullptr, length, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (base != MAP_FAILED) {
+      const uintptr_t start = (reinterpret_cast<uintptr_t>(base) + kHuge - 1) & ~(uintptr_t(kHuge) - 1);
+      madvise(reinterpret_cast<void*>(start), (bytes + kHuge - 1) & ~(kHuge - 1), MADV_HUGEPAGE);  // a hint only
+      return at::from_blob(
+          reinterpret_cast<void*>(start), value.sizes(), value.strides(),
+          [base, length](void*) { munmap(base, length); }, options);
+    }
+  }
+#endif
+  return at::zeros_like(value, options);
+}
+
 // Everything the backward of one head task (b, h) needs.
 template <typename scalar_t, typename acc_t>
 struct BackwardArgs {
@@ -146,10 +178,13 @@ namespace avx2 {
 #pragma GCC pop_options
 #endif
 
-// Which build runs: AVX2 + FMA where the CPU has both (checked once).
+// Which build runs: AVX2 + FMA where the CPU has both (checked once); LIVIP3D_CPU_ISA=portable in the
+// environment forces the portable build (to test it on such a CPU).
 bool use_avx2() {
 #if LIVIP3D_BEV_X86
-  static const bool yes = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+  static const bool yes = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
+                          !(std::getenv("LIVIP3D_CPU_ISA") != nullptr &&
+                            std::strcmp(std::getenv("LIVIP3D_CPU_ISA"), "portable") == 0);
   return yes;
 #else
   return false;
@@ -212,7 +247,7 @@ bev_deformable_attention_backward_cpu(const at::Tensor& grad_centre_in, const at
     const int64_t hid = s.hidden, width1 = 2 * s.head_dim + 2;
     const int64_t tasks = s.batch * s.num_heads;
     const int64_t mlp_size = hid * width1 + hid + hid + 1;  // gw1, gb1, gw2, gb2
-    at::Tensor gv = at::zeros_like(value, acc_opts);  // the strides of value (dense: preserved)
+    at::Tensor gv = zeros_like_map(value, acc_opts);  // the strides of value (dense: preserved)
     TORCH_INTERNAL_ASSERT(gv.strides() == value.strides());
     at::Tensor gref_heads = at::zeros({s.batch, s.num_query, s.num_heads, 2}, acc_opts);
     at::Tensor goff = at::empty(offsets.sizes(), acc_opts);
