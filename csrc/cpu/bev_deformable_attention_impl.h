@@ -76,6 +76,80 @@ inline int pass_vectors(int64_t n) {
   return 1;
 }
 
+// bev::border_axis / bev::bilinear_border, the same arithmetic, defined here so that it is compiled
+// (and inlined) with the instruction set of this build.
+template <typename acc_t>
+inline bev::BorderAxis<acc_t> border_axis(acc_t g, int64_t size) {
+  const acc_t n = static_cast<acc_t>(size);
+  acc_t x = ((g + acc_t(1)) * n - acc_t(1)) / acc_t(2);
+  acc_t mult = n / acc_t(2);
+  if (!(x >= acc_t(0))) {  // also catches NaN
+    x = acc_t(0);
+    mult = acc_t(0);
+  } else if (x > n - acc_t(1)) {
+    x = n - acc_t(1);
+    mult = acc_t(0);
+  }
+  bev::BorderAxis<acc_t> a;
+  const acc_t f0 = std::floor(x);
+  a.i0 = static_cast<int64_t>(f0);
+  a.w1 = x - f0;
+  a.w0 = acc_t(1) - a.w1;
+  a.has1 = a.i0 + 1 < size;
+  a.grad_mult = mult;
+  return a;
+}
+
+template <typename acc_t>
+inline bev::Bilinear<acc_t> bilinear_border(acc_t gx, acc_t gy, int64_t height, int64_t width, int64_t row_stride,
+                                            int64_t col_stride) {
+  bev::Bilinear<acc_t> s;
+  s.ax = border_axis(gx, width);
+  s.ay = border_axis(gy, height);
+  const int64_t x0 = s.ax.i0 * col_stride, y0 = s.ay.i0 * row_stride;
+  const int64_t x1 = s.ax.has1 ? x0 + col_stride : x0;
+  const int64_t y1 = s.ay.has1 ? y0 + row_stride : y0;
+  s.offset[0] = y0 + x0;
+  s.offset[1] = y0 + x1;
+  s.offset[2] = y1 + x0;
+  s.offset[3] = y1 + x1;
+  s.valid[0] = true;
+  s.valid[1] = s.ax.has1;
+  s.valid[2] = s.ay.has1;
+  s.valid[3] = s.ax.has1 && s.ay.has1;
+  s.weight[0] = s.ax.w0 * s.ay.w0;
+  s.weight[1] = s.valid[1] ? s.ax.w1 * s.ay.w0 : acc_t(0);
+  s.weight[2] = s.valid[2] ? s.ax.w0 * s.ay.w1 : acc_t(0);
+  s.weight[3] = s.valid[3] ? s.ax.w1 * s.ay.w1 : acc_t(0);
+  return s;
+}
+
+// tanh and exp in the precision of acc_t (float: tanhf / expf, not the double functions).
+template <typename acc_t>
+inline acc_t tanh_acc(acc_t x) {
+  return std::tanh(x);
+}
+template <typename acc_t>
+inline acc_t exp_acc(acc_t x) {
+  return std::exp(x);
+}
+
+// bev::softmax_t with exp_acc.
+template <typename acc_t>
+inline void softmax_t(acc_t* logits, int64_t n, acc_t temperature) {
+  acc_t top = logits[0] / temperature;
+  for (int64_t p = 0; p < n; ++p) {
+    logits[p] = logits[p] / temperature;
+    top = logits[p] > top ? logits[p] : top;
+  }
+  acc_t total = acc_t(0);
+  for (int64_t p = 0; p < n; ++p) {
+    logits[p] = exp_acc(logits[p] - top);
+    total += logits[p];
+  }
+  for (int64_t p = 0; p < n; ++p) logits[p] = logits[p] / total;
+}
+
 // Per-thread scratch of one (b, q, h): everything the backward needs of the forward. samples is
 // P x dp (the channel padding stays 0), pre is P x hp.
 template <typename acc_t>
@@ -249,17 +323,20 @@ inline void head_locate(const Sizes<acc_t>& s, const scalar_t* value, const scal
   const scalar_t* vh = value + head_offset;
   k.cx = acc_t(2) * static_cast<acc_t>(r[0]) - acc_t(1);
   k.cy = acc_t(2) * static_cast<acc_t>(r[1]) - acc_t(1);
-  k.centre = bev::bilinear_border(bev::clamp(k.cx, -limit, limit), bev::clamp(k.cy, -limit, limit), s.height,
+  k.centre = bilinear_border(bev::clamp(k.cx, -limit, limit), bev::clamp(k.cy, -limit, limit), s.height,
                                   s.width, s.map.row, s.map.col);
   prefetch_sample(k.centre, vh, s.map.channel, d_n);
   if (gv != nullptr) prefetch_sample_write(k.centre, gv + head_offset, s.map.channel, d_n);
   const scalar_t* off = offsets + ((b * s.num_query + q) * s.num_heads + h) * p_n * 2;
   for (int64_t p = 0; p < p_n; ++p) {
-    k.dx[p] = bev::bounded_offset(static_cast<acc_t>(off[2 * p]), s.offset_scale, s.per_axis_x, &k.tx[p]);
-    k.dy[p] = bev::bounded_offset(static_cast<acc_t>(off[2 * p + 1]), s.offset_scale, s.per_axis_y, &k.ty[p]);
+    // bev::bounded_offset: (tanh(raw) * scale) * per_axis.
+    k.tx[p] = tanh_acc(static_cast<acc_t>(off[2 * p]));
+    k.ty[p] = tanh_acc(static_cast<acc_t>(off[2 * p + 1]));
+    k.dx[p] = (k.tx[p] * s.offset_scale) * s.per_axis_x;
+    k.dy[p] = (k.ty[p] * s.offset_scale) * s.per_axis_y;
     k.gux[p] = k.cx + k.dx[p];
     k.guy[p] = k.cy + k.dy[p];
-    k.points[p] = bev::bilinear_border(bev::clamp(k.gux[p], -limit, limit), bev::clamp(k.guy[p], -limit, limit),
+    k.points[p] = bilinear_border(bev::clamp(k.gux[p], -limit, limit), bev::clamp(k.guy[p], -limit, limit),
                                        s.height, s.width, s.map.row, s.map.col);
     prefetch_sample(k.points[p], vh, s.map.channel, d_n);
     if (gv != nullptr) prefetch_sample_write(k.points[p], gv + head_offset, s.map.channel, d_n);
@@ -289,7 +366,7 @@ inline void head_finish(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const 
       mlp_points_all<acc_t, 1>(m, k, p_n, d_n, dp);
       break;
   }
-  bev::softmax_t(k.weights.data(), p_n, s.temperature);
+  softmax_t(k.weights.data(), p_n, s.temperature);
 }
 
 // Tasks (b, q, h) first .. last - 1 of the forward (h fastest).
@@ -297,7 +374,7 @@ template <typename scalar_t, typename acc_t>
 void forward_range(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const scalar_t* pv, const scalar_t* pr,
                    const scalar_t* po, const scalar_t* pq, scalar_t* out_centre, scalar_t* out_context,
                    int64_t first, int64_t last) {
-  constexpr int64_t kAhead = LIVIP3D_BEV_AHEAD;  // tasks located (and prefetched) ahead
+  const int64_t kAhead = bev_ahead();  // tasks located (and prefetched) ahead
   const int64_t d_n = s.head_dim, p_n = s.num_points, dp = m.dp;
   std::vector<Scratch<acc_t>> ring;
   ring.reserve(kAhead + 1);
@@ -475,7 +552,7 @@ void backward_range(const BackwardArgs<scalar_t, acc_t>& a, int64_t begin, int64
   using V = Vecs<acc_t>;
   using Vec = typename V::Vec;
   constexpr int64_t W = V::kWidth;
-  constexpr int64_t kAhead = LIVIP3D_BEV_AHEAD;
+  const int64_t kAhead = bev_ahead();
   const Sizes<acc_t>& s = *a.s;
   const MlpPacked<acc_t>& m = *a.m;
   const acc_t limit = bev::grid_clamp_limit<acc_t>();

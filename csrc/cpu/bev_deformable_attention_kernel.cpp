@@ -149,9 +149,10 @@ struct BackwardArgs {
   int64_t mlp_size;
 };
 
-#ifndef LIVIP3D_BEV_AHEAD
-#define LIVIP3D_BEV_AHEAD 2
-#endif
+int64_t bev_ahead() {
+  static const int64_t v = std::getenv("LIVIP3D_BEV_AHEAD") ? std::atoi(std::getenv("LIVIP3D_BEV_AHEAD")) : 2;
+  return v;
+}
 
 // The portable build of the kernels (16-byte vectors: SSE2 on x86-64, NEON on arm64).
 namespace portable {
