@@ -150,6 +150,49 @@ inline void softmax_t(acc_t* logits, int64_t n, acc_t temperature) {
   for (int64_t p = 0; p < n; ++p) logits[p] = logits[p] / total;
 }
 
+// tanh of n floats, computed in double precision W / 2 at a time: 1 - 2 / (exp(2|x|) + 1) with the
+// sign of x, |x| capped at 10 (tanh is 1 in float beyond 9.1), exp(y) = 2^k * exp(r) with
+// |r| <= ln 2 / 2 and a degree-11 Taylor polynomial (relative error < 1e-14), and the series
+// x - x^3 / 3 + 2 x^5 / 15 below |x| = 1e-3, where the subtraction would cancel; error well under
+// the final rounding to float (libm's tanhf took a fifth of the forward).
+inline void tanh_floats(const float* x, float* out, int64_t n) {
+  typedef double Vd __attribute__((vector_size(LIVIP3D_BEV_VEC_BYTES)));
+  typedef int64_t Vl __attribute__((vector_size(LIVIP3D_BEV_VEC_BYTES)));
+  constexpr int64_t kW = LIVIP3D_BEV_VEC_BYTES / 8;
+  const Vd zero = {}, one = 1.0 - zero, cap = 10.0 - zero, small = 1e-3 - zero;
+  const Vd magic = 6755399441055744.0 - zero;  // 1.5 * 2^52: adding it rounds to an integer
+  for (int64_t i0 = 0; i0 < n; i0 += kW) {
+    Vd v = {};
+    for (int64_t i = 0; i < kW && i0 + i < n; ++i) v[i] = static_cast<double>(x[i0 + i]);
+    Vd a = v < zero ? -v : v;
+    a = a > cap ? cap : a;
+    const Vd y = a * 2.0;
+    const Vd kd = y * 1.4426950408889634 + magic;
+    const Vd k = kd - magic;
+    const Vd r = (y - k * 0.693147180369123816490) - k * 1.90821492927058770002e-10;
+    Vd p = 1.0 / 39916800.0 - zero;
+    p = p * r + 1.0 / 3628800.0;
+    p = p * r + 1.0 / 362880.0;
+    p = p * r + 1.0 / 40320.0;
+    p = p * r + 1.0 / 5040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    const Vl ki = reinterpret_cast<Vl>(kd) - reinterpret_cast<Vl>(magic);
+    const Vd e = p * reinterpret_cast<Vd>((ki + 1023) << 52);
+    Vd t = one - 2.0 / (e + one);
+    const Vd a2 = a * a;
+    const Vd series = a * (one + a2 * (a2 * (2.0 / 15.0) - 1.0 / 3.0));
+    t = a < small ? series : t;
+    t = v < zero ? -t : t;
+    for (int64_t i = 0; i < kW && i0 + i < n; ++i) out[i0 + i] = static_cast<float>(t[i]);
+  }
+}
+
 // Per-thread scratch of one (b, q, h): everything the backward needs of the forward. samples is
 // P x dp (the channel padding stays 0), pre is P x hp.
 template <typename acc_t>
@@ -328,10 +371,24 @@ inline void head_locate(const Sizes<acc_t>& s, const scalar_t* value, const scal
   prefetch_sample(k.centre, vh, s.map.channel, d_n);
   if (gv != nullptr) prefetch_sample_write(k.centre, gv + head_offset, s.map.channel, d_n);
   const scalar_t* off = offsets + ((b * s.num_query + q) * s.num_heads + h) * p_n * 2;
+  if constexpr (std::is_same_v<acc_t, float>) {
+    // tanh of the 2P raw offsets at once (interleaved x, y), then split.
+    acc_t* raw = k.pre.data();  // free until head_finish: 2P <= P * hp
+    acc_t* th = raw + 2 * p_n;
+    for (int64_t i = 0; i < 2 * p_n; ++i) raw[i] = static_cast<acc_t>(off[i]);
+    if (p_n > 0) tanh_floats(raw, th, 2 * p_n);
+    for (int64_t p = 0; p < p_n; ++p) {
+      k.tx[p] = th[2 * p];
+      k.ty[p] = th[2 * p + 1];
+    }
+  } else {
+    for (int64_t p = 0; p < p_n; ++p) {
+      k.tx[p] = tanh_acc(static_cast<acc_t>(off[2 * p]));
+      k.ty[p] = tanh_acc(static_cast<acc_t>(off[2 * p + 1]));
+    }
+  }
   for (int64_t p = 0; p < p_n; ++p) {
     // bev::bounded_offset: (tanh(raw) * scale) * per_axis.
-    k.tx[p] = tanh_acc(static_cast<acc_t>(off[2 * p]));
-    k.ty[p] = tanh_acc(static_cast<acc_t>(off[2 * p + 1]));
     k.dx[p] = (k.tx[p] * s.offset_scale) * s.per_axis_x;
     k.dy[p] = (k.ty[p] * s.offset_scale) * s.per_axis_y;
     k.gux[p] = k.cx + k.dx[p];
