@@ -628,7 +628,20 @@ void backward_range(const BackwardArgs<scalar_t, acc_t>& a, int64_t begin, int64
     const int64_t head_offset = b * s.map.batch + h * d_n * s.map.channel;
     const scalar_t* vh = a.pv + head_offset;
     acc_t* gvh = a.pgv + head_offset;
-    auto locate = [&](int64_t q) { head_locate(s, a.pv, a.pr, a.po, b, q, h, ring[q % (kAhead + 1)], a.pgv); };
+    auto locate = [&](int64_t q) {
+      head_locate(s, a.pv, a.pr, a.po, b, q, h, ring[q % (kAhead + 1)], a.pgv);
+      // This q's rows of the upstream gradients, query and the query gradient: a stride of E apart.
+      const int64_t row = (b * s.num_query + q) * s.channels + h * d_n;
+      constexpr int64_t kLine = 64;
+      for (int64_t i = 0; i < d_n * static_cast<int64_t>(sizeof(scalar_t)); i += kLine) {
+        __builtin_prefetch(reinterpret_cast<const char*>(a.pgx + row) + i);
+        __builtin_prefetch(reinterpret_cast<const char*>(a.pgc + row) + i);
+        __builtin_prefetch(reinterpret_cast<const char*>(a.pq + row) + i);
+      }
+      for (int64_t i = 0; i < d_n * static_cast<int64_t>(sizeof(acc_t)); i += kLine) {
+        __builtin_prefetch(reinterpret_cast<const char*>(a.pgq + row) + i, 1);
+      }
+    };
     for (int64_t q = 0; q < s.num_query && q < kAhead; ++q) locate(q);
     for (int64_t q = 0; q < s.num_query; ++q) {
       if (q + kAhead < s.num_query) locate(q + kAhead);

@@ -125,11 +125,17 @@ at::Tensor zeros_like_map(const at::Tensor& value, const at::TensorOptions& opti
   const size_t bytes = static_cast<size_t>(value.numel()) * c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
   constexpr size_t kHuge = size_t(2) << 20;
   if (bytes >= 4 * kHuge) {
-    const size_t length = bytes + kHuge;  // room to start on a huge-page boundary
+    const size_t length = bytes + 2 * kHuge;  // room to start on a huge-page boundary, plus a shift
     void* base = mmap(nullptr, length, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
     if (base != MAP_FAILED) {
-      const uintptr_t start = (reinterpret_cast<uintptr_t>(base) + kHuge - 1) & ~(uintptr_t(kHuge) - 1);
-      madvise(reinterpret_cast<void*>(start), (bytes + kHuge - 1) & ~(kHuge - 1), MADV_HUGEPAGE);  // a hint only
+      const uintptr_t aligned = (reinterpret_cast<uintptr_t>(base) + kHuge - 1) & ~(uintptr_t(kHuge) - 1);
+      madvise(reinterpret_cast<void*>(aligned), length - (aligned - reinterpret_cast<uintptr_t>(base)),
+              MADV_HUGEPAGE);  // a hint only
+      // Start 512 bytes (mod 4 KiB) after value's address: the backward stores to the gradient and
+      // loads value at the same offsets, which would otherwise alias in the low 12 address bits
+      // (neighbours are 0 or +-1 KiB apart mod 4 KiB, channels 128 bytes).
+      const uintptr_t shift = (reinterpret_cast<uintptr_t>(value.const_data_ptr()) + 512) & 4095;
+      const uintptr_t start = aligned + shift;
       return at::from_blob(
           reinterpret_cast<void*>(start), value.sizes(), value.strides(),
           [base, length](void*) { munmap(base, length); }, options);
