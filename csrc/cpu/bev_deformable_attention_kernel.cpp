@@ -10,7 +10,6 @@
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
-#include <ATen/ops/from_blob.h>
 #include <ATen/ops/zeros_like.h>
 #include <torch/library.h>
 
@@ -24,10 +23,7 @@
 
 #include "../bev_deformable_attention.h"
 #include "../common/bev_math.h"
-
-#if defined(__linux__)
-#include <sys/mman.h>
-#endif
+#include "os_zeros.h"
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 #define LIVIP3D_BEV_X86 1
@@ -115,34 +111,13 @@ struct MlpPacked {
   }
 };
 
-// A zero tensor with the sizes and strides of the dense map value, for its gradient. A large one comes
-// straight from an anonymous mapping, which the kernel hands out zeroed (no fill pass over it), with
-// transparent huge pages asked for: the first touches then fault in 2 MiB pages instead of 4 KiB ones
-// (a 64 MiB gradient: 32 faults instead of 16 Ki, which cost more than the fill), and the scatter's
-// random updates miss the TLB less.
+// A zero tensor with the sizes and strides of the dense map value, for its gradient (os_zeros.h).
+// It starts 512 bytes (mod 4 KiB) after value's address: the backward stores to the gradient and
+// loads value at the same offsets, which would otherwise alias in the low 12 address bits
+// (neighbours are 0 or +-1 KiB apart mod 4 KiB, channels 128 bytes).
 at::Tensor zeros_like_map(const at::Tensor& value, const at::TensorOptions& options) {
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-  const size_t bytes = static_cast<size_t>(value.numel()) * c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
-  constexpr size_t kHuge = size_t(2) << 20;
-  if (bytes >= 4 * kHuge) {
-    const size_t length = bytes + 2 * kHuge;  // room to start on a huge-page boundary, plus a shift
-    void* base = mmap(nullptr, length, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
-    if (base != MAP_FAILED) {
-      const uintptr_t aligned = (reinterpret_cast<uintptr_t>(base) + kHuge - 1) & ~(uintptr_t(kHuge) - 1);
-      madvise(reinterpret_cast<void*>(aligned), length - (aligned - reinterpret_cast<uintptr_t>(base)),
-              MADV_HUGEPAGE);  // a hint only
-      // Start 512 bytes (mod 4 KiB) after value's address: the backward stores to the gradient and
-      // loads value at the same offsets, which would otherwise alias in the low 12 address bits
-      // (neighbours are 0 or +-1 KiB apart mod 4 KiB, channels 128 bytes).
-      const uintptr_t shift = (reinterpret_cast<uintptr_t>(value.const_data_ptr()) + 512) & 4095;
-      const uintptr_t start = aligned + shift;
-      return at::from_blob(
-          reinterpret_cast<void*>(start), value.sizes(), value.strides(),
-          [base, length](void*) { munmap(base, length); }, options);
-    }
-  }
-#endif
-  return at::zeros_like(value, options);
+  const uintptr_t shift = (reinterpret_cast<uintptr_t>(value.const_data_ptr()) + 512) & 4095;
+  return cpu::os_zeros(value.sizes(), value.strides(), options, shift);
 }
 
 // Everything the backward of one head task (b, h) needs.

@@ -18,13 +18,11 @@
 
 #include <cstdint>
 #include <cstdlib>
-#if defined(__linux__)
-#include <sys/mman.h>
-#endif
 #include <type_traits>
 #include <vector>
 
 #include "../multi_camera_sample.h"
+#include "os_zeros.h"
 
 namespace livip3d {
 namespace {
@@ -364,28 +362,9 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
   });
 }
 
-// A zero-filled tensor straight from the OS: anonymous pages are zero already, so the feature-map
-// gradient (~190 MB at paper scale) is not written a second time to clear it, and large ones are
-// backed by huge pages where the kernel allows them (4 KiB page faults on ~190 MB of fresh memory
-// cost several times the whole scatter). Elsewhere than Linux, calloc.
+// The level gradients (~190 MB at paper scale) come zeroed from the OS (os_zeros.h): no fill pass.
 at::Tensor os_zeros(at::IntArrayRef sizes, const at::TensorOptions& options) {
-  const size_t bytes =
-      std::max<size_t>(1, c10::multiply_integers(sizes) * c10::elementSize(options.dtype().toScalarType()));
-#if defined(__linux__)
-  constexpr size_t kHugePage = size_t(2) << 20;
-  if (bytes >= kHugePage) {
-    const size_t mapped = bytes + kHugePage;  // room to start at a huge-page boundary
-    void* base = mmap(nullptr, mapped, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
-    TORCH_CHECK(base != MAP_FAILED, "multi_camera_sample backward: cannot map ", mapped, " bytes");
-    const uintptr_t start = (reinterpret_cast<uintptr_t>(base) + kHugePage - 1) & ~(kHugePage - 1);
-    madvise(reinterpret_cast<void*>(start), bytes, MADV_HUGEPAGE);  // a hint: failure is harmless
-    return at::from_blob(
-        reinterpret_cast<void*>(start), sizes, [base, mapped](void*) { munmap(base, mapped); }, options);
-  }
-#endif
-  void* data = std::calloc(bytes, 1);
-  TORCH_CHECK(data != nullptr, "multi_camera_sample backward: cannot allocate ", bytes, " bytes");
-  return at::from_blob(data, sizes, [](void* ptr) { std::free(ptr); }, options);
+  return cpu::os_zeros(sizes, c10::contiguous_strides(sizes), options);
 }
 
 std::vector<at::Tensor> contiguous_levels(at::TensorList mlvl_feats) {
