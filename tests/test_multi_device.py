@@ -340,7 +340,7 @@ def test_tiny_model_step_on_other_gpu(placement):
 # ------------------------------------------------------------------------------- two GPUs in one call
 def _mixed_cases():
     pts = _points(1, 200)
-    vox, num, coors = ops.hard_voxelize(pts, VOXEL_SIZE, RANGE, 4, 100)
+    vox, coors, num = ops.hard_voxelize(pts, VOXEL_SIZE, RANGE, 4, 100)
     rng = np.random.default_rng(0)
     feats, ref, lidar2img, logits, size = _camera_problem(rng)
     from test_bev_sample import make
