@@ -10,6 +10,8 @@
 #   tools/multi_gpu_check.sh --steps 50      fewer DDP steps (also: MULTI_GPU_STEPS=50)
 #   tools/multi_gpu_check.sh --smoke         a tiny run (4 steps, 1-frame clips) to check the script
 #   tools/multi_gpu_check.sh --no-build      use the extension already built in place
+#   env: OUT, MULTI_GPU_STEPS, DDP_TIMEOUT (s per torchrun, default 240), DDP_THREADS (CPU threads
+#   per process, default 4), TORCH_CUDA_ARCH_LIST (default 9.0), MAX_JOBS (default nproc)
 #
 # Without 2 GPUs the GPU parts are skipped with a message (SKIP lines); the DDP entry point then
 # runs on the CPU over gloo with torchrun (2 processes and 1), so the script itself can be
@@ -107,7 +109,8 @@ pytest_check ddp_gloo tests/test_ddp_gloo.py
 ddp_run() {  # ddp_run nprocs tag extra-args...: torchrun of the training entry point, report in $out/<tag>.json
   local n=$1 tag=$2; shift 2
   step "torchrun --nproc_per_node=$n: $tag, $steps steps"
-  timeout "${DDP_TIMEOUT:-300}" python -m torch.distributed.run --standalone --nproc_per_node="$n" \
+  # The same CPU threads per process in both runs (torchrun sets 1 only for several processes).
+  OMP_NUM_THREADS=${DDP_THREADS:-4} timeout "${DDP_TIMEOUT:-240}" python -m torch.distributed.run --standalone --nproc_per_node="$n" \
     -m livip3d.distributed --steps "$steps" --frames "$frames" --clips-per-rank "$clips" \
     --json "$out/$tag.json" --tag "$tag" "$@" > "$out/$tag.log" 2>&1
   local rc=$?
