@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Issue 6 on a machine with 2 or more GPUs and no package index (torch with CUDA, nvcc, ninja,
 # pytest already there): builds livip3d for sm_90, runs every op on a non-current GPU
-# (tests/test_multi_device.py), the CPU gloo DDP test, then DDP training of the tiny model with
-# torchrun over NCCL on 2 GPUs and the same on 1 GPU (the scaling baseline). Logs, JSON, the loss
+# (tests/test_multi_device.py), then DDP training of the tiny model with torchrun over NCCL on
+# 2 GPUs and the same on 1 GPU (the scaling baseline), and last the CPU gloo DDP test. Logs, JSON, the loss
 # curves (CSV) and a Markdown table for benchmarks/RESULTS.md go to $OUT (default ./multi-gpu-out);
 # summary.txt holds one line per check: CHECK <name>: PASS|FAIL|SKIP (...).
 #
@@ -10,7 +10,7 @@
 #   tools/multi_gpu_check.sh --steps 50      fewer DDP steps (also: MULTI_GPU_STEPS=50)
 #   tools/multi_gpu_check.sh --smoke         a tiny run (4 steps, 1-frame clips) to check the script
 #   tools/multi_gpu_check.sh --no-build      use the extension already built in place
-#   env: OUT, MULTI_GPU_STEPS, DDP_TIMEOUT (s per torchrun, default 240), DDP_THREADS (CPU threads
+#   env: OUT, MULTI_GPU_STEPS, DDP_TIMEOUT / TEST_TIMEOUT (s per torchrun / pytest, default 240), DDP_THREADS (CPU threads
 #   per process, default 4), TORCH_CUDA_ARCH_LIST (default 9.0), MAX_JOBS (default nproc)
 #
 # Without 2 GPUs the GPU parts are skipped with a message (SKIP lines); the DDP entry point then
@@ -88,7 +88,8 @@ fi
 # ------------------------------------------------------------------------------------ tests
 pytest_check() {  # pytest_check name file...: runs pytest, records PASS/FAIL/SKIP from its result line
   local name=$1; shift
-  python -m pytest "$@" -q -rs -p no:cacheprovider --junitxml="$out/$name.xml" > "$out/$name.log" 2>&1
+  timeout "${TEST_TIMEOUT:-240}" python -m pytest "$@" -q -rs -p no:cacheprovider --junitxml="$out/$name.xml" \
+    > "$out/$name.log" 2>&1
   local rc=$? line
   line=$(grep -E '^(=+ )?[0-9]+ (passed|failed|skipped|error)|no tests ran' "$out/$name.log" | tail -1 | sed 's/=//g; s/^ *//; s/ *$//')
   tail -15 "$out/$name.log"
@@ -102,8 +103,6 @@ pytest_check() {  # pytest_check name file...: runs pytest, records PASS/FAIL/SK
 
 step "tests/test_multi_device.py (every op with its tensors on the GPU that is not current)"
 MUST_RUN=$multi SKIP_WHY="needs 2 GPUs, $gpus visible" pytest_check multi_device tests/test_multi_device.py
-step "tests/test_ddp_gloo.py (DDP on the CPU over gloo, 2 processes)"
-pytest_check ddp_gloo tests/test_ddp_gloo.py
 
 # ------------------------------------------------------------------------------------ DDP training
 ddp_run() {  # ddp_run nprocs tag extra-args...: torchrun of the training entry point, report in $out/<tag>.json
@@ -173,6 +172,10 @@ for r in (r1, r2):
 md += ["", f"Scaling efficiency (weak, t1 / t{w2}): {eff:.3f}; throughput {w2 * eff:.2f}x one process.", ""]
 open(os.path.join(out, "results_snippet.md"), "w").write("\n".join(md))
 EOF
+
+# Last: it needs no GPU and was seen passing on the CPU machines.
+step "tests/test_ddp_gloo.py (DDP on the CPU over gloo, 2 processes)"
+pytest_check ddp_gloo tests/test_ddp_gloo.py
 
 step "done (status $status); summary in $summary"
 echo "----- summary"; cat "$summary"
