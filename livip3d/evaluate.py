@@ -1,0 +1,213 @@
+"""Evaluate a Li-ViP3D++ checkpoint on held-out synthetic scenes: ``python -m livip3d.evaluate``.
+
+The model runs in inference mode (tracks born and killed by the score thresholds, not the ground
+truth) on ``--scenes`` held-out scenes (`livip3d.training.seeds.eval_scene_seed`: never a
+training scene), one 3-frame clip per scene, tracking state carried across the clip's frames.
+Every frame is a sample of `livip3d.metrics.end_to_end_metrics` (SPEC §6: 2 m thresholds, K = 6,
+12 steps, agents within 50 m). The table has the layout of the paper's main table (SPEC §7):
+minADE, minFDE, MR, EPA, FP ratio, Recall, Precision, mAP, beside the paper's Li-ViP3D++ figures
+on nuScenes val (a different data set: a reference for the layout and scale, not a target), then
+one line per class, the mean LiDAR weight of the modality gate and the inference time per frame.
+
+Examples::
+
+    python -m livip3d.evaluate --checkpoint runs/tiny/last.pt --scenes 20
+    python -m livip3d.evaluate --untrained --config tiny --scenes 20      # the untrained baseline
+    python -m livip3d.evaluate --checkpoint runs/tiny/last.pt --json runs/tiny/eval.json
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .data.scenes import CLASS_NAMES, Frame, SceneConfig, clip, make_scene
+from .metrics import end_to_end_metrics
+from .models import LiViP3D, build_model, detections, mean_lidar_weight
+from .training.checkpoint import load_model
+from .training.seeds import eval_scene_seed, scene_config
+
+__all__ = ["PAPER_RESULTS", "TABLE_ROWS", "build_parser", "ground_truth", "run_scenes", "format_table", "evaluate",
+           "main", "to_json"]
+
+#: (metric key, label in the table, unit) in the paper's row order (Table "performance comparison").
+TABLE_ROWS = (("minADE", "minADE_k (m)", "m"), ("minFDE", "minFDE_k (m)", "m"), ("MR", "MR", ""),
+              ("EPA", "EPA", ""), ("fp_ratio", "FP ratio", ""), ("recall", "Recall", ""),
+              ("precision", "Precision", ""), ("mAP", "mAP", ""))
+#: Li-ViP3D++ on nuScenes val, as the paper reports it (SPEC §7).
+PAPER_RESULTS = dict(minADE=1.11, minFDE=1.80, MR=0.209, EPA=0.505, fp_ratio=0.069, recall=0.571, precision=0.931,
+                     mAP=0.616)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line parser of ``python -m livip3d.evaluate`` (every option documented in --help)."""
+    p = argparse.ArgumentParser(prog="python -m livip3d.evaluate", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", metavar="PATH", help="a checkpoint of livip3d.train (e.g. runs/tiny/last.pt)")
+    source.add_argument("--untrained", action="store_true",
+                        help="evaluate a freshly initialized model of --config instead (the baseline)")
+    p.add_argument("--config", choices=("tiny", "paper"), default="tiny",
+                   help="with --untrained: the model and scene config (a checkpoint carries its own)")
+    p.add_argument("--seed", type=int, default=0, help="with --untrained: the weight-init seed")
+    p.add_argument("--set", dest="model_set", action="append", default=None, metavar="FIELD=VALUE",
+                   help="with --untrained: override a ModelConfig field (as in livip3d.train)")
+    p.add_argument("--scenes", type=int, default=20, help="number of held-out scenes (one 3-frame clip each)")
+    p.add_argument("--first-scene", type=int, default=0, help="index of the first held-out scene")
+    p.add_argument("--backend", choices=("fused", "reference"), default=None,
+                   help="ops backend (default: the checkpoint's, or fused)")
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default cuda when available, else cpu)")
+    p.add_argument("--scene-set", dest="scene_set", action="append", default=None, metavar="FIELD=VALUE",
+                   help="override a SceneConfig field of the held-out scenes (default: the checkpoint's scene config)")
+    p.add_argument("--score-threshold", type=float, default=0.0,
+                   help="drop tracks scoring below this before matching (mAP uses all); 0 keeps the tracker's output")
+    p.add_argument("--all-queries", action="store_true",
+                   help="evaluate every decoder query, not only the live tracks")
+    p.add_argument("--json", metavar="PATH", help="also write the metrics (and per-class results) as JSON here")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    return p
+
+
+def ground_truth(frame: Frame) -> dict:
+    """A frame's ground truth in the input format of `end_to_end_metrics` (numpy): centers (M, 2),
+    labels (M,), future (M, 12, 2), future_valid (M, 12)."""
+    return dict(centers=frame.boxes[:, :2].cpu().numpy(), labels=frame.labels.cpu().numpy(),
+                future=frame.future.cpu().numpy(), future_valid=frame.future_valid.cpu().numpy())
+
+
+@torch.no_grad()
+def run_scenes(model: LiViP3D, scenes: SceneConfig, indices: Sequence[int], device: str | torch.device = "cpu",
+               tracks_only: bool = True) -> dict:
+    """Runs `model` (eval mode, inference tracking) on the held-out scenes `indices`.
+
+    Returns a dict: predictions and ground_truth (lists over frames, `end_to_end_metrics` inputs),
+    lidar_weight (mean LiDAR gate weight over the tracks), seconds_per_frame (model time only).
+    """
+    model.eval()
+    predictions, truths, outputs, seconds, frames_run = [], [], [], 0.0, 0
+    for index in indices:
+        frames = [f.to(device) for f in clip(make_scene(scenes, seed=eval_scene_seed(index)), 0,
+                                             min(3, scenes.num_frames)).frames]
+        began = time.perf_counter()
+        result = model(frames, use_ground_truth=False)
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize(device)
+        seconds += time.perf_counter() - began
+        frames_run += len(frames)
+        for out, frame in zip(result, frames):
+            predictions.append(detections(out, tracks_only=tracks_only))
+            truths.append(ground_truth(frame))
+            outputs.append(out)
+    return dict(predictions=predictions, ground_truth=truths, lidar_weight=mean_lidar_weight(outputs, tracks_only),
+                seconds_per_frame=seconds / max(frames_run, 1))
+
+
+def _fmt(value, width: int = 10) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-".rjust(width)
+    return f"{value:{width}.3f}"
+
+
+def format_table(metrics: dict, title: str = "this model", paper: bool = True) -> str:
+    """The metrics in the paper's table layout (rows minADE ... mAP; the paper's Li-ViP3D++ column
+    beside), then one line per class with counts and the same metrics."""
+    head = f"{'Metric':<16}{title:>22}" + (f"{'paper Li-ViP3D++':>20}" if paper else "")
+    lines = [head, "-" * len(head)]
+    for key, label, _ in TABLE_ROWS:
+        line = f"{label:<16}{_fmt(metrics.get(key), 22)}"
+        if paper:
+            line += _fmt(PAPER_RESULTS[key], 20)
+        lines.append(line)
+    if paper:
+        lines.append("(paper: nuScenes val, full model with HD map; these: synthetic scenes)")
+    cols = [label.replace(" (m)", "") for _, label, _ in TABLE_ROWS]
+    header = f"{'class':<12}{'GT':>6}{'pred':>6}" + "".join(f"{c:>11}" for c in cols)
+    lines += ["", "per class:", header, "-" * len(header)]
+    for name, values in metrics.get("per_class", {}).items():
+        counts = values.get("counts", {})
+        lines.append(f"{str(name):<12}{counts.get('num_gt', 0):>6}{counts.get('num_pred', 0):>6}"
+                     + "".join(_fmt(values.get(key), 11) for key, _, _ in TABLE_ROWS))
+    return "\n".join(lines)
+
+
+def to_json(value):
+    """`value` with numpy scalars / arrays as Python numbers / lists, NaN as None, dict keys as str."""
+    if isinstance(value, dict):
+        return {str(k): to_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_json(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_json(value.tolist())
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return None if math.isnan(float(value)) else float(value)
+    return value
+
+
+def evaluate(argv: Sequence[str] | None = None, stream=None) -> dict:
+    """Runs ``python -m livip3d.evaluate`` with `argv`, prints the table to `stream` (stdout) and
+    returns the metrics dict of `end_to_end_metrics` plus lidar_weight, seconds_per_frame,
+    num_frames, scene_seeds, checkpoint and step."""
+    from .train import parse_overrides  # the same FIELD=VALUE syntax
+
+    args = build_parser().parse_args(argv)
+    stream = stream or sys.stdout
+    if args.scenes < 1 or args.first_scene < 0:
+        raise ValueError("--scenes must be >= 1 and --first-scene >= 0")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if args.checkpoint:
+        model, payload = load_model(args.checkpoint, args.backend, device)
+        scenes = SceneConfig(**payload["config"]["scene"])
+        name, step = payload["config"]["name"], int(payload["step"])
+        title = f"step {step}"
+    else:
+        torch.manual_seed(args.seed)
+        model = build_model(args.config, backend=args.backend or "fused",
+                            **parse_overrides(args.model_set)).to(device).eval()
+        scenes, name, step, title = scene_config(args.config), args.config, 0, "untrained"
+    scenes = dataclasses.replace(scenes, **parse_overrides(args.scene_set))
+    indices = list(range(args.first_scene, args.first_scene + args.scenes))
+    run = run_scenes(model, scenes, indices, device, tracks_only=not args.all_queries)
+    metrics = end_to_end_metrics(run["predictions"], run["ground_truth"], score_threshold=args.score_threshold,
+                                 num_modes=model.config.num_modes, num_steps=model.config.num_steps,
+                                 class_names=CLASS_NAMES)
+    metrics.update(lidar_weight=run["lidar_weight"], seconds_per_frame=run["seconds_per_frame"],
+                   num_frames=len(run["predictions"]), scene_seeds=[eval_scene_seed(i) for i in indices],
+                   checkpoint=args.checkpoint, step=step, config=name, backend=model.backend)
+    source = args.checkpoint or f"untrained {name} model (seed {args.seed})"
+    print(f"{source}: {name} config, {model.backend} backend, {len(indices)} held-out scenes "
+          f"(seeds {indices[0] + eval_scene_seed(0)}..{indices[-1] + eval_scene_seed(0)}), "
+          f"{metrics['num_frames']} frames", file=stream)
+    print(format_table(metrics, title), file=stream)
+    counts = metrics["counts"]
+    print(f"\nground truths {counts['num_gt']}, predictions {counts['num_pred']}, TP {counts['tp']}, "
+          f"FP {counts['fp']}; mean LiDAR gate weight {run['lidar_weight']:.3f} (paper ~0.46); "
+          f"{1000 * run['seconds_per_frame']:.1f} ms/frame on {device}", file=stream)
+    if args.json:
+        with open(args.json, "w") as handle:
+            json.dump(to_json(metrics), handle, indent=2)
+    return metrics
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m livip3d.evaluate``; returns the exit status."""
+    try:
+        evaluate(argv)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"livip3d.evaluate: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

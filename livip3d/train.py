@@ -1,0 +1,309 @@
+"""Train Li-ViP3D++ on synthetic scenes generated on the fly: ``python -m livip3d.train``.
+
+Every step reads one 3-frame clip per process, a synthetic scene made from a seed that depends
+only on the run seed, the step and the rank (`livip3d.training.seeds`: training seeds never
+collide with the held-out scenes of ``livip3d.evaluate``), runs the model with ground-truth
+track assignment, and takes an AdamW step on the losses of SPEC §6 (`livip3d.models.clip_loss`)
+after gradient clipping. The learning rate warms up linearly and then follows a cosine
+(`livip3d.training.schedule`; the paper: AdamW, 1e-4, cosine annealing). The modality gate's
+temperature / floor schedule reads the step (``model.set_training_step``).
+
+Examples::
+
+    python -m livip3d.train --config tiny --steps 300 --out runs/tiny            # CPU, minutes
+    python -m livip3d.train --resume runs/tiny/last.pt --steps 600 --schedule-steps 600
+    torchrun --nproc_per_node 8 -m livip3d.train --config paper --steps 20000 --out runs/paper
+
+Checkpoints (rank 0 only): ``OUT/last.pt`` after every save and at the end, ``OUT/step_N.pt``
+every ``--save-every`` steps; with model, optimizer, step, configs, arguments and RNG state, so
+``--resume`` continues exactly (bitwise on the CPU) where the run stopped. ``OUT/log.jsonl`` has
+one line of losses, learning rate, gradient norm and seconds per step.
+
+Under ``torchrun`` (RANK / WORLD_SIZE set) the processes form a process group (NCCL on CUDA with
+``NCCL_NVLS_ENABLE=0`` unless set, gloo on the CPU), the model is wrapped in
+DistributedDataParallel, every rank reads its own scenes (the effective batch is the world size),
+and at the end the ranks check that their parameters are bitwise the same.
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from .data.scenes import clip, make_scene
+from .models import LiViP3D, build_model, clip_loss
+from .training import distributed
+from .training.checkpoint import model_from_checkpoint, read_checkpoint, save_checkpoint, set_rng_state
+from .training.prefetch import prefetched
+from .training.progress import ProgressBar
+from .training.schedule import learning_rate
+from .training.seeds import scene_config, train_scene_seed
+
+__all__ = ["build_parser", "parse_overrides", "train", "main", "TrainResult", "DEFAULT_LR"]
+
+#: Default peak learning rate per config: the paper's 1e-4 at paper scale; the tiny model, with
+#: minutes of CPU training, takes a larger one.
+DEFAULT_LR = {"tiny": 1e-3, "paper": 1e-4}
+
+# Settings a resumed run takes from its checkpoint unless given again on the command line.
+_RESUMED = ("config", "backend", "lr", "weight_decay", "warmup_steps", "schedule_steps", "grad_clip", "seed",
+            "model_set", "scene_set", "train_scenes")
+_DEFAULTS = dict(config="tiny", backend="fused", weight_decay=0.01, grad_clip=35.0, seed=0, model_set=(),
+                 scene_set=(), train_scenes=0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line parser of ``python -m livip3d.train`` (every option documented in --help)."""
+    p = argparse.ArgumentParser(prog="python -m livip3d.train", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--config", choices=("tiny", "paper"), default=None,
+                   help="model and synthetic-scene config: 'tiny' (CPU, minutes) or 'paper' (SPEC shapes, GPU); "
+                        "default tiny, or the checkpoint's with --resume")
+    p.add_argument("--backend", choices=("fused", "reference"), default=None,
+                   help="ops: livip3d's fused kernels or the pure-torch references (default fused, or the checkpoint's)")
+    p.add_argument("--steps", type=int, default=100,
+                   help="train until this many steps are done in total (a resumed run counts the earlier ones)")
+    p.add_argument("--lr", type=float, default=None,
+                   help=f"peak AdamW learning rate (default per config: {DEFAULT_LR}, or the checkpoint's)")
+    p.add_argument("--weight-decay", type=float, default=None, help="AdamW weight decay (default 0.01)")
+    p.add_argument("--warmup-steps", type=int, default=None,
+                   help="linear warm-up steps from lr/3 (default min(500, schedule-steps // 10))")
+    p.add_argument("--schedule-steps", type=int, default=None,
+                   help="length of the cosine schedule (default --steps); set it to the final length when a "
+                        "run will be continued with --resume, so that the interrupted run follows the same "
+                        "learning rates; past it the rate stays at lr * 1e-3")
+    p.add_argument("--grad-clip", type=float, default=None,
+                   help="max L2 norm of all gradients (default 35, as ViP3D/DETR3D; 0 disables)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="run seed: weight init and which training scenes are read (default 0)")
+    p.add_argument("--out", default=None, help="output folder for checkpoints and log.jsonl "
+                                               "(default runs/<config>; with --resume, the checkpoint's folder)")
+    p.add_argument("--save-every", type=int, default=100,
+                   help="also write OUT/step_N.pt (and OUT/last.pt) every this many steps; 0: only at the end")
+    p.add_argument("--resume", default=None, metavar="PATH",
+                   help="continue from this checkpoint (model, optimizer, step, RNG state, settings)")
+    p.add_argument("--device", default=None,
+                   help="cpu, cuda or cuda:N (default cuda when available, else cpu; under torchrun with CUDA "
+                        "each process takes cuda:LOCAL_RANK)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--train-scenes", type=int, default=None,
+                   help="cycle through this many training scenes (kept in memory) instead of a new scene every "
+                        "step (default 0, or the checkpoint's); the scenes are the first N of the run seed's training sequence")
+    p.add_argument("--prefetch", type=int, default=2,
+                   help="synthetic scenes generated ahead in a background thread (0: generate inline)")
+    p.add_argument("--log-every", type=int, default=10,
+                   help="steps between progress lines when stderr is not a terminal (on a terminal the bar "
+                        "is redrawn every step)")
+    p.add_argument("--set", dest="model_set", action="append", default=None, metavar="FIELD=VALUE",
+                   help="override a ModelConfig field, e.g. --set num_queries=12 (repeatable; Python literals)")
+    p.add_argument("--scene-set", dest="scene_set", action="append", default=None, metavar="FIELD=VALUE",
+                   help="override a SceneConfig field of the synthetic scenes, e.g. --scene-set azimuth_steps=100")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    return p
+
+
+def parse_overrides(items: Sequence[str]) -> dict:
+    """``["a=1", "b=(1, 2)"]`` -> ``{"a": 1, "b": (1, 2)}`` (values as Python literals, else strings)."""
+    out = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"expected FIELD=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            out[key.strip()] = text
+    return out
+
+
+@dataclass
+class TrainResult:
+    """What `train` returns: the trained (unwrapped) model, the step reached, the per-step log
+    records of this process (losses, lr, grad_norm, seconds), and the seconds of every step."""
+
+    model: LiViP3D
+    step: int
+    history: list = field(default_factory=list)
+    step_times: list = field(default_factory=list)
+    in_sync: bool = True
+
+    @property
+    def mean_step_time(self) -> float:
+        """Mean seconds per step of this run, the first step (warm-up) left out when there are more."""
+        times = self.step_times[1:] if len(self.step_times) > 1 else self.step_times
+        return sum(times) / len(times) if times else float("nan")
+
+
+def _resolve(args: argparse.Namespace, checkpoint: dict | None) -> dict:
+    """The run's settings: the command line, else the checkpoint's, else the defaults."""
+    saved = checkpoint["args"] if checkpoint else {}
+    settings = {}
+    for key in _RESUMED:
+        given = getattr(args, key)
+        if given is not None:
+            settings[key] = list(given) if isinstance(given, (list, tuple)) else given
+        elif key in saved:
+            settings[key] = saved[key]
+        else:
+            settings[key] = _DEFAULTS.get(key)
+    if settings["lr"] is None:
+        settings["lr"] = DEFAULT_LR[settings["config"]]
+    if settings["schedule_steps"] is None:
+        settings["schedule_steps"] = args.steps
+    if settings["warmup_steps"] is None:
+        settings["warmup_steps"] = min(500, settings["schedule_steps"] // 10)
+    settings["model_set"], settings["scene_set"] = list(settings["model_set"]), list(settings["scene_set"])
+    return settings
+
+
+def _build(settings: dict, device: torch.device) -> tuple[LiViP3D, torch.optim.Optimizer]:
+    model = build_model(settings["config"], backend=settings["backend"], **parse_overrides(settings["model_set"]))
+    model = model.to(device).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=settings["lr"], weight_decay=settings["weight_decay"])
+    return model, optimizer
+
+
+def train(argv: Sequence[str] | None = None) -> TrainResult:
+    """Runs ``python -m livip3d.train`` with `argv` (see `build_parser`) and returns a `TrainResult`.
+
+    Raises:
+        ValueError: bad arguments; FloatingPointError: a non-finite loss (naming the step and scene seed).
+    """
+    args = build_parser().parse_args(argv)
+    if args.steps < 0 or args.save_every < 0 or (args.train_scenes or 0) < 0:
+        raise ValueError("--steps, --save-every and --train-scenes must be >= 0")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    checkpoint = read_checkpoint(args.resume) if args.resume else None
+    settings = _resolve(args, checkpoint)
+    info = distributed.setup(args.device)
+    try:
+        return _run(args, settings, checkpoint, info)
+    finally:
+        distributed.teardown(info)
+
+
+def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistInfo) -> TrainResult:
+    out = Path(args.out) if args.out else (Path(args.resume).parent if args.resume else Path("runs") / settings["config"])
+    scenes = dataclasses.replace(scene_config(settings["config"]), **parse_overrides(settings["scene_set"]))
+    torch.manual_seed(settings["seed"])
+    if checkpoint is None:
+        model, optimizer = _build(settings, info.device)
+        start = 0
+    else:
+        model = model_from_checkpoint(checkpoint, settings["backend"]).to(info.device).train()
+        optimizer = torch.optim.AdamW(model.parameters(), lr=settings["lr"], weight_decay=settings["weight_decay"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        start = int(checkpoint["step"])
+        set_rng_state(checkpoint["rng"])
+    net = model
+    if info.distributed:
+        # the tracker's query update is unused on frames without tracks: find_unused_parameters
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[info.local_rank] if info.device.type == "cuda" else None, find_unused_parameters=True)
+    saved_args = dict(settings, steps=args.steps, save_every=args.save_every)
+    pool = settings["train_scenes"]
+    seeds = [train_scene_seed(settings["seed"], (step * info.world_size + info.rank) % pool, 0, 1)
+             if pool else train_scene_seed(settings["seed"], step, info.rank, info.world_size)
+             for step in range(start, args.steps)]
+    show = info.is_main and not args.quiet
+    bar = ProgressBar(args.steps, start=start, every=args.log_every, enabled=show)
+    log = open(out / "log.jsonl", "a") if info.is_main and args.steps > start and _mkdir(out) else None
+    result = TrainResult(model=model, step=start)
+
+    def save(step: int) -> None:
+        if not info.is_main:
+            return
+        kwargs = dict(model=model, optimizer=optimizer, step=step, config_name=settings["config"],
+                      scene_config=scenes, args=saved_args)
+        if args.save_every and step % args.save_every == 0:
+            save_checkpoint(out / f"step_{step}.pt", **kwargs)
+        save_checkpoint(out / "last.pt", **kwargs)
+
+    try:
+        cache: dict = {}
+
+        def make(seed: int):
+            if seed in cache:
+                return cache[seed]
+            frames = clip(make_scene(scenes, seed=seed), 0, min(3, scenes.num_frames)).frames
+            if pool:
+                cache[seed] = frames
+            return frames
+
+        for step, seed, frames in zip(range(start, args.steps), seeds, prefetched(make, seeds, args.prefetch)):
+            began = time.perf_counter()
+            frames = [f.to(info.device) for f in frames]
+            model.set_training_step(step)
+            lr = learning_rate(step, settings["lr"], settings["schedule_steps"], settings["warmup_steps"])
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            losses = clip_loss(net(frames), frames, model.pc_range)
+            if not torch.isfinite(losses["total"]):
+                raise FloatingPointError(f"non-finite loss at step {step} (scene seed {seed}): "
+                                         f"{ {k: float(v) for k, v in losses.items()} }")
+            optimizer.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            if settings["grad_clip"]:
+                grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), settings["grad_clip"]))
+            else:
+                grad_norm = float(torch.linalg.vector_norm(torch.stack(
+                    [p.grad.norm() for p in model.parameters() if p.grad is not None])))
+            optimizer.step()
+            if info.device.type == "cuda":
+                torch.cuda.synchronize(info.device)
+            seconds = time.perf_counter() - began
+            values = {k: float(distributed.all_mean(v.detach(), info)) for k, v in losses.items()}
+            record = dict(step=step + 1, seed=seed, lr=lr, grad_norm=grad_norm, seconds=seconds, **values)
+            result.history.append(record)
+            result.step_times.append(seconds)
+            result.step = step + 1
+            if log:
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+            bar.update(step + 1, loss=values["total"], lr=lr)
+            if args.save_every and (step + 1) % args.save_every == 0:
+                save(step + 1)
+        bar.close()
+        if args.steps > start and not (args.save_every and args.steps % args.save_every == 0):
+            save(args.steps)
+        result.in_sync = distributed.parameters_in_sync(model, info)
+        if not result.in_sync:
+            raise RuntimeError("DistributedDataParallel ranks hold different parameters after training")
+    finally:
+        if log:
+            log.close()
+    if show and result.step_times:
+        where = f"{info.device}" + (f", {info.world_size} processes (DDP)" if info.distributed else "")
+        print(f"trained {settings['config']} ({settings['backend']}) steps {start}->{result.step} on {where}: "
+              f"mean {result.mean_step_time:.3f} s/step (first step {result.step_times[0]:.3f} s, "
+              f"{len(result.step_times)} steps){'; ranks in sync' if info.distributed else ''}; "
+              f"last loss {result.history[-1]['total']:.4f}; checkpoint {out / 'last.pt'}", file=sys.stderr)
+    return result
+
+
+def _mkdir(path: Path) -> bool:
+    path.mkdir(parents=True, exist_ok=True)
+    return True
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m livip3d.train``; returns the exit status."""
+    try:
+        train(argv)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"livip3d.train: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

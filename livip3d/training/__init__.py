@@ -1,0 +1,11 @@
+"""Helpers of the `livip3d.train`, `livip3d.evaluate` and `livip3d.visualize` command lines, one
+concern per module:
+
+* `seeds`: which synthetic scene a training step or an evaluation index reads (disjoint sets).
+* `schedule`: the learning-rate schedule (linear warm-up, cosine annealing).
+* `checkpoint`: saving / loading checkpoints (model, optimizer, step, config, RNG state).
+* `distributed`: `torch.distributed` set-up when launched by ``torchrun``.
+* `progress`: a dependency-free text progress bar.
+* `prefetch`: synthetic scenes generated in a background thread.
+* `png` / `raster`: a dependency-free PNG writer and a tiny RGB canvas to draw on.
+"""
