@@ -14,6 +14,10 @@ Examples::
     python -m livip3d.evaluate --checkpoint runs/tiny/last.pt --scenes 20
     python -m livip3d.evaluate --untrained --config tiny --scenes 20      # the untrained baseline
     python -m livip3d.evaluate --checkpoint runs/tiny/last.pt --json runs/tiny/eval.json
+    python -m livip3d.evaluate --checkpoint runs/tiny/last.pt --split train --scenes 5  # fit check
+
+``--split train`` reads the first scenes of the checkpoint's training sequence instead (how well
+the model fits what it was trained on; with ``--train-scenes N`` those are the N scenes it cycled).
 """
 from __future__ import annotations
 
@@ -32,7 +36,7 @@ from .data.scenes import CLASS_NAMES, Frame, SceneConfig, clip, make_scene
 from .metrics import end_to_end_metrics
 from .models import LiViP3D, build_model, detections, mean_lidar_weight
 from .training.checkpoint import load_model
-from .training.seeds import eval_scene_seed, scene_config
+from .training.seeds import eval_scene_seed, scene_config, train_scene_seed
 
 __all__ = ["PAPER_RESULTS", "TABLE_ROWS", "build_parser", "ground_truth", "run_scenes", "format_table", "evaluate",
            "main", "to_json"]
@@ -61,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --untrained: override a ModelConfig field (as in livip3d.train)")
     p.add_argument("--scenes", type=int, default=20, help="number of held-out scenes (one 3-frame clip each)")
     p.add_argument("--first-scene", type=int, default=0, help="index of the first held-out scene")
+    p.add_argument("--split", choices=("heldout", "train"), default="heldout",
+                   help="heldout: the evaluation scenes (never trained on); train: the first --scenes scenes of the "
+                        "checkpoint's training sequence (its run seed), to check how well the model fits what it saw")
     p.add_argument("--backend", choices=("fused", "reference"), default=None,
                    help="ops backend (default: the checkpoint's, or fused)")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default cuda when available, else cpu)")
@@ -83,17 +90,17 @@ def ground_truth(frame: Frame) -> dict:
 
 
 @torch.no_grad()
-def run_scenes(model: LiViP3D, scenes: SceneConfig, indices: Sequence[int], device: str | torch.device = "cpu",
+def run_scenes(model: LiViP3D, scenes: SceneConfig, seeds: Sequence[int], device: str | torch.device = "cpu",
                tracks_only: bool = True) -> dict:
-    """Runs `model` (eval mode, inference tracking) on the held-out scenes `indices`.
+    """Runs `model` (eval mode, inference tracking) on the scenes of `seeds` (one clip each).
 
     Returns a dict: predictions and ground_truth (lists over frames, `end_to_end_metrics` inputs),
     lidar_weight (mean LiDAR gate weight over the tracks), seconds_per_frame (model time only).
     """
     model.eval()
     predictions, truths, outputs, seconds, frames_run = [], [], [], 0.0, 0
-    for index in indices:
-        frames = [f.to(device) for f in clip(make_scene(scenes, seed=eval_scene_seed(index)), 0,
+    for seed in seeds:
+        frames = [f.to(device) for f in clip(make_scene(scenes, seed=seed), 0,
                                              min(3, scenes.num_frames)).frames]
         began = time.perf_counter()
         result = model(frames, use_ground_truth=False)
@@ -169,24 +176,31 @@ def evaluate(argv: Sequence[str] | None = None, stream=None) -> dict:
         model, payload = load_model(args.checkpoint, args.backend, device)
         scenes = SceneConfig(**payload["config"]["scene"])
         name, step = payload["config"]["name"], int(payload["step"])
+        run_seed = int(payload["args"].get("seed", 0))
         title = f"step {step}"
     else:
         torch.manual_seed(args.seed)
         model = build_model(args.config, backend=args.backend or "fused",
                             **parse_overrides(args.model_set)).to(device).eval()
         scenes, name, step, title = scene_config(args.config), args.config, 0, "untrained"
+        run_seed = 0
     scenes = dataclasses.replace(scenes, **parse_overrides(args.scene_set))
     indices = list(range(args.first_scene, args.first_scene + args.scenes))
-    run = run_scenes(model, scenes, indices, device, tracks_only=not args.all_queries)
+    if args.split == "train":
+        seeds = [train_scene_seed(run_seed, i) for i in indices]
+    else:
+        seeds = [eval_scene_seed(i) for i in indices]
+    run = run_scenes(model, scenes, seeds, device, tracks_only=not args.all_queries)
     metrics = end_to_end_metrics(run["predictions"], run["ground_truth"], score_threshold=args.score_threshold,
                                  num_modes=model.config.num_modes, num_steps=model.config.num_steps,
                                  class_names=CLASS_NAMES)
     metrics.update(lidar_weight=run["lidar_weight"], seconds_per_frame=run["seconds_per_frame"],
-                   num_frames=len(run["predictions"]), scene_seeds=[eval_scene_seed(i) for i in indices],
+                   num_frames=len(run["predictions"]), scene_seeds=seeds, split=args.split,
                    checkpoint=args.checkpoint, step=step, config=name, backend=model.backend)
     source = args.checkpoint or f"untrained {name} model (seed {args.seed})"
-    print(f"{source}: {name} config, {model.backend} backend, {len(indices)} held-out scenes "
-          f"(seeds {indices[0] + eval_scene_seed(0)}..{indices[-1] + eval_scene_seed(0)}), "
+    kind = "held-out" if args.split == "heldout" else "TRAINING"
+    print(f"{source}: {name} config, {model.backend} backend, {len(indices)} {kind} scenes "
+          f"(seeds {seeds[0]}..{seeds[-1]}), "
           f"{metrics['num_frames']} frames", file=stream)
     print(format_table(metrics, title), file=stream)
     counts = metrics["counts"]

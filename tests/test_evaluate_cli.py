@@ -31,6 +31,9 @@ def test_table_for_one_step_checkpoint(checkpoint, tmp_path):
         assert any(line.startswith(name) for line in text.splitlines()), name
     assert metrics["num_frames"] == 3 and metrics["step"] == 1
     assert all(seed >= 1_000_000_000 for seed in metrics["scene_seeds"])  # held-out scenes
+    fit = evaluate_cli.evaluate(["--checkpoint", str(checkpoint), "--scenes", "1", "--split", "train", "--threads", "1"],
+                                stream=io.StringIO())
+    assert fit["scene_seeds"] == [0] and fit["split"] == "train"  # the run's first training scene
     saved = json.loads((tmp_path / "m.json").read_text())
     for key in ("minADE", "minFDE", "MR", "EPA", "precision", "recall", "fp_ratio", "mAP", "per_class"):
         assert key in saved, key
@@ -41,6 +44,7 @@ def test_untrained_baseline_and_errors(capsys):
     metrics = evaluate_cli.evaluate(["--untrained", "--config", "tiny", "--set", "num_queries=6", "--scenes", "1",
                                      "--all-queries", "--threads", "1"] + FAST_SCENES, stream=stream)
     assert "untrained" in stream.getvalue() and metrics["counts"]["num_pred"] > 0
+    assert metrics["scene_seeds"] == [1_000_000_000]
     assert evaluate_cli.main(["--checkpoint", "no/such.pt"]) == 2
     with pytest.raises(SystemExit):
         evaluate_cli.main(["--help"])
