@@ -40,6 +40,9 @@ C10_HOST_DEVICE inline acc_t bounded_offset(acc_t raw, acc_t scale, acc_t per_ax
   return (t * scale) * per_axis;
 }
 
+// border_axis and bilinear_border are always inlined: the CPU kernel's AVX2 build (its own target
+// and fp-contract options) must compile them with its options, not call a default-ISA copy.
+//
 // One axis of a bilinear border sample: the pixel coordinate ((g + 1) * size - 1) / 2 clamped into
 // [0, size - 1], its two neighbours i0 and i0 + 1 (the second one only when inside the map) with
 // their weights, and d(pixel)/d(g): size / 2, or 0 where the border clamp is active (torch's
@@ -53,7 +56,7 @@ struct BorderAxis {
 };
 
 template <typename acc_t>
-C10_HOST_DEVICE inline BorderAxis<acc_t> border_axis(acc_t g, int64_t size) {
+C10_HOST_DEVICE C10_ALWAYS_INLINE BorderAxis<acc_t> border_axis(acc_t g, int64_t size) {
   const acc_t n = static_cast<acc_t>(size);
   acc_t x = ((g + acc_t(1)) * n - acc_t(1)) / acc_t(2);
   acc_t mult = n / acc_t(2);
@@ -87,7 +90,7 @@ struct Bilinear {
 };
 
 template <typename acc_t>
-C10_HOST_DEVICE inline Bilinear<acc_t> bilinear_border(acc_t gx, acc_t gy, int64_t height, int64_t width,
+C10_HOST_DEVICE C10_ALWAYS_INLINE Bilinear<acc_t> bilinear_border(acc_t gx, acc_t gy, int64_t height, int64_t width,
                                                        int64_t row_stride, int64_t col_stride) {
   Bilinear<acc_t> s;
   s.ax = border_axis(gx, width);

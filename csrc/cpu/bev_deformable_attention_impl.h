@@ -76,54 +76,6 @@ inline int pass_vectors(int64_t n) {
   return 1;
 }
 
-// bev::border_axis / bev::bilinear_border, the same arithmetic, defined here so that it is compiled
-// (and inlined) with the instruction set of this build.
-template <typename acc_t>
-inline bev::BorderAxis<acc_t> border_axis(acc_t g, int64_t size) {
-  const acc_t n = static_cast<acc_t>(size);
-  acc_t x = ((g + acc_t(1)) * n - acc_t(1)) / acc_t(2);
-  acc_t mult = n / acc_t(2);
-  if (!(x >= acc_t(0))) {  // also catches NaN
-    x = acc_t(0);
-    mult = acc_t(0);
-  } else if (x > n - acc_t(1)) {
-    x = n - acc_t(1);
-    mult = acc_t(0);
-  }
-  bev::BorderAxis<acc_t> a;
-  const acc_t f0 = std::floor(x);
-  a.i0 = static_cast<int64_t>(f0);
-  a.w1 = x - f0;
-  a.w0 = acc_t(1) - a.w1;
-  a.has1 = a.i0 + 1 < size;
-  a.grad_mult = mult;
-  return a;
-}
-
-template <typename acc_t>
-inline bev::Bilinear<acc_t> bilinear_border(acc_t gx, acc_t gy, int64_t height, int64_t width, int64_t row_stride,
-                                            int64_t col_stride) {
-  bev::Bilinear<acc_t> s;
-  s.ax = border_axis(gx, width);
-  s.ay = border_axis(gy, height);
-  const int64_t x0 = s.ax.i0 * col_stride, y0 = s.ay.i0 * row_stride;
-  const int64_t x1 = s.ax.has1 ? x0 + col_stride : x0;
-  const int64_t y1 = s.ay.has1 ? y0 + row_stride : y0;
-  s.offset[0] = y0 + x0;
-  s.offset[1] = y0 + x1;
-  s.offset[2] = y1 + x0;
-  s.offset[3] = y1 + x1;
-  s.valid[0] = true;
-  s.valid[1] = s.ax.has1;
-  s.valid[2] = s.ay.has1;
-  s.valid[3] = s.ax.has1 && s.ay.has1;
-  s.weight[0] = s.ax.w0 * s.ay.w0;
-  s.weight[1] = s.valid[1] ? s.ax.w1 * s.ay.w0 : acc_t(0);
-  s.weight[2] = s.valid[2] ? s.ax.w0 * s.ay.w1 : acc_t(0);
-  s.weight[3] = s.valid[3] ? s.ax.w1 * s.ay.w1 : acc_t(0);
-  return s;
-}
-
 // tanh and exp in the precision of acc_t (float: tanhf / expf, not the double functions).
 template <typename acc_t>
 inline acc_t tanh_acc(acc_t x) {
@@ -366,7 +318,7 @@ inline void head_locate(const Sizes<acc_t>& s, const scalar_t* value, const scal
   const scalar_t* vh = value + head_offset;
   k.cx = acc_t(2) * static_cast<acc_t>(r[0]) - acc_t(1);
   k.cy = acc_t(2) * static_cast<acc_t>(r[1]) - acc_t(1);
-  k.centre = bilinear_border(bev::clamp(k.cx, -limit, limit), bev::clamp(k.cy, -limit, limit), s.height,
+  k.centre = bev::bilinear_border(bev::clamp(k.cx, -limit, limit), bev::clamp(k.cy, -limit, limit), s.height,
                                   s.width, s.map.row, s.map.col);
   prefetch_sample(k.centre, vh, s.map.channel, d_n);
   if (gv != nullptr) prefetch_sample_write(k.centre, gv + head_offset, s.map.channel, d_n);
@@ -393,7 +345,7 @@ inline void head_locate(const Sizes<acc_t>& s, const scalar_t* value, const scal
     k.dy[p] = (k.ty[p] * s.offset_scale) * s.per_axis_y;
     k.gux[p] = k.cx + k.dx[p];
     k.guy[p] = k.cy + k.dy[p];
-    k.points[p] = bilinear_border(bev::clamp(k.gux[p], -limit, limit), bev::clamp(k.guy[p], -limit, limit),
+    k.points[p] = bev::bilinear_border(bev::clamp(k.gux[p], -limit, limit), bev::clamp(k.guy[p], -limit, limit),
                                        s.height, s.width, s.map.row, s.map.col);
     prefetch_sample(k.points[p], vh, s.map.channel, d_n);
     if (gv != nullptr) prefetch_sample_write(k.points[p], gv + head_offset, s.map.channel, d_n);
