@@ -8,6 +8,9 @@
 #   tools/gpu_check.sh --sanitize   also the CUDA tests under compute-sanitizer (memcheck, racecheck)
 #   tools/gpu_check.sh --no-bench   skip the benchmarks
 #   tools/gpu_check.sh --quick      only the CUDA tests, and the quick benchmarks
+#   tools/gpu_check.sh --tests PAT  only the tests matching the pytest -k pattern PAT
+#
+# With the benchmarks, tools/profile_ops.py writes the per-kernel GPU times to profile.txt.
 #
 # Peers for the benchmarks (spconv) are used when .peers/activate.sh exists (see
 # ../shared/tools/pack-peers.sh). Exit status: non-zero when the build or a test step failed.
@@ -16,13 +19,15 @@ cd "$(dirname "$0")/.."
 out=${OUT:-$PWD/gpu-out}
 mkdir -p "$out"
 sanitize=0 bench=1 tests=() bench_args=()
-for arg in "$@"; do
-  case $arg in
+while [ $# -gt 0 ]; do
+  case $1 in
     --sanitize) sanitize=1 ;;
     --no-bench) bench=0 ;;
     --quick) tests=(-k cuda); bench_args=(--quick) ;;
-    *) echo "unknown argument: $arg" >&2; exit 2 ;;
+    --tests) shift; tests=(-k "$1") ;;
+    *) echo "unknown argument: $1" >&2; exit 2 ;;
   esac
+  shift
 done
 export FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-$(nproc)}
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
@@ -55,6 +60,9 @@ if [ "$bench" = 1 ]; then
   python -m benchmarks "${bench_args[@]}" --ops multi_camera,bev --cuda-graphs --json "$out/bench-graphs.json" \
     2>&1 | tee "$out/bench-graphs.log" | grep -v '^\['
   [ "${PIPESTATUS[0]}" = 0 ] || status=1
+  step "per-kernel GPU time (torch.profiler)"
+  python tools/profile_ops.py > "$out/profile.txt" 2>&1 || status=1
+  grep '^##' "$out/profile.txt"
 fi
 
 if [ "$sanitize" = 1 ]; then

@@ -26,8 +26,9 @@ struct PfnShape {
 
 template <typename scalar_t>
 __global__ void __launch_bounds__(kWarpsPerBlock * 32)
-    encode_pillars(const scalar_t* __restrict__ points, const uint32_t* __restrict__ sorted_keys,
+    encode_pillars(const scalar_t* __restrict__ points, const uint32_t* __restrict__ sorted_rows,
                    const int32_t* __restrict__ sorted_index, int64_t n, const int32_t* __restrict__ row_start,
+                   const int32_t* __restrict__ row_key,
                    const int32_t* __restrict__ total_rows, VoxelGrid<at::opmath_type<scalar_t>> grid, PfnShape shape,
                    const scalar_t* __restrict__ weight, const scalar_t* __restrict__ bias,
                    scalar_t* __restrict__ pillars) {
@@ -45,7 +46,7 @@ __global__ void __launch_bounds__(kWarpsPerBlock * 32)
   for (int64_t r = blockIdx.x * static_cast<int64_t>(kWarpsPerBlock) + warp; r < used;
        r += static_cast<int64_t>(gridDim.x) * kWarpsPerBlock) {
     const int32_t start = row_start[r];
-    const int count = voxel_slots_warp(sorted_keys, n, start, shape.max_points, lane);
+    const int count = voxel_slots_warp(sorted_rows, n, start, shape.max_points, lane);
     // Stage the raw channels of the slots in parallel (lane k loads slot k), then every lane sums the
     // mean from shared memory in slot order (same bits as the CPU) and decorates its own rows.
     for (int k = lane; k < count; k += 32) {
@@ -56,7 +57,7 @@ __global__ void __launch_bounds__(kWarpsPerBlock * 32)
     __syncwarp();
     acc_t mean[3];
     voxel_mean<acc_t>([&](int k) { return features + k * shape.width; }, count, mean);
-    const int64_t cell = sorted_keys[start] % shape.num_cells;  // one z cell: y * nx + x
+    const int64_t cell = static_cast<uint32_t>(row_key[r]) % shape.num_cells;  // one z cell: y * nx + x
     const acc_t cx = grid.centre(0, cell % shape.nx), cy = grid.centre(1, cell / shape.nx);
     for (int k = lane; k < count; k += 32) {
       acc_t* row = features + k * shape.width;  // decorations go after the raw channels they read
@@ -90,11 +91,9 @@ at::Tensor pillar_encode_cuda(const at::Tensor& points_in, c10::SymIntArrayRef s
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const auto i32 = points.options().dtype(at::kInt);
 
-  const VoxelOrder order = order_voxels(points, problem);
-  at::Tensor row_start = at::empty({rows}, i32), row_key = at::empty({rows}, i32);
   at::Tensor cell_rows = at::empty({problem.num_samples(), ny, nx}, i32);
   C10_CUDA_CHECK(cudaMemsetAsync(cell_rows.data_ptr(), 0xFF, cell_rows.nbytes(), stream));  // -1: empty
-  build_rows(order, problem, row_start, row_key, &cell_rows);
+  const VoxelOrder order = order_voxels(points, problem, &cell_rows);
 
   at::Tensor pillars = at::empty({rows, out_channels}, points.options());
   const PfnShape shape{static_cast<int>(points.size(1)), static_cast<int>(points.size(1) + 5),
@@ -110,8 +109,9 @@ at::Tensor pillar_encode_cuda(const at::Tensor& points_in, c10::SymIntArrayRef s
       const unsigned int blocks = blocks_for(rows, kWarpsPerBlock);
       encode_pillars<scalar_t><<<blocks, kWarpsPerBlock * 32, shared, stream>>>(
           points.const_data_ptr<scalar_t>(),
-          reinterpret_cast<const uint32_t*>(order.sorted_keys.const_data_ptr<int32_t>()),
-          order.sorted_index.const_data_ptr<int32_t>(), points.size(0), row_start.const_data_ptr<int32_t>(),
+          reinterpret_cast<const uint32_t*>(order.sorted_rows.const_data_ptr<int32_t>()),
+          order.sorted_index.const_data_ptr<int32_t>(), points.size(0), order.row_start.const_data_ptr<int32_t>(),
+          order.row_key.const_data_ptr<int32_t>(),
           order.sample_rows.const_data_ptr<int32_t>() + problem.num_samples(),
           problem.grid.as<acc_t>(), shape, weight.const_data_ptr<scalar_t>(), bias.const_data_ptr<scalar_t>(),
           pillars.mutable_data_ptr<scalar_t>());
