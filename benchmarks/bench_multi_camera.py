@@ -93,6 +93,11 @@ def detr3d_softmax_reference(mlvl_feats, reference_points, lidar2img, logits) ->
     return out.permute(0, 2, 1), mask.reshape(batch, queries, cams)
 
 
+def channels_last(level: torch.Tensor) -> torch.Tensor:
+    """The same (B, Ncam, C, H, W) values with C innermost (the strides of a (B, Ncam, H, W, C) array)."""
+    return level.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+
+
 def fused(mlvl_feats, reference_points, lidar2img, logits) -> tuple[torch.Tensor, torch.Tensor]:
     return ops.multi_camera_sample(mlvl_feats, reference_points, lidar2img, logits, PC_RANGE, IMAGE_SIZE)
 
@@ -201,17 +206,26 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
                                       f"{float((seen >= 2).float().mean()):.0%} by two or more",
                                  cloud=label, queries=queries))
             moved = bytes_moved(inputs, mask, backward)
+            variants = {"reference (DETR3D sampling + masked softmax)": (reference_fn, None, None),
+                        "fused": (fused_fn, agrees, err)}
+            if device.type == "cuda":
+                # The levels channels-last (C innermost), read in place: each tap one coalesced read.
+                cl_inputs = dict(inputs, mlvl_feats=[channels_last(f) for f in inputs["mlvl_feats"]])
+                cl_fn = _step(fused, cl_inputs, backward)
+                cl_agrees, cl_err = _agrees(cl_fn(), expected)
+                variants["fused (channels-last levels)"] = (cl_fn, cl_agrees, cl_err)
             _log(f"{label}: timing {variant_of}")
-            stats = measure_interleaved({"reference": reference_fn, "fused": fused_fn}, device=device, quick=quick)
-            for name, fn, ok in (("reference (DETR3D sampling + masked softmax)", reference_fn, None),
-                                 ("fused", fused_fn, agrees)):
-                st = stats["reference" if ok is None else "fused"]
-                rows.append(dict(op=f"{OP} ({variant_of})", variant=name, cloud=label, queries=queries, **st,
-                                 bytes=moved, gb_per_s=moved / (st["median_ms"] * 1e-3) / 1e9,
-                                 peak_mib=peak_memory_mib(fn, device), agrees=ok,
-                                 max_abs_err=None if ok is None else err))
-            reference_row, fused_row = rows[-2], rows[-1]
-            reference_row["speedup"] = 1.0
-            fused_row["speedup"] = reference_row["median_ms"] / fused_row["median_ms"]
-            _target(fused_row, device, backward)
+            stats = measure_interleaved({name: fn for name, (fn, _, _) in variants.items()}, device=device,
+                                        quick=quick)
+            reference_ms = None
+            for name, (fn, ok, error) in variants.items():
+                st = stats[name]
+                reference_ms = reference_ms or st["median_ms"]
+                row = dict(op=f"{OP} ({variant_of})", variant=name, cloud=label, queries=queries, **st,
+                           bytes=moved, gb_per_s=moved / (st["median_ms"] * 1e-3) / 1e9,
+                           peak_mib=peak_memory_mib(fn, device), agrees=ok,
+                           max_abs_err=None if ok is None else error, speedup=reference_ms / st["median_ms"])
+                rows.append(row)
+                if ok is not None:
+                    _target(row, device, backward)
     return rows

@@ -111,8 +111,9 @@ C10_HOST_DEVICE inline void project_backward(const Projection<acc_t>& p, const a
 }
 
 // A bilinear zero-padding sample of one (H, W) plane at a normalized position (grid_sample,
-// align_corners=False): the four neighbours nw, ne, sw, se with their flat offsets y * W + x and
-// weights, as torch's CPU kernel computes them; a neighbour outside the plane reads as 0.
+// align_corners=False): the four neighbours nw, ne, sw, se with their offsets y * row + x * col
+// (row = W, col = 1 in a contiguous plane) and weights, as torch's CPU kernel computes them; a
+// neighbour outside the plane reads as 0.
 template <typename acc_t>
 struct Bilinear {
   int64_t offset[4];
@@ -123,7 +124,8 @@ struct Bilinear {
 };
 
 template <typename acc_t>
-C10_HOST_DEVICE inline Bilinear<acc_t> bilinear_zeros(acc_t gx, acc_t gy, int64_t height, int64_t width) {
+C10_HOST_DEVICE inline Bilinear<acc_t> bilinear_zeros(acc_t gx, acc_t gy, int64_t height, int64_t width,
+                                                      int64_t row, int64_t col) {
   Bilinear<acc_t> s;
   const acc_t fw = static_cast<acc_t>(width), fh = static_cast<acc_t>(height);
   // ((g + 1) * size - 1) / 2, written as torch's CPU kernel writes it (the same value bit for bit).
@@ -146,11 +148,17 @@ C10_HOST_DEVICE inline Bilinear<acc_t> bilinear_zeros(acc_t gx, acc_t gy, int64_
   s.inside[1] = x_in1 && y_in0;
   s.inside[2] = x_in0 && y_in1;
   s.inside[3] = x_in1 && y_in1;
-  s.offset[0] = iy * width + ix;
-  s.offset[1] = s.offset[0] + 1;
-  s.offset[2] = s.offset[0] + width;
-  s.offset[3] = s.offset[2] + 1;
+  s.offset[0] = iy * row + ix * col;
+  s.offset[1] = s.offset[0] + col;
+  s.offset[2] = s.offset[0] + row;
+  s.offset[3] = s.offset[2] + col;
   return s;
+}
+
+// The same for a contiguous plane: offsets y * W + x.
+template <typename acc_t>
+C10_HOST_DEVICE inline Bilinear<acc_t> bilinear_zeros(acc_t gx, acc_t gy, int64_t height, int64_t width) {
+  return bilinear_zeros(gx, gy, height, width, width, int64_t(1));
 }
 
 template <typename acc_t, typename scalar_t>

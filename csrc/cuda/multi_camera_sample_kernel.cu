@@ -1,5 +1,5 @@
 // multi_camera_sample and multi_camera_gather on the GPU: one block per (b, q), threads over the
-// channels.
+// channels. The levels are read in place through their strides (see Levels).
 // Each block first projects its query into every camera, computes the entry weights and the
 // bilinear corners of every valid (camera, level) entry into shared memory (once, not per
 // channel); then every thread sums its channels over the valid entries in registers (opmath),
@@ -31,10 +31,23 @@ using camera::Projection;
 constexpr int kMaxLevels = 8;
 constexpr int kMaxThreads = 256;
 
+// The levels are read through their strides (the gradients have the same strides): a contiguous
+// (B, Ncam, C, H, W) level puts every channel of a tap in its own cache line, a channels-last one
+// (C innermost) makes the block's channel reads of a tap one coalesced run.
+struct LevelStrides {
+  int64_t batch, cam, channel, row, col;
+};
+
 template <typename scalar_t>
 struct Levels {
   const scalar_t* data[kMaxLevels];
   int64_t height[kMaxLevels], width[kMaxLevels];
+  LevelStrides stride[kMaxLevels];
+
+  // Start of the (b, cam, c) plane of level l.
+  __device__ __forceinline__ int64_t plane(int l, int64_t b, int64_t cam, int64_t c) const {
+    return b * stride[l].batch + cam * stride[l].cam + c * stride[l].channel;
+  }
 };
 
 template <typename grad_t>
@@ -94,7 +107,10 @@ __device__ void setup_query(const Inputs<acc_t>& in, const Levels<scalar_t>& lv,
   }
   for (int64_t e = threadIdx.x; e < E; e += blockDim.x) {
     const int64_t cam = e / in.levels, l = e % in.levels;
-    if (s.valid[cam]) s.bil[e] = camera::bilinear_zeros(s.proj[cam].gx, s.proj[cam].gy, lv.height[l], lv.width[l]);
+    if (s.valid[cam]) {
+      s.bil[e] = camera::bilinear_zeros(s.proj[cam].gx, s.proj[cam].gy, lv.height[l], lv.width[l],
+                                        lv.stride[l].row, lv.stride[l].col);
+    }
   }
   __syncthreads();
 }
@@ -115,10 +131,9 @@ __global__ void __launch_bounds__(kMaxThreads)
     for (int64_t cam = 0; cam < in.cams; ++cam) {
       if (!s.valid[cam]) continue;
       for (int64_t l = 0; l < in.levels; ++l) {
-        const int64_t e = cam * in.levels + l, plane = lv.height[l] * lv.width[l];
-        const scalar_t* pl = lv.data[l] + ((b * in.cams + cam) * C + c) * plane;
+        const int64_t e = cam * in.levels + l;
         acc_t v[4];
-        camera::corner_values(s.bil[e], pl, v);
+        camera::corner_values(s.bil[e], lv.data[l] + lv.plane(l, b, cam, c), v);
         acc += s.weights[e] * camera::interpolate(s.bil[e], v);
       }
     }
@@ -144,9 +159,8 @@ __global__ void __launch_bounds__(kMaxThreads)
       const int64_t cam = e / in.levels, l = e % in.levels;
       acc_t value = acc_t(0);
       if (s.valid[cam]) {
-        const int64_t plane = lv.height[l] * lv.width[l];
         acc_t v[4];
-        camera::corner_values(s.bil[e], lv.data[l] + ((b * in.cams + cam) * C + c) * plane, v);
+        camera::corner_values(s.bil[e], lv.data[l] + lv.plane(l, b, cam, c), v);
         value = camera::interpolate(s.bil[e], v);
       }
       out[(bq * E + e) * C + c] = static_cast<scalar_t>(value);
@@ -180,7 +194,7 @@ __global__ void __launch_bounds__(kMaxThreads)
   for (int64_t cam = 0; cam < in.cams; ++cam) {
     if (!s.valid[cam]) continue;  // uniform over the block
     for (int64_t l = 0; l < in.levels; ++l) {
-      const int64_t e = cam * in.levels + l, plane = lv.height[l] * lv.width[l];
+      const int64_t e = cam * in.levels + l;
       const Bilinear<acc_t>& bil = s.bil[e];
       const acc_t alpha = kGather ? acc_t(1) : s.weights[e];
       acc_t g_alpha = acc_t(0), g_x = acc_t(0), g_y = acc_t(0);
@@ -189,7 +203,7 @@ __global__ void __launch_bounds__(kMaxThreads)
       for (int64_t c0 = 0; c0 < C; c0 += blockDim.x) {
         const int64_t c = c0 + threadIdx.x;
         if (c >= C) continue;
-        const int64_t offset = ((b * in.cams + cam) * C + c) * plane;
+        const int64_t offset = lv.plane(l, b, cam, c);
         acc_t v[4], dx, dy;
         camera::corner_values(bil, lv.data[l] + offset, v);
         const acc_t g = static_cast<acc_t>(upstream[(kGather ? bq * E + e : bq) * C + c]);
@@ -284,6 +298,8 @@ Levels<scalar_t> levels_of(const std::vector<at::Tensor>& feats) {
     lv.data[l] = feats[l].const_data_ptr<scalar_t>();
     lv.height[l] = feats[l].size(3);
     lv.width[l] = feats[l].size(4);
+    lv.stride[l] = {feats[l].stride(0), feats[l].stride(1), feats[l].stride(2), feats[l].stride(3),
+                    feats[l].stride(4)};
   }
   return lv;
 }
@@ -306,7 +322,9 @@ std::vector<at::Tensor> prepare_levels(at::TensorList mlvl_feats, const at::Tens
   std::vector<at::Tensor> feats;
   for (size_t l = 0; l < mlvl_feats.size(); ++l) {
     check_cuda(mlvl_feats[l], "mlvl_feats");
-    feats.push_back(mlvl_feats[l].contiguous());
+    // Read in place when dense in any dimension order (contiguous, channels-last, ...).
+    const at::Tensor& f = mlvl_feats[l];
+    feats.push_back(f.is_non_overlapping_and_dense() ? f : f.contiguous());
   }
   TORCH_CHECK_VALUE(mlvl_feats.size() <= static_cast<size_t>(kMaxLevels), "mlvl_feats has ", mlvl_feats.size(),
                     " levels; the CUDA kernel takes at most ", kMaxLevels);
@@ -317,8 +335,8 @@ std::vector<at::Tensor> prepare_levels(at::TensorList mlvl_feats, const at::Tens
   return feats;
 }
 
-// Zeroed gradient buffers shaped like the levels, views of one allocation: one memset launch for
-// all levels (the ~190 MB of it is most of the backward's time at paper scale).
+// Zeroed gradient buffers shaped and strided like the levels (dense), views of one allocation: one
+// memset launch for all levels (the ~190 MB of it is most of the backward's time at paper scale).
 std::vector<at::Tensor> zeroed_like(const std::vector<at::Tensor>& feats, at::ScalarType dtype) {
   int64_t total = 0;
   for (const at::Tensor& f : feats) total += f.numel();
@@ -326,7 +344,7 @@ std::vector<at::Tensor> zeroed_like(const std::vector<at::Tensor>& feats, at::Sc
   std::vector<at::Tensor> out;
   int64_t start = 0;
   for (const at::Tensor& f : feats) {
-    out.push_back(flat.narrow(0, start, f.numel()).view(f.sizes()));
+    out.push_back(flat.narrow(0, start, f.numel()).as_strided(f.sizes(), f.strides()));
     start += f.numel();
   }
   return out;

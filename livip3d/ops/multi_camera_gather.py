@@ -10,7 +10,8 @@ from typing import Sequence
 import torch
 
 from ._common import float_list, not_differentiable
-from .multi_camera_sample import ImageSize, _check_inputs, _compute_dtype, _image_size_tensor, _levels
+from .multi_camera_sample import (ImageSize, _check_inputs, _compute_dtype, _image_size_tensor, _levels,
+                                  feature_grad_like)
 
 __all__ = ["multi_camera_gather"]
 
@@ -68,7 +69,7 @@ def _multi_camera_gather_fake(mlvl_feats, reference_points, lidar2img, pc_range,
 def _multi_camera_gather_backward_fake(grad_sampled, mlvl_feats, reference_points, lidar2img, pc_range, image_size,
                                        eps):
     _check_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps)
-    return [f.new_empty(f.shape) for f in mlvl_feats], reference_points.new_empty(reference_points.shape)
+    return [feature_grad_like(f) for f in mlvl_feats], reference_points.new_empty(reference_points.shape)
 
 
 def _setup_context(ctx, inputs, output):

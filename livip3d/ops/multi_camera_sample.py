@@ -42,7 +42,12 @@ def multi_camera_sample(
 
     Args:
         mlvl_feats: L feature levels, each (B, Ncam, C, H_l, W_l), one floating dtype and device
-            (half / bfloat16 are computed in float32); levels may differ in H_l, W_l.
+            (half / bfloat16 are computed in float32); levels may differ in H_l, W_l. On CUDA a
+            dense level is read in place in any dimension order; channels-last (C innermost,
+            e.g. ``x.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)``, or the view of a
+            ``torch.channels_last`` (B * Ncam, C, H, W) map) makes each tap one coalesced read and
+            is several times faster than the contiguous layout; the feature gradients then have
+            the levels' strides. On the CPU the levels are made contiguous.
         reference_points: (B, Nq, 3), normalized to [0, 1] over `pc_range`.
         lidar2img: (B, Ncam, 4, 4), LiDAR frame (metres) to homogeneous image pixels.
         logits: (B, Nq, Ncam * L), camera-major, level-minor (entry ``cam * L + level``).
@@ -212,8 +217,15 @@ def _multi_camera_sample_fake(mlvl_feats, reference_points, lidar2img, logits, p
 def _multi_camera_sample_backward_fake(grad_out, mlvl_feats, reference_points, lidar2img, logits, pc_range,
                                        image_size, weight_mode, eps):
     _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps)
-    return ([f.new_empty(f.shape) for f in mlvl_feats], reference_points.new_empty(reference_points.shape),
+    return ([feature_grad_like(f) for f in mlvl_feats], reference_points.new_empty(reference_points.shape),
             logits.new_empty(logits.shape))
+
+
+def feature_grad_like(level: torch.Tensor) -> torch.Tensor:
+    """The layout of a level's gradient: the level's strides on CUDA where it is read in place
+    (dense), contiguous otherwise (what the kernels return)."""
+    # empty_like keeps the strides of a non-overlapping dense tensor, like the CUDA kernels.
+    return torch.empty_like(level) if level.is_cuda else level.new_empty(level.shape)
 
 
 # The autograd of multi_camera_sample is registered in C++ (csrc/multi_camera_sample.cpp): a Python
