@@ -401,18 +401,30 @@ __global__ void bev_attention_backward_kernel(
   }
 }
 
-// Sums the blocks' MLP partials, one warp per entry: lane l sums blocks l, l + 32, ... in order,
-// then a fixed shuffle tree: deterministic.
+// The backward's last step, deterministic. The blocks' MLP partials are summed one warp per entry
+// (lane l sums blocks l, l + 32, ... in order, then a fixed shuffle tree) into `total`, the w1
+// gradient written as (hidden, 2D + 2) like w1; the reference_xy gradient is summed over heads in
+// head order, a thread per (b, q, axis).
 template <typename acc_t>
-__global__ void sum_partials_kernel(const acc_t* __restrict__ partials, int64_t blocks, int64_t n,
-                                    acc_t* __restrict__ total) {
+__global__ void finish_backward_kernel(const acc_t* __restrict__ partials, int64_t blocks, int64_t n,
+                                       int64_t width1, int64_t hid, const acc_t* __restrict__ grad_ref_heads,
+                                       int64_t ref_entries, int64_t heads, acc_t* __restrict__ total,
+                                       acc_t* __restrict__ grad_ref) {
   const int lane = threadIdx.x % 32;
-  for (int64_t i = (blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x) / 32; i < n;
-       i += static_cast<int64_t>(gridDim.x) * blockDim.x / 32) {
+  const int64_t thread = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  const int64_t threads = static_cast<int64_t>(gridDim.x) * blockDim.x;
+  for (int64_t i = thread / 32; i < n; i += threads / 32) {
     acc_t sum = acc_t(0);
     for (int64_t b = lane; b < blocks; b += 32) sum += partials[b * n + i];
     sum = warp_sum(sum);
-    if (lane == 0) total[i] = sum;
+    const int64_t w1_entries = width1 * hid;  // partials hold w1 transposed: [k * hid + j]
+    if (lane == 0) total[i < w1_entries ? (i % hid) * width1 + i / hid : i] = sum;
+  }
+  for (int64_t r = thread; r < ref_entries; r += threads) {  // r = bq * 2 + axis
+    const int64_t bq = r / 2, axis = r % 2;
+    acc_t sum = acc_t(0);
+    for (int64_t h = 0; h < heads; ++h) sum += grad_ref_heads[(bq * heads + h) * 2 + axis];
+    grad_ref[r] = sum;
   }
 }
 
@@ -904,7 +916,9 @@ bev_deformable_attention_backward_cuda(const at::Tensor& grad_centre_in, const a
     at::Tensor gref_heads = at::empty({value.size(0), s.num_query, s.num_heads, 2}, acc_opts);
     at::Tensor goff = at::empty(offsets.sizes(), acc_opts);
     at::Tensor gq = at::empty(query.sizes(), acc_opts);
-    at::Tensor total = at::zeros({mlp_n}, acc_opts);
+    // Written whole by finish_backward_kernel when there are tasks; no tasks: zero MLP gradients.
+    at::Tensor total = s.tasks > 0 ? at::empty({mlp_n}, acc_opts) : at::zeros({mlp_n}, acc_opts);
+    at::Tensor gref = at::empty({value.size(0), s.num_query, 2}, acc_opts);
     if (s.tasks > 0) {
       const auto stream = at::cuda::getCurrentCUDAStream();
       at::Tensor partials;
@@ -926,15 +940,18 @@ bev_deformable_attention_backward_cuda(const at::Tensor& grad_centre_in, const a
         const auto [warps, bytes] = launch_shape(s, true, "bev_deformable_attention backward");
         launch(bev_attention_backward_kernel<scalar_t, acc_t>, warps, bytes);
       }
-      sum_partials_kernel<acc_t><<<blocks_for(mlp_n * 32), kThreads, 0, stream>>>(  // a warp per entry
-          partials.const_data_ptr<acc_t>(), partials.size(0), mlp_n, total.mutable_data_ptr<acc_t>());
+      const int64_t ref_entries = gref.numel();
+      finish_backward_kernel<acc_t><<<blocks_for(std::max(mlp_n * 32, ref_entries)), kThreads, 0, stream>>>(
+          partials.const_data_ptr<acc_t>(), partials.size(0), mlp_n, width1, hid,
+          gref_heads.const_data_ptr<acc_t>(), ref_entries, s.num_heads, total.mutable_data_ptr<acc_t>(),
+          gref.mutable_data_ptr<acc_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     }
     grad_value = gv.to(dtype);
-    grad_ref = gref_heads.sum(2).to(dtype);  // over heads (a deterministic reduction)
+    grad_ref = gref.to(dtype);
     grad_offsets = goff.to(dtype);
     grad_query = gq.to(dtype);
-    grad_w1 = total.narrow(0, 0, width1 * hid).view({width1, hid}).t().to(dtype).contiguous();
+    grad_w1 = total.narrow(0, 0, width1 * hid).view({hid, width1}).to(dtype);
     grad_b1 = total.narrow(0, width1 * hid, hid).to(dtype);
     grad_w2 = total.narrow(0, width1 * hid + hid, hid).view({1, hid}).to(dtype);
     grad_b2 = total.narrow(0, width1 * hid + 2 * hid, 1).to(dtype);
