@@ -68,13 +68,18 @@ __device__ __forceinline__ acc_t warp_sum(acc_t v) {
   return v;
 }
 
-// Shared-memory sizes (in acc_t elements). Block: w1 transposed (2D + 2, hidden), b1, w2, and for
-// the backward w1 itself (hidden, 2D + 2): lanes over j read the first, lanes over d the second,
-// both without bank conflicts.
+// Row stride of w1 transposed in shared memory, (2D + 2) rows of hidden: one padding column, so
+// that staging it (consecutive threads write consecutive rows k of one column j) hits distinct
+// banks; unpadded, a row is 32 floats and those writes are a 32-way bank conflict.
+__host__ __device__ inline int64_t w1t_stride(int64_t hidden) { return hidden + 1; }
+
+// Shared-memory sizes (in acc_t elements). Block: w1 transposed (2D + 2, hidden) with row stride
+// w1t_stride, b1, w2, and for the backward w1 itself (hidden, 2D + 2): lanes over j read the
+// first, lanes over d the second, both without bank conflicts.
 template <typename acc_t>
 __host__ __device__ inline int64_t block_floats(const BevShape<acc_t>& s, bool backward) {
-  const int64_t w = (2 * s.head_dim + 2) * s.hidden;
-  return (backward ? 2 * w : w) + 2 * s.hidden;
+  const int64_t width1 = 2 * s.head_dim + 2;
+  return width1 * w1t_stride(s.hidden) + (backward ? width1 * s.hidden : 0) + 2 * s.hidden;
 }
 
 // Per warp. Forward: samples S (P, D), query Q (D), deltas DX, DY (P), per-lane logit partials
@@ -112,15 +117,15 @@ struct WarpScratch {
   }
 };
 
-// Stages the MLP weights into shared memory: w1t[k * hidden + j] = w1[j, k] (and w1 itself).
+// Stages the MLP weights into shared memory: w1t[k * w1t_stride + j] = w1[j, k] (and w1 itself).
 template <typename scalar_t, typename acc_t>
 __device__ void stage_mlp(const BevShape<acc_t>& s, const scalar_t* __restrict__ w1, const scalar_t* __restrict__ b1,
                           const scalar_t* __restrict__ w2, acc_t* w1t, acc_t* w1s, acc_t* b1s, acc_t* w2s) {
-  const int64_t width1 = 2 * s.head_dim + 2, n = width1 * s.hidden;
+  const int64_t width1 = 2 * s.head_dim + 2, n = width1 * s.hidden, ld = w1t_stride(s.hidden);
   for (int64_t i = threadIdx.x; i < n; i += blockDim.x) {
     const int64_t j = i / width1, k = i % width1;
     const acc_t v = static_cast<acc_t>(w1[i]);
-    w1t[k * s.hidden + j] = v;
+    w1t[k * ld + j] = v;
     if (w1s != nullptr) w1s[i] = v;
   }
   for (int64_t j = threadIdx.x; j < s.hidden; j += blockDim.x) {
@@ -179,7 +184,7 @@ __device__ void task_forward(const BevShape<acc_t>& s, const WarpScratch<acc_t>&
                              const scalar_t* __restrict__ vh, const scalar_t* __restrict__ qh,
                              const scalar_t* __restrict__ off_task, const acc_t* w1t, const acc_t* b1s,
                              const acc_t* w2s, acc_t b2, int lane, bool keep_pre) {
-  const int64_t d_n = s.head_dim, p_n = s.num_points, hid = s.hidden;
+  const int64_t d_n = s.head_dim, p_n = s.num_points, hid = s.hidden, ld = w1t_stride(hid);
   for (int64_t d = lane; d < d_n; d += 32) w.Q[d] = static_cast<acc_t>(qh[d]);
   for (int64_t p = 0; p < p_n; ++p) {
     const Point<scalar_t, acc_t> pt = point_of(s, loc, off_task, p);
@@ -194,12 +199,12 @@ __device__ void task_forward(const BevShape<acc_t>& s, const WarpScratch<acc_t>&
   for (int64_t p = 0; p < p_n; ++p) w.LP[p * 32 + lane] = acc_t(0);
   for (int64_t j = lane; j < hid; j += 32) {
     acc_t base = b1s[j];
-    for (int64_t d = 0; d < d_n; ++d) base += w1t[(d_n + d) * hid + j] * w.Q[d];
-    const acc_t cx = w1t[2 * d_n * hid + j], cy = w1t[(2 * d_n + 1) * hid + j];
+    for (int64_t d = 0; d < d_n; ++d) base += w1t[(d_n + d) * ld + j] * w.Q[d];
+    const acc_t cx = w1t[2 * d_n * ld + j], cy = w1t[(2 * d_n + 1) * ld + j];
     for (int64_t p = 0; p < p_n; ++p) {
       acc_t pre = base;
       const acc_t* sp = w.S + p * d_n;
-      for (int64_t d = 0; d < d_n; ++d) pre += w1t[d * hid + j] * sp[d];
+      for (int64_t d = 0; d < d_n; ++d) pre += w1t[d * ld + j] * sp[d];
       pre += cx * w.DX[p];
       pre += cy * w.DY[p];
       if (keep_pre) w.PRE[p * hid + j] = pre;
@@ -226,7 +231,7 @@ __global__ void bev_attention_forward_kernel(BevShape<acc_t> s, const scalar_t* 
   acc_t* smem = reinterpret_cast<acc_t*>(shared_bytes);
   const int64_t width1 = 2 * s.head_dim + 2;
   acc_t* w1t = smem;
-  acc_t* b1s = w1t + width1 * s.hidden;
+  acc_t* b1s = w1t + width1 * w1t_stride(s.hidden);
   acc_t* w2s = b1s + s.hidden;
   stage_mlp<scalar_t, acc_t>(s, w1, b1, w2, w1t, nullptr, b1s, w2s);
   __syncthreads();
@@ -284,7 +289,7 @@ __global__ void bev_attention_backward_kernel(
   acc_t* smem = reinterpret_cast<acc_t*>(shared_bytes);
   const int64_t d_n = s.head_dim, p_n = s.num_points, hid = s.hidden, width1 = 2 * d_n + 2;
   acc_t* w1t = smem;
-  acc_t* w1s = w1t + width1 * hid;
+  acc_t* w1s = w1t + width1 * w1t_stride(hid);
   acc_t* b1s = w1s + width1 * hid;
   acc_t* w2s = b1s + hid;
   stage_mlp<scalar_t, acc_t>(s, w1, b1, w2, w1t, w1s, b1s, w2s);
@@ -338,8 +343,8 @@ __global__ void bev_attention_backward_kernel(
         for (int64_t d = 0; d < d_n; ++d) gw1t[d * hid + j] += gp * sp[d];
         gw1t[2 * d_n * hid + j] += gp * w.DX[p];
         gw1t[(2 * d_n + 1) * hid + j] += gp * w.DY[p];
-        gdx += gp * w1t[2 * d_n * hid + j];
-        gdy += gp * w1t[(2 * d_n + 1) * hid + j];
+        gdx += gp * w1t[2 * d_n * w1t_stride(hid) + j];
+        gdy += gp * w1t[(2 * d_n + 1) * w1t_stride(hid) + j];
       }
       gdx = warp_sum(gdx);
       gdy = warp_sum(gdy);
@@ -477,11 +482,12 @@ __device__ __forceinline__ void load_column(FastColumn& c, const float* w1t, con
                                             int hid, int lane) {
   const bool on = lane < hid;
   c.on = on;
-  c.wq = w1t + kFastD * hid + (on ? lane : 0);
+  const int ld = hid + 1;  // w1t_stride
+  c.wq = w1t + kFastD * ld + (on ? lane : 0);
 #pragma unroll
-  for (int d = 0; d < kFastD; ++d) c.ws[d] = on ? w1t[d * hid + lane] : 0.f;
-  c.wx = on ? w1t[2 * kFastD * hid + lane] : 0.f;
-  c.wy = on ? w1t[(2 * kFastD + 1) * hid + lane] : 0.f;
+  for (int d = 0; d < kFastD; ++d) c.ws[d] = on ? w1t[d * ld + lane] : 0.f;
+  c.wx = on ? w1t[2 * kFastD * ld + lane] : 0.f;
+  c.wy = on ? w1t[(2 * kFastD + 1) * ld + lane] : 0.f;
   c.b1 = on ? b1s[lane] : 0.f;
   c.w2 = on ? w2s[lane] : 0.f;
 }
@@ -518,16 +524,16 @@ __device__ __forceinline__ void fast_forward(const BevShape<float>& s, const Fas
   Q[lane] = t.query;
   __syncwarp();
   float base = c.b1;
-  const int hid = static_cast<int>(s.hidden);
+  const int ld = static_cast<int>(s.hidden) + 1;  // w1t_stride
   if (c.on) {
     const float4* q4 = reinterpret_cast<const float4*>(Q);
 #pragma unroll
     for (int i = 0; i < kFastD / 4; ++i) {
       const float4 v = q4[i];
-      base += c.wq[(4 * i) * hid] * v.x;
-      base += c.wq[(4 * i + 1) * hid] * v.y;
-      base += c.wq[(4 * i + 2) * hid] * v.z;
-      base += c.wq[(4 * i + 3) * hid] * v.w;
+      base += c.wq[(4 * i) * ld] * v.x;
+      base += c.wq[(4 * i + 1) * ld] * v.y;
+      base += c.wq[(4 * i + 2) * ld] * v.z;
+      base += c.wq[(4 * i + 3) * ld] * v.w;
     }
   }
   float top = -INFINITY;
@@ -567,14 +573,14 @@ __global__ void __launch_bounds__(kMaxWarpsPerBlock * 32, 3) bev_attention_forwa
   float* smem = reinterpret_cast<float*>(shared_bytes);
   const int hid = static_cast<int>(s.hidden);
   float* w1t = smem;
-  float* b1s = w1t + (2 * kFastD + 2) * hid;
+  float* b1s = w1t + (2 * kFastD + 2) * (hid + 1);
   float* w2s = b1s + hid;
   stage_mlp<scalar_t, float>(s, w1, b1, w2, w1t, nullptr, b1s, w2s);
   __syncthreads();
   const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
   const int64_t task = static_cast<int64_t>(blockIdx.x) * (blockDim.x / 32) + warp;
   if (task >= s.tasks) return;
-  float* S = smem + round4((2 * kFastD + 2) * hid + 2 * hid) + warp * kFastWarpFloats;
+  float* S = smem + round4((2 * kFastD + 2) * (hid + 1) + 2 * hid) + warp * kFastWarpFloats;
   float* Q = S + kFastMaxPoints * kFastD;
   FastColumn c;
   load_column(c, w1t, b1s, w2s, hid, lane);
@@ -606,7 +612,7 @@ __global__ void __launch_bounds__(kFastBackwardWarps * 32, 3) bev_attention_back
   float* smem = reinterpret_cast<float*>(shared_bytes);
   const int hid = static_cast<int>(s.hidden), width1 = 2 * kFastD + 2, p_n = static_cast<int>(s.num_points);
   float* w1t = smem;
-  float* w1s = w1t + width1 * hid;
+  float* w1s = w1t + width1 * (hid + 1);
   float* b1s = w1s + width1 * hid;
   float* w2s = b1s + hid;
   float* acc = w2s + hid;  // the block's MLP gradient, mlp_floats entries
@@ -615,7 +621,7 @@ __global__ void __launch_bounds__(kFastBackwardWarps * 32, 3) bev_attention_back
   for (int64_t i = threadIdx.x; i < mlp_n; i += blockDim.x) acc[i] = 0.f;
   __syncthreads();
   const int warps = blockDim.x / 32, warp = threadIdx.x / 32, lane = threadIdx.x % 32;
-  float* S = smem + round4(2 * width1 * hid + 2 * hid + mlp_n) + warp * kFastWarpFloatsBackward;
+  float* S = smem + round4(width1 * (hid + 1) + width1 * hid + 2 * hid + mlp_n) + warp * kFastWarpFloatsBackward;
   float* Q = S + kFastMaxPoints * kFastD;
   float* GP = Q + kFastD;
   float* GPS = GP + kFastD;
@@ -828,7 +834,8 @@ bool try_forward_fast(const BevShape<acc_t>& s, const at::Tensor& value, const a
   } else {
     if (!fast_path(s.head_dim, s.hidden, s.num_points, true)) return false;
     const int warps = kMaxWarpsPerBlock;
-    const int64_t bytes = (round4((2 * kFastD + 2) * s.hidden + 2 * s.hidden) + warps * kFastWarpFloats) * 4;
+    const int64_t bytes =
+        (round4((2 * kFastD + 2) * w1t_stride(s.hidden) + 2 * s.hidden) + warps * kFastWarpFloats) * 4;
     const int64_t blocks = (s.tasks + warps - 1) / warps;
     TORCH_CHECK_VALUE(blocks < (int64_t(1) << 31), "bev_deformable_attention: too many queries for one launch");
     bev_attention_forward_fast<scalar_t><<<static_cast<unsigned int>(blocks), warps * 32, bytes, stream>>>(
@@ -850,8 +857,8 @@ bool try_backward_fast(const BevShape<acc_t>& s, Launch&& launch) {
     if (!fast_path(s.head_dim, s.hidden, s.num_points, true)) return false;
     const int warps = kFastBackwardWarps;
     const int64_t width1 = 2 * kFastD + 2;
-    const int64_t bytes =
-        (round4(2 * width1 * s.hidden + 2 * s.hidden + mlp_floats(s)) + warps * kFastWarpFloatsBackward) * 4;
+    const int64_t bytes = (round4(width1 * w1t_stride(s.hidden) + width1 * s.hidden + 2 * s.hidden + mlp_floats(s)) +
+                           warps * kFastWarpFloatsBackward) * 4;
     launch(bev_attention_backward_fast<scalar_t>, warps, bytes);
     return true;
   }
