@@ -1,0 +1,93 @@
+"""The Li-ViP3D++ model on the GPU: the fused CUDA ops inside the whole model, against the
+reference backend on the same device and against the CPU; a training step; the paper shape."""
+import pytest
+import torch
+
+from livip3d.data.scenes import clip, make_scene, tiny_config
+from livip3d.models import build_model, clip_loss
+
+pytestmark = pytest.mark.cuda
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return clip(make_scene(tiny_config(), seed=3)).frames
+
+
+def on_cuda(frames):
+    return [f.to("cuda") for f in frames]
+
+
+def test_tiny_fused_matches_reference_on_cuda(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny", backend="reference").double().cuda().eval()
+    short = on_cuda(frames[:2])
+    with torch.no_grad():
+        ref = model(short, use_ground_truth=True)
+        model.set_backend("fused")
+        fused = model(short, use_ground_truth=True)
+    for a, b in zip(ref, fused):
+        assert b["boxes"].is_cuda
+        for key in ("boxes", "scores", "trajectories", "gates"):
+            torch.testing.assert_close(b[key], a[key], rtol=1e-7, atol=1e-7, msg=key)
+        assert torch.equal(a["track_ids"], b["track_ids"])
+
+
+def test_tiny_cuda_matches_cpu(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny").double().eval()
+    with torch.no_grad():
+        cpu = model(frames[:2], use_ground_truth=True)
+        model.cuda()
+        gpu = model(on_cuda(frames[:2]), use_ground_truth=True)
+    for a, b in zip(cpu, gpu):
+        for key in ("boxes", "scores", "trajectories", "gates"):
+            torch.testing.assert_close(b[key].cpu(), a[key], rtol=1e-7, atol=1e-7, msg=key)
+
+
+def test_tiny_gradients_match_reference_on_cuda(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny", backend="reference", num_queries=8).double().cuda().train()
+    short = on_cuda(frames[:2])
+    grads = {}
+    for backend in ("reference", "fused"):
+        model.set_backend(backend)
+        model.zero_grad()
+        clip_loss(model(short), short, model.pc_range)["total"].backward()
+        grads[backend] = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    assert grads["fused"].keys() == grads["reference"].keys()
+    for name, grad in grads["reference"].items():
+        torch.testing.assert_close(grads["fused"][name], grad, rtol=1e-6, atol=1e-8, msg=name)
+
+
+def test_tiny_float32_training_step_on_cuda(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny").cuda().train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    data = on_cuda(frames)
+    losses = []
+    for _ in range(3):
+        optimizer.zero_grad()
+        loss = clip_loss(model(data), data, model.pc_range)["total"]
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    assert all(torch.isfinite(torch.tensor(losses)))
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
+@pytest.mark.slow
+def test_paper_shape_forward_on_cuda():
+    """The paper configuration (E = 256, 6 layers, 300 queries, 512 x 512 pillars) on one clip;
+    the small CNN stands in for ResNet-50 when torchvision is absent."""
+    scene = make_scene(tiny_config(), seed=0)
+    torch.manual_seed(0)
+    try:
+        import torchvision  # noqa: F401
+        model = build_model("paper")
+    except ImportError:
+        model = build_model("paper", image_backbone="small", image_backbone_kwargs=dict(widths=(64, 128, 256)))
+    model = model.cuda().eval()
+    with torch.no_grad():
+        outputs = model(on_cuda(clip(scene).frames[:1]))
+    assert outputs[0]["boxes"].shape[0] >= 300 and torch.isfinite(outputs[0]["boxes"]).all()
