@@ -1,6 +1,6 @@
 """Where the GPU time of each fused op goes: per-kernel CUDA time under torch.profiler.
 
-    python tools/profile_ops.py [--iters 20] [--ops pillars,bev,multi_camera]
+    python tools/profile_ops.py [--iters 20] [--warmup 5] [--ops pillars,bev,multi_camera]
 
 For each scenario (the benchmarks' paper-shaped inputs) the op runs `iters` times after a warm-up
 and the table lists every kernel launched, its calls per step and its mean GPU time per call, plus
@@ -59,8 +59,8 @@ def _scenarios_multi_camera(device: torch.device) -> dict[str, Callable]:
 SCENARIOS = {"pillars": _scenarios_pillars, "bev": _scenarios_bev, "multi_camera": _scenarios_multi_camera}
 
 
-def profile_step(name: str, fn: Callable, iters: int) -> None:
-    for _ in range(5):
+def profile_step(name: str, fn: Callable, iters: int, warmup: int) -> None:
+    for _ in range(warmup):
         fn()
     torch.cuda.synchronize()
     with profile(activities=[ProfilerActivity.CUDA]) as prof:
@@ -84,6 +84,7 @@ def profile_step(name: str, fn: Callable, iters: int) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=5, help="untimed calls before the profiled ones")
     parser.add_argument("--ops", default="pillars,bev,multi_camera")
     args = parser.parse_args()
     if not torch.cuda.is_available():
@@ -93,7 +94,7 @@ def main() -> int:
     print(f"# {torch.cuda.get_device_name()}, torch {torch.__version__}")
     for group in args.ops.split(","):
         for name, fn in SCENARIOS[group](device).items():
-            profile_step(name, fn, args.iters)
+            profile_step(name, fn, args.iters, args.warmup)
     return 0
 
 
