@@ -67,7 +67,7 @@ if [ "$bench" = 1 ]; then
   # warp stall reasons (not an error when the counters are off limits).
   if command -v ncu > /dev/null; then
     step "Nsight Compute (one launch per fused kernel)"
-    timeout 240 ncu --launch-count 24 --kernel-name-base function \
+    timeout 90 ncu --launch-count 24 --kernel-name-base function \
       --kernel-name 'regex:bev_attention|forward_kernel|backward_kernel|encode_pillars|gather_voxels|insert_points|gather_canvas' \
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
       --section MemoryWorkloadAnalysis python tools/profile_ops.py --iters 1 --warmup 0 --ops bev,multi_camera,pillars \
