@@ -18,11 +18,21 @@
 
 #include <cstdint>
 #include <cstdlib>
+#include <cstring>
+#include <deque>
+#include <memory>
+#include <mutex>
 #include <type_traits>
 #include <vector>
 
 #include "../multi_camera_sample.h"
-#include "os_zeros.h"
+
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 namespace livip3d {
 namespace {
@@ -102,70 +112,137 @@ struct QueryState {
   }
 };
 
-// The projections (grid positions), validity and entry weights of every query, computed in
-// parallel over queries: both passes need them, and neither needs any feature value for them.
+// Everything about the queries that no feature value enters, computed once per call: the projection
+// and validity of every (query, camera), the entry weights of every query, and the valid pairs
+// grouped by (b, camera) in query order, each with its bilinear tap in every level. The kernels walk
+// these pair lists, so they never look at an invalid pair and can see the next pair's taps ahead.
 template <typename acc_t>
 struct QueryTable {
-  at::Tensor grid_t, weights_t;
-  std::vector<char> valid;  // (B * Nq, Ncam)
-  const acc_t *grid, *weights;  // (B * Nq, Ncam, 2), (B * Nq, Ncam * L)
-  QueryTable(const Problem<acc_t>& p, const at::TensorOptions& acc_opts) {
-    const int64_t BQ = p.batch * p.queries, E = p.entries();
-    grid_t = at::empty({BQ, p.cams, 2}, acc_opts);
-    weights_t = at::empty({BQ, E}, acc_opts);
-    valid.resize(BQ * p.cams);
-    acc_t* g = grid_t.mutable_data_ptr<acc_t>();
-    acc_t* w = weights_t.mutable_data_ptr<acc_t>();
+  std::vector<Projection<acc_t>> proj;  // (B * Nq, Ncam)
+  std::vector<char> valid;              // (B * Nq, Ncam)
+  std::vector<acc_t> weights;           // (B * Nq, Ncam * L); empty without logits
+  std::vector<int64_t> pair_start;      // (B * Ncam + 1): the pairs of (b, cam) are pair_start[bc] ..
+  std::vector<int64_t> pair_query;      // (pairs): its b * Nq + q
+  std::vector<int64_t> pair_of;         // (B * Nq, Ncam): the pair's index, -1 where invalid
+  std::vector<Bilinear<acc_t>> taps;    // (pairs, L)
+
+  explicit QueryTable(const Problem<acc_t>& p) {
+    const int64_t BQ = p.batch * p.queries, E = p.entries(), cams = p.cams, L = p.levels;
+    proj.resize(BQ * cams);
+    valid.resize(BQ * cams);
+    if (p.logits != nullptr) weights.resize(BQ * E);
     at::parallel_for(0, BQ, 64, [&](int64_t begin, int64_t end) {
       QueryState<acc_t> s(p);
       for (int64_t bq = begin; bq < end; ++bq) {
         s.compute(p, bq / p.queries, bq % p.queries);
-        for (int64_t cam = 0; cam < p.cams; ++cam) {
-          valid[bq * p.cams + cam] = s.valid[cam];
-          g[(bq * p.cams + cam) * 2] = s.proj[cam].gx;
-          g[(bq * p.cams + cam) * 2 + 1] = s.proj[cam].gy;
-        }
-        if (p.logits != nullptr) {
-          for (int64_t e = 0; e < E; ++e) w[bq * E + e] = s.weights[e];
-        }
+        std::copy(s.proj.begin(), s.proj.end(), proj.begin() + bq * cams);
+        std::copy(s.valid.begin(), s.valid.end(), valid.begin() + bq * cams);
+        if (p.logits != nullptr) std::copy(s.weights.begin(), s.weights.end(), weights.begin() + bq * E);
       }
     });
-    grid = g;
-    weights = w;
+    pair_start.assign(p.batch * cams + 1, 0);
+    pair_of.assign(BQ * cams, -1);
+    for (int64_t b = 0; b < p.batch; ++b) {
+      for (int64_t cam = 0; cam < cams; ++cam) {
+        const int64_t bc = b * cams + cam;
+        pair_start[bc + 1] = pair_start[bc];
+        for (int64_t q = 0; q < p.queries; ++q) {
+          const int64_t bq = b * p.queries + q;
+          if (!valid[bq * cams + cam]) continue;
+          pair_of[bq * cams + cam] = pair_start[bc + 1]++;
+          pair_query.push_back(bq);
+        }
+      }
+    }
+    const int64_t pairs = pair_start.back();
+    taps.resize(pairs * L);
+    for (int64_t bc = 0; bc < p.batch * cams; ++bc) {
+      const int64_t cam = bc % cams;
+      for (int64_t k = pair_start[bc]; k < pair_start[bc + 1]; ++k) {
+        const Projection<acc_t>& pr = proj[pair_query[k] * cams + cam];
+        for (int64_t l = 0; l < L; ++l) taps[k * L + l] = camera::bilinear_zeros(pr.gx, pr.gy, p.heights[l], p.widths[l]);
+      }
+    }
   }
+  int64_t pairs() const { return pair_start.back(); }
 };
 
-// Forward, in parallel over (channel block, b). A task walks camera by camera, so that it reads
-// only one camera's planes of its channel block at a time (a few MB: the pages stay in the TLB
-// and the lines of nearby queries in cache), and adds the entries of each (query, channel) in
-// camera-major, level-minor order, the reference's order.
+// Pairs ahead of the one being sampled whose feature lines are prefetched. A tap reads one or two
+// cache lines per row in each of the channel planes, which lie H * W elements apart: no hardware
+// prefetcher follows that, and a line from memory takes ~190 ns on the 2-core VM this was tuned on,
+// against ~10 ns per line when prefetched (the samples of a pair then overlap the next pair's loads).
+int pf_ahead() {
+  static const int v = std::getenv("MC_PF_AHEAD") ? std::atoi(std::getenv("MC_PF_AHEAD")) : 1;
+  return v;
+}
+int pf_loc() {
+  static const int v = std::getenv("MC_PF_LOC") ? std::atoi(std::getenv("MC_PF_LOC")) : 3;
+  return v;
+}
+template <int kRw>
+inline void pf(const void* a) {
+  switch (pf_loc()) {
+    case 0: __builtin_prefetch(a, kRw, 0); break;
+    case 1: __builtin_prefetch(a, kRw, 1); break;
+    case 2: __builtin_prefetch(a, kRw, 2); break;
+    default: __builtin_prefetch(a, kRw, 3); break;
+  }
+}
+
+// Prefetches the corner lines of one tap in nc channel planes starting at base (kRw = 1: for writing).
+template <int kRw, typename T, typename acc_t>
+inline void prefetch_tap(const Bilinear<acc_t>& bil, const T* base, int64_t plane, int64_t nc) {
+  if (bil.inside[0] && bil.inside[3]) {
+    const int64_t top = bil.offset[0], bottom = bil.offset[2];
+    for (int64_t c = 0; c < nc; ++c) {
+      const T* pl = base + c * plane;
+      pf<kRw>(pl + top);
+      pf<kRw>(pl + top + 1);
+      pf<kRw>(pl + bottom);
+      pf<kRw>(pl + bottom + 1);
+    }
+    return;
+  }
+  for (int64_t c = 0; c < nc; ++c) {
+    for (int k = 0; k < 4; ++k) {
+      if (bil.inside[k]) pf<kRw>(base + c * plane + bil.offset[k]);
+    }
+  }
+}
+
+// Forward, in parallel over (channel block, b). A task walks the valid pairs camera by camera, so
+// that it reads only one camera's planes of its channel block at a time (a few MB: the pages stay in
+// the TLB), and adds the entries of each (query, channel) in camera-major, level-minor order, the
+// reference's order.
 template <typename scalar_t, typename acc_t>
 void forward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats, at::Tensor& out,
                     at::Tensor& mask) {
-  const int64_t C = p.channels, E = p.entries();
-  const QueryTable<acc_t> table(p, out.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
+  const int64_t C = p.channels, E = p.entries(), L = p.levels;
+  const QueryTable<acc_t> table(p);
   std::copy(table.valid.begin(), table.valid.end(), mask.mutable_data_ptr<bool>());
-  at::Tensor sums = std::is_same_v<scalar_t, acc_t> ? out.zero_() : at::zeros(out.sizes(), table.grid_t.options());
+  at::Tensor sums = std::is_same_v<scalar_t, acc_t> ? out.zero_()
+                                                    : at::zeros(out.sizes(), out.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
   acc_t* acc = sums.mutable_data_ptr<acc_t>();
   std::vector<const scalar_t*> level_data;
   for (const at::Tensor& f : feats) level_data.push_back(f.const_data_ptr<scalar_t>());
   const int64_t blocks = (C + kChannelBlock - 1) / kChannelBlock;
+  const int ahead = pf_ahead();
   at::parallel_for(0, blocks * p.batch, 1, [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
       const int64_t block = task / p.batch, b = task % p.batch;
       const int64_t c0 = block * kChannelBlock, nc = std::min(kChannelBlock, C - c0);
       for (int64_t cam = 0; cam < p.cams; ++cam) {
         const int64_t bc = b * p.cams + cam;
-        for (int64_t q = 0; q < p.queries; ++q) {
-          const int64_t bq = b * p.queries + q;
-          if (!table.valid[bq * p.cams + cam]) continue;
-          const acc_t gx = table.grid[(bq * p.cams + cam) * 2], gy = table.grid[(bq * p.cams + cam) * 2 + 1];
+        const int64_t first = table.pair_start[bc], last = table.pair_start[bc + 1];
+        for (int64_t k = first; k < last; ++k) {
+          const int64_t bq = table.pair_query[k];
           acc_t* row = acc + bq * C + c0;
-          for (int64_t l = 0; l < p.levels; ++l) {
+          for (int64_t l = 0; l < L; ++l) {
             const int64_t plane = p.heights[l] * p.widths[l];
-            const Bilinear<acc_t> bil = camera::bilinear_zeros(gx, gy, p.heights[l], p.widths[l]);
-            const acc_t alpha = table.weights[bq * E + cam * p.levels + l];
             const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
+            if (ahead > 0 && k + ahead < last) prefetch_tap<0>(table.taps[(k + ahead) * L + l], base, plane, nc);
+            const Bilinear<acc_t>& bil = table.taps[k * L + l];
+            const acc_t alpha = table.weights[bq * E + cam * L + l];
             if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
               const int64_t top = bil.offset[0], bottom = bil.offset[2];
               for (int64_t c = 0; c < nc; ++c) {
@@ -195,30 +272,35 @@ template <typename scalar_t, typename acc_t>
 void gather_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats, at::Tensor& sampled,
                    at::Tensor& mask) {
   const int64_t C = p.channels, L = p.levels;
-  const QueryTable<acc_t> table(p, sampled.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
+  const QueryTable<acc_t> table(p);
   std::copy(table.valid.begin(), table.valid.end(), mask.mutable_data_ptr<bool>());
   scalar_t* out = sampled.mutable_data_ptr<scalar_t>();
   std::vector<const scalar_t*> level_data;
   for (const at::Tensor& f : feats) level_data.push_back(f.const_data_ptr<scalar_t>());
   const int64_t blocks = (C + kChannelBlock - 1) / kChannelBlock;
+  const int ahead = pf_ahead();
   at::parallel_for(0, blocks * p.batch, 1, [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
       const int64_t block = task / p.batch, b = task % p.batch;
       const int64_t c0 = block * kChannelBlock, nc = std::min(kChannelBlock, C - c0);
+      for (int64_t q = 0; q < p.queries; ++q) {
+        const int64_t bq = b * p.queries + q;
+        for (int64_t cam = 0; cam < p.cams; ++cam) {
+          if (table.valid[bq * p.cams + cam]) continue;
+          scalar_t* row = out + (bq * p.cams + cam) * L * C + c0;
+          for (int64_t l = 0; l < L; ++l) std::fill(row + l * C, row + l * C + nc, scalar_t(0));
+        }
+      }
       for (int64_t cam = 0; cam < p.cams; ++cam) {
         const int64_t bc = b * p.cams + cam;
-        for (int64_t q = 0; q < p.queries; ++q) {
-          const int64_t bq = b * p.queries + q;
-          scalar_t* row = out + (bq * p.cams + cam) * L * C + c0;
-          if (!table.valid[bq * p.cams + cam]) {
-            for (int64_t l = 0; l < L; ++l) std::fill(row + l * C, row + l * C + nc, scalar_t(0));
-            continue;
-          }
-          const acc_t gx = table.grid[(bq * p.cams + cam) * 2], gy = table.grid[(bq * p.cams + cam) * 2 + 1];
+        const int64_t first = table.pair_start[bc], last = table.pair_start[bc + 1];
+        for (int64_t k = first; k < last; ++k) {
+          scalar_t* row = out + (table.pair_query[k] * p.cams + cam) * L * C + c0;
           for (int64_t l = 0; l < L; ++l) {
             const int64_t plane = p.heights[l] * p.widths[l];
-            const Bilinear<acc_t> bil = camera::bilinear_zeros(gx, gy, p.heights[l], p.widths[l]);
             const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
+            if (ahead > 0 && k + ahead < last) prefetch_tap<0>(table.taps[(k + ahead) * L + l], base, plane, nc);
+            const Bilinear<acc_t>& bil = table.taps[k * L + l];
             for (int64_t c = 0; c < nc; ++c) {
               acc_t v[4];
               camera::corner_values(bil, base + c * plane, v);
@@ -233,55 +315,59 @@ void gather_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats
 
 // The backward of both ops. upstream is grad_out (B, Nq, C) for multi_camera_sample, and
 // grad_sampled (B, Nq, Ncam, L, C) for multi_camera_gather (kGather: no weights, no logits).
+// grad_levels must come zeroed.
 template <typename scalar_t, typename acc_t, bool kGather>
 void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats, const at::Tensor& upstream,
                      std::vector<at::Tensor>& grad_levels, at::Tensor& grad_ref, at::Tensor* grad_logits) {
-  const int64_t C = p.channels, E = p.entries(), BQ = p.batch * p.queries;
-  const auto acc_opts = grad_ref.options();
-  // 1. Projections and weights of every query.
-  const QueryTable<acc_t> table(p, acc_opts);
-  const acc_t* grid = table.grid;
-  const acc_t* weights = table.weights;
-  const std::vector<char>& valid = table.valid;
+  const int64_t C = p.channels, E = p.entries(), L = p.levels, BQ = p.batch * p.queries;
+  // 1. Projections, weights and taps of every query.
+  const QueryTable<acc_t> table(p);
+  const int64_t pairs = table.pairs();
 
-  // 2. Feature gradients and per-block partials (d/d alpha, d/d pixel x, d/d pixel y) per entry.
+  // 2. Feature gradients and per-block partials (d/d alpha, d/d pixel x, d/d pixel y) of every
+  // (pair, level): each is written once, by the task of its block.
   const int64_t blocks = (C + kChannelBlock - 1) / kChannelBlock;
-  at::Tensor partial_t = at::zeros({blocks, BQ, E, 3}, acc_opts);
-  acc_t* partial = partial_t.mutable_data_ptr<acc_t>();
+  std::vector<acc_t> partial_v(blocks * pairs * L * 3);
+  acc_t* partial = partial_v.data();
   std::vector<const scalar_t*> level_data;
   std::vector<acc_t*> grad_data;
-  for (int64_t l = 0; l < p.levels; ++l) {
+  for (int64_t l = 0; l < L; ++l) {
     level_data.push_back(feats[l].const_data_ptr<scalar_t>());
     grad_data.push_back(grad_levels[l].mutable_data_ptr<acc_t>());
   }
   const scalar_t* go = upstream.const_data_ptr<scalar_t>();
   const int64_t tasks = blocks * p.batch * p.cams;
+  const int ahead = pf_ahead();
   at::parallel_for(0, tasks, 1, [&](int64_t begin, int64_t end) {
-    std::vector<acc_t> g(kChannelBlock);
+    acc_t g[kChannelBlock];
     for (int64_t task = begin; task < end; ++task) {
       // Block-major order: a thread's contiguous range of tasks spans every camera, so the
       // threads share the (unevenly) visible cameras evenly.
       const int64_t block = task / (p.batch * p.cams), bc = task % (p.batch * p.cams);
-      const int64_t b = bc / p.cams, cam = bc % p.cams;
+      const int64_t cam = bc % p.cams;
       const int64_t c0 = block * kChannelBlock, nc = std::min(kChannelBlock, C - c0);
-      for (int64_t q = 0; q < p.queries; ++q) {
-        const int64_t bq = b * p.queries + q;
-        if (!valid[bq * p.cams + cam]) continue;
-        const acc_t gx = grid[(bq * p.cams + cam) * 2], gy = grid[(bq * p.cams + cam) * 2 + 1];
+      const int64_t first = table.pair_start[bc], last = table.pair_start[bc + 1];
+      for (int64_t k = first; k < last; ++k) {
+        const int64_t bq = table.pair_query[k];
         if (!kGather) {
           for (int64_t c = 0; c < nc; ++c) g[c] = static_cast<acc_t>(go[bq * C + c0 + c]);
         }
-        for (int64_t l = 0; l < p.levels; ++l) {
+        for (int64_t l = 0; l < L; ++l) {
           const int64_t plane = p.heights[l] * p.widths[l];
-          const Bilinear<acc_t> bil = camera::bilinear_zeros(gx, gy, p.heights[l], p.widths[l]);
-          const int64_t e = cam * p.levels + l;
+          const int64_t e = cam * L + l;
+          const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
+          acc_t* gbase = grad_data[l] + (bc * C + c0) * plane;
+          if (ahead > 0 && k + ahead < last) {
+            const Bilinear<acc_t>& next = table.taps[(k + ahead) * L + l];
+            prefetch_tap<0>(next, base, plane, nc);
+            prefetch_tap<1>(next, gbase, plane, nc);
+          }
+          const Bilinear<acc_t>& bil = table.taps[k * L + l];
           if (kGather) {
             const scalar_t* row = go + (bq * E + e) * C + c0;
             for (int64_t c = 0; c < nc; ++c) g[c] = static_cast<acc_t>(row[c]);
           }
-          const acc_t alpha = kGather ? acc_t(1) : weights[bq * E + e];
-          const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
-          acc_t* gbase = grad_data[l] + (bc * C + c0) * plane;
+          const acc_t alpha = kGather ? acc_t(1) : table.weights[bq * E + e];
           acc_t g_alpha = acc_t(0), g_x = acc_t(0), g_y = acc_t(0);
           if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
             const int64_t top = bil.offset[0], bottom = bil.offset[2];
@@ -311,12 +397,12 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
               g_x += gs * dx;
               g_y += gs * dy;
               acc_t* gp = gbase + c * plane;
-              for (int k = 0; k < 4; ++k) {
-                if (bil.inside[k]) gp[bil.offset[k]] += bil.weight[k] * gs;
+              for (int j = 0; j < 4; ++j) {
+                if (bil.inside[j]) gp[bil.offset[j]] += bil.weight[j] * gs;
               }
             }
           }
-          acc_t* part = partial + ((block * BQ + bq) * E + e) * 3;
+          acc_t* part = partial + ((block * pairs + k) * L + l) * 3;
           part[0] = g_alpha;
           part[1] = g_x * bil.scale_x;
           part[2] = g_y * bil.scale_y;
@@ -325,46 +411,162 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
     }
   });
 
-  // 3. Logit and reference-point gradients.
+  // 3. Logit and reference-point gradients: the partials reduced over blocks in block order.
   acc_t* gref = grad_ref.mutable_data_ptr<acc_t>();
   acc_t* glog = kGather ? nullptr : grad_logits->mutable_data_ptr<acc_t>();
   at::parallel_for(0, BQ, 64, [&](int64_t begin, int64_t end) {
-    QueryState<acc_t> s(p);
     std::vector<acc_t> sums(E * 3);
     for (int64_t bq = begin; bq < end; ++bq) {
       const int64_t b = bq / p.queries;
-      s.compute(p, b, bq % p.queries);
+      const bool* valid = reinterpret_cast<const bool*>(table.valid.data()) + bq * p.cams;
       std::fill(sums.begin(), sums.end(), acc_t(0));
-      for (int64_t block = 0; block < blocks; ++block) {
-        const acc_t* part = partial + (block * BQ + bq) * E * 3;
-        for (int64_t i = 0; i < E * 3; ++i) sums[i] += part[i];
+      for (int64_t cam = 0; cam < p.cams; ++cam) {
+        const int64_t k = table.pair_of[bq * p.cams + cam];
+        if (k < 0) continue;
+        acc_t* s = sums.data() + cam * L * 3;
+        for (int64_t block = 0; block < blocks; ++block) {
+          const acc_t* part = partial + (block * pairs + k) * L * 3;
+          for (int64_t i = 0; i < L * 3; ++i) s[i] += part[i];
+        }
       }
       if (!kGather) {
         acc_t* gl = glog + bq * E;
         for (int64_t e = 0; e < E; ++e) gl[e] = sums[e * 3];
-        camera::entry_weights_backward(gl, s.weights.data(), reinterpret_cast<const bool*>(s.valid.data()),
-                                       p.cams, p.levels, p.mode);
+        camera::entry_weights_backward(gl, table.weights.data() + bq * E, valid, p.cams, L, p.mode);
       }
       acc_t gpoint[3] = {acc_t(0), acc_t(0), acc_t(0)};
       for (int64_t cam = 0; cam < p.cams; ++cam) {
-        if (!s.valid[cam]) continue;
+        if (!valid[cam]) continue;
         acc_t ggx = acc_t(0), ggy = acc_t(0);
-        for (int64_t l = 0; l < p.levels; ++l) {
-          ggx += sums[(cam * p.levels + l) * 3 + 1];
-          ggy += sums[(cam * p.levels + l) * 3 + 2];
+        for (int64_t l = 0; l < L; ++l) {
+          ggx += sums[(cam * L + l) * 3 + 1];
+          ggy += sums[(cam * L + l) * 3 + 2];
         }
         const acc_t* hw = p.image_size + (b * p.cams + cam) * 2;
-        camera::project_backward(s.proj[cam], p.lidar2img + (b * p.cams + cam) * 16, hw[0], hw[1], ggx, ggy,
-                                 gpoint);
+        camera::project_backward(table.proj[bq * p.cams + cam], p.lidar2img + (b * p.cams + cam) * 16, hw[0], hw[1],
+                                 ggx, ggy, gpoint);
       }
       for (int axis = 0; axis < 3; ++axis) gref[bq * 3 + axis] = gpoint[axis] * p.range.extent[axis];
     }
   });
 }
 
-// The level gradients (~190 MB at paper scale) come zeroed from the OS (os_zeros.h): no fill pass.
-at::Tensor os_zeros(at::IntArrayRef sizes, const at::TensorOptions& options) {
-  return cpu::os_zeros(sizes, c10::contiguous_strides(sizes), options);
+// The feature gradients (~190 MB at paper scale) must come zeroed, and getting that many zero bytes
+// is a large part of the backward: fresh pages cost a page fault each and the kernel zeroes them as
+// slowly as a memset (~25 ms for 190 MB on the 2-core VM; ~45 ms more when the faults happen inside
+// the scatter, scattered over its random updates). So the gradients' memory is kept: all levels
+// share one mapping, which goes back to a small pool when the last of them is freed, and the next
+// backward of the same size zeroes it with non-temporal stores (~8 ms) instead of mapping new pages.
+// The pool keeps at most kPoolMappings freed mappings (the memory stays reserved meanwhile).
+struct Mapping {
+  void* base;
+  size_t length;
+};
+
+class MappingPool {
+ public:
+  static constexpr size_t kPoolMappings = 2;
+  static constexpr size_t kHuge = size_t(2) << 20;
+
+  // Never destroyed: a gradient may be freed during static destruction.
+  static MappingPool& get() {
+    static MappingPool* pool = new MappingPool();
+    return *pool;
+  }
+
+  // A mapping of length bytes (a multiple of kHuge), aligned to kHuge; fresh: new zero pages,
+  // else a pooled one with stale contents. base is nullptr when mmap fails.
+  Mapping take(size_t length, bool* fresh) {
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      for (auto it = free_.begin(); it != free_.end(); ++it) {
+        if (it->length == length) {
+          const Mapping m = *it;
+          free_.erase(it);
+          *fresh = false;
+          return m;
+        }
+      }
+    }
+    *fresh = true;
+    void* raw = mmap(nullptr, length + kHuge, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (raw == MAP_FAILED) return {nullptr, 0};
+    // Trim to a huge-page-aligned start, so that the whole mapping can be backed by huge pages.
+    const uintptr_t start = (reinterpret_cast<uintptr_t>(raw) + kHuge - 1) & ~(uintptr_t(kHuge) - 1);
+    const size_t head = start - reinterpret_cast<uintptr_t>(raw);
+    if (head > 0) munmap(raw, head);
+    if (kHuge - head > 0) munmap(reinterpret_cast<void*>(start + length), kHuge - head);
+    madvise(reinterpret_cast<void*>(start), length, MADV_HUGEPAGE);  // a hint only
+    return {reinterpret_cast<void*>(start), length};
+  }
+
+  void give(const Mapping& m) {
+    std::lock_guard<std::mutex> lock(mutex_);
+    free_.push_front(m);
+    while (free_.size() > kPoolMappings) {
+      munmap(free_.back().base, free_.back().length);
+      free_.pop_back();
+    }
+  }
+
+ private:
+  std::mutex mutex_;
+  std::deque<Mapping> free_;  // most recently freed first
+};
+
+// Zeroes [d, d + n) with stores that bypass the caches: the backward touches only a few lines per
+// plane, and the rest need not pass through the cache on the way to memory.
+void stream_zero(char* d, size_t n) {
+#if defined(__SSE2__)
+  size_t i = 0;
+  for (; i < n && (reinterpret_cast<uintptr_t>(d + i) & 15) != 0; ++i) d[i] = 0;
+  const __m128i zero = _mm_setzero_si128();
+  for (; i + 16 <= n; i += 16) _mm_stream_si128(reinterpret_cast<__m128i*>(d + i), zero);
+  for (; i < n; ++i) d[i] = 0;
+  _mm_sfence();
+#else
+  std::memset(d, 0, n);
+#endif
+}
+
+// Zero gradients (in the computation dtype) of the levels, from the pool where that pays.
+std::vector<at::Tensor> zero_level_grads(const std::vector<at::Tensor>& feats, const at::TensorOptions& options) {
+  constexpr size_t kPage = 4096;
+  const size_t elem = c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
+  std::vector<size_t> offsets;
+  size_t total = 0;
+  for (const at::Tensor& f : feats) {
+    offsets.push_back(total);
+    total += (static_cast<size_t>(f.numel()) * elem + kPage - 1) / kPage * kPage;
+  }
+  std::vector<at::Tensor> grads;
+  const size_t length = (total + MappingPool::kHuge - 1) / MappingPool::kHuge * MappingPool::kHuge;
+  bool fresh = true;
+  const Mapping m = total >= 4 * MappingPool::kHuge ? MappingPool::get().take(length, &fresh) : Mapping{nullptr, 0};
+  if (m.base == nullptr) {
+    for (const at::Tensor& f : feats) grads.push_back(at::zeros(f.sizes(), options));
+    return grads;
+  }
+  char* base = static_cast<char*>(m.base);
+  if (fresh) {
+    // Fault the zero pages in now, both threads at once, rather than one by one inside the scatter.
+    at::parallel_for(0, static_cast<int64_t>(length / kPage), 64, [&](int64_t begin, int64_t end) {
+      for (int64_t i = begin; i < end; ++i) base[i * kPage] = 0;
+    });
+  } else {
+    const int64_t chunks = static_cast<int64_t>(length / MappingPool::kHuge);
+    at::parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
+      stream_zero(base + begin * MappingPool::kHuge, (end - begin) * MappingPool::kHuge);
+    });
+  }
+  const std::shared_ptr<Mapping> owner(new Mapping(m), [](Mapping* mapping) {
+    MappingPool::get().give(*mapping);
+    delete mapping;
+  });
+  for (size_t l = 0; l < feats.size(); ++l) {
+    grads.push_back(at::from_blob(base + offsets[l], feats[l].sizes(), [owner](void*) {}, options));
+  }
+  return grads;
 }
 
 std::vector<at::Tensor> contiguous_levels(at::TensorList mlvl_feats) {
@@ -419,8 +621,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
   const at::Tensor grad_out = grad_out_in.contiguous();
   const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, logits);
   const auto acc_opts = feats[0].options().dtype(compute);
-  std::vector<at::Tensor> grad_levels;
-  for (const at::Tensor& f : feats) grad_levels.push_back(os_zeros(f.sizes(), acc_opts));
+  std::vector<at::Tensor> grad_levels = zero_level_grads(feats, acc_opts);
   at::Tensor grad_ref = at::empty(reference_points.sizes(), acc_opts);
   at::Tensor grad_logits = at::empty(logits.sizes(), acc_opts);
   dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
@@ -460,8 +661,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor> multi_camera_gather_backward_cpu
   const at::Tensor grad_sampled = grad_sampled_in.contiguous();
   const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, at::Tensor());
   const auto acc_opts = feats[0].options().dtype(compute);
-  std::vector<at::Tensor> grad_levels;
-  for (const at::Tensor& f : feats) grad_levels.push_back(os_zeros(f.sizes(), acc_opts));
+  std::vector<at::Tensor> grad_levels = zero_level_grads(feats, acc_opts);
   at::Tensor grad_ref = at::empty(reference_points.sizes(), acc_opts);
   dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
     const Problem<acc_t> p(feats, reference_points, lidar2img, at::Tensor(), pc_range, image_size,
