@@ -16,9 +16,12 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <atomic>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <chrono>
+#include <cstdio>
 #include <deque>
 #include <memory>
 #include <mutex>
@@ -86,6 +89,24 @@ struct Problem {
   }
   int64_t entries() const { return cams * levels; }
 };
+
+// Runs fn(task) for every task in [0, tasks) on all threads, each thread taking the next task when
+// it is done with one. On a shared machine a thread can lose its core for a while: with
+// at::parallel_for's static split the call then waits for that thread's whole share, here only for
+// its current task. fn must not depend on the thread that runs it (the results do not).
+template <typename Fn>
+void parallel_tasks(int64_t tasks, const Fn& fn) {
+  if (tasks <= 0) return;
+  if (std::getenv("MC_STATIC")) {
+    at::parallel_for(0, tasks, 1, [&](int64_t b, int64_t e) { for (int64_t t = b; t < e; ++t) fn(t); });
+    return;
+  }
+  std::atomic<int64_t> next{0};
+  const int64_t workers = std::min<int64_t>(at::get_num_threads(), tasks);
+  at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
+    for (int64_t task = next.fetch_add(1); task < tasks; task = next.fetch_add(1)) fn(task);
+  });
+}
 
 // Per-query state: the point, its projection into every camera and the entry weights.
 template <typename acc_t>
@@ -172,11 +193,11 @@ struct QueryTable {
 // prefetcher follows that, and a line from memory takes ~190 ns on the 2-core VM this was tuned on,
 // against ~10 ns per line when prefetched (the samples of a pair then overlap the next pair's loads).
 int pf_ahead() {
-  static const int v = std::getenv("MC_PF_AHEAD") ? std::atoi(std::getenv("MC_PF_AHEAD")) : 1;
+  const int v = std::getenv("MC_PF_AHEAD") ? std::atoi(std::getenv("MC_PF_AHEAD")) : 0;
   return v;
 }
 int pf_loc() {
-  static const int v = std::getenv("MC_PF_LOC") ? std::atoi(std::getenv("MC_PF_LOC")) : 3;
+  static const int v = std::getenv("MC_PF_LOC") ? std::atoi(std::getenv("MC_PF_LOC")) : 1;
   return v;
 }
 template <int kRw>
@@ -225,37 +246,42 @@ void forward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feat
   acc_t* acc = sums.mutable_data_ptr<acc_t>();
   std::vector<const scalar_t*> level_data;
   for (const at::Tensor& f : feats) level_data.push_back(f.const_data_ptr<scalar_t>());
-  const int64_t blocks = (C + kChannelBlock - 1) / kChannelBlock;
+  const int64_t fb = std::getenv("MC_FB") ? std::atoi(std::getenv("MC_FB")) : 16;
+  const int64_t blocks = (C + fb - 1) / fb;
   const int ahead = pf_ahead();
-  at::parallel_for(0, blocks * p.batch, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t task = begin; task < end; ++task) {
+  const int64_t sub = std::getenv("MC_SUB") ? std::atoi(std::getenv("MC_SUB")) : fb;
+  parallel_tasks(blocks * p.batch, [&](int64_t task) {
+    {
       const int64_t block = task / p.batch, b = task % p.batch;
-      const int64_t c0 = block * kChannelBlock, nc = std::min(kChannelBlock, C - c0);
+      const int64_t c0 = block * fb, nc = std::min(fb, C - c0);
       for (int64_t cam = 0; cam < p.cams; ++cam) {
         const int64_t bc = b * p.cams + cam;
         const int64_t first = table.pair_start[bc], last = table.pair_start[bc + 1];
-        for (int64_t k = first; k < last; ++k) {
-          const int64_t bq = table.pair_query[k];
-          acc_t* row = acc + bq * C + c0;
-          for (int64_t l = 0; l < L; ++l) {
-            const int64_t plane = p.heights[l] * p.widths[l];
-            const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
-            if (ahead > 0 && k + ahead < last) prefetch_tap<0>(table.taps[(k + ahead) * L + l], base, plane, nc);
-            const Bilinear<acc_t>& bil = table.taps[k * L + l];
-            const acc_t alpha = table.weights[bq * E + cam * L + l];
-            if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
-              const int64_t top = bil.offset[0], bottom = bil.offset[2];
-              for (int64_t c = 0; c < nc; ++c) {
-                const scalar_t* pl = base + c * plane;
-                const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
-                                    static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
-                row[c] += alpha * camera::interpolate(bil, v);
-              }
-            } else {
-              for (int64_t c = 0; c < nc; ++c) {
-                acc_t v[4];
-                camera::corner_values(bil, base + c * plane, v);
-                row[c] += alpha * camera::interpolate(bil, v);
+        for (int64_t l = 0; l < L; ++l) {
+          const int64_t plane = p.heights[l] * p.widths[l];
+          for (int64_t s0 = 0; s0 < nc; s0 += sub) {
+            const int64_t ns = std::min(sub, nc - s0);
+            const scalar_t* base = level_data[l] + (std::getenv("MC_FAKEF") ? 0 : (bc * C + c0 + s0) * plane);
+            for (int64_t k = first; k < last; ++k) {
+              const int64_t bq = table.pair_query[k];
+              acc_t* row = acc + bq * C + c0 + s0;
+              if (ahead > 0 && k + ahead < last) prefetch_tap<0>(table.taps[(k + ahead) * L + l], base, plane, ns);
+              const Bilinear<acc_t>& bil = table.taps[k * L + l];
+              const acc_t alpha = table.weights[bq * E + cam * L + l];
+              if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
+                const int64_t top = bil.offset[0], bottom = bil.offset[2];
+                for (int64_t c = 0; c < ns; ++c) {
+                  const scalar_t* pl = base + c * plane;
+                  const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
+                                      static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
+                  row[c] += alpha * camera::interpolate(bil, v);
+                }
+              } else {
+                for (int64_t c = 0; c < ns; ++c) {
+                  acc_t v[4];
+                  camera::corner_values(bil, base + c * plane, v);
+                  row[c] += alpha * camera::interpolate(bil, v);
+                }
               }
             }
           }
@@ -338,15 +364,17 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
   const scalar_t* go = upstream.const_data_ptr<scalar_t>();
   const int64_t tasks = blocks * p.batch * p.cams;
   const int ahead = pf_ahead();
-  at::parallel_for(0, tasks, 1, [&](int64_t begin, int64_t end) {
+  const bool fake_f = std::getenv("MC_FAKEF") != nullptr, fake_g = std::getenv("MC_FAKEG") != nullptr;
+  parallel_tasks(tasks, [&](int64_t task) {
     acc_t g[kChannelBlock];
-    for (int64_t task = begin; task < end; ++task) {
+    {
       // Block-major order: a thread's contiguous range of tasks spans every camera, so the
       // threads share the (unevenly) visible cameras evenly.
       const int64_t block = task / (p.batch * p.cams), bc = task % (p.batch * p.cams);
       const int64_t cam = bc % p.cams;
       const int64_t c0 = block * kChannelBlock, nc = std::min(kChannelBlock, C - c0);
       const int64_t first = table.pair_start[bc], last = table.pair_start[bc + 1];
+
       for (int64_t k = first; k < last; ++k) {
         const int64_t bq = table.pair_query[k];
         if (!kGather) {
@@ -355,8 +383,8 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
         for (int64_t l = 0; l < L; ++l) {
           const int64_t plane = p.heights[l] * p.widths[l];
           const int64_t e = cam * L + l;
-          const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
-          acc_t* gbase = grad_data[l] + (bc * C + c0) * plane;
+          const scalar_t* base = level_data[l] + (fake_f ? 0 : (bc * C + c0) * plane);
+          acc_t* gbase = grad_data[l] + (fake_g ? 0 : (bc * C + c0) * plane);
           if (ahead > 0 && k + ahead < last) {
             const Bilinear<acc_t>& next = table.taps[(k + ahead) * L + l];
             prefetch_tap<0>(next, base, plane, nc);
@@ -555,9 +583,7 @@ std::vector<at::Tensor> zero_level_grads(const std::vector<at::Tensor>& feats, c
     });
   } else {
     const int64_t chunks = static_cast<int64_t>(length / MappingPool::kHuge);
-    at::parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
-      stream_zero(base + begin * MappingPool::kHuge, (end - begin) * MappingPool::kHuge);
-    });
+    parallel_tasks(chunks, [&](int64_t chunk) { stream_zero(base + chunk * MappingPool::kHuge, MappingPool::kHuge); });
   }
   const std::shared_ptr<Mapping> owner(new Mapping(m), [](Mapping* mapping) {
     MappingPool::get().give(*mapping);
@@ -621,7 +647,9 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
   const at::Tensor grad_out = grad_out_in.contiguous();
   const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, logits);
   const auto acc_opts = feats[0].options().dtype(compute);
+  auto t0 = std::chrono::steady_clock::now();
   std::vector<at::Tensor> grad_levels = zero_level_grads(feats, acc_opts);
+  if (std::getenv("MC_T")) std::fprintf(stderr, "zero %.2f ms\n", std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   at::Tensor grad_ref = at::empty(reference_points.sizes(), acc_opts);
   at::Tensor grad_logits = at::empty(logits.sizes(), acc_opts);
   dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
