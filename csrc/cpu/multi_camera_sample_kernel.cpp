@@ -266,7 +266,7 @@ void forward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feat
               const int64_t bq = table.pair_query[k];
               acc_t* row = acc + bq * C + c0 + s0;
               if (ahead > 0 && k + ahead < last) prefetch_tap<0>(table.taps[(k + ahead) * L + l], base, plane, ns);
-              const Bilinear<acc_t>& bil = table.taps[k * L + l];
+              const Bilinear<acc_t> bil = table.taps[k * L + l];  // a copy: the stores below cannot alias it
               const acc_t alpha = table.weights[bq * E + cam * L + l];
               if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
                 const int64_t top = bil.offset[0], bottom = bil.offset[2];
@@ -326,7 +326,7 @@ void gather_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats
             const int64_t plane = p.heights[l] * p.widths[l];
             const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
             if (ahead > 0 && k + ahead < last) prefetch_tap<0>(table.taps[(k + ahead) * L + l], base, plane, nc);
-            const Bilinear<acc_t>& bil = table.taps[k * L + l];
+            const Bilinear<acc_t> bil = table.taps[k * L + l];  // a copy: the stores below cannot alias it
             for (int64_t c = 0; c < nc; ++c) {
               acc_t v[4];
               camera::corner_values(bil, base + c * plane, v);
@@ -390,7 +390,7 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
             prefetch_tap<0>(next, base, plane, nc);
             prefetch_tap<1>(next, gbase, plane, nc);
           }
-          const Bilinear<acc_t>& bil = table.taps[k * L + l];
+          const Bilinear<acc_t> bil = table.taps[k * L + l];  // a copy: the stores below cannot alias it
           if (kGather) {
             const scalar_t* row = go + (bq * E + e) * C + c0;
             for (int64_t c = 0; c < nc; ++c) g[c] = static_cast<acc_t>(row[c]);
