@@ -32,6 +32,7 @@
 
 #if defined(__SSE2__)
 #include <emmintrin.h>
+#include <xmmintrin.h>
 #endif
 #if defined(__linux__)
 #include <sys/mman.h>
@@ -231,6 +232,111 @@ inline void prefetch_tap(const Bilinear<acc_t>& bil, const T* base, int64_t plan
   }
 }
 
+#if defined(__SSE2__)
+#define LIVIP3D_MC_QUAD 1
+// The sampling arithmetic of one float tap with all four corners inside, four channels at a time
+// (SSE, every x86-64 CPU). Lane by lane it is camera::interpolate's and
+// camera::interpolate_pixel_grad's arithmetic (no contraction into fused multiply-adds), so the
+// output and the feature gradient get the scalar loops' exact values; only the sums over channels
+// of d/d alpha and d/d pixel are added in another (fixed) order. The two corners of a row are
+// adjacent: each channel's row is one 8-byte load, and four channels' rows are transposed into one
+// vector per corner.
+struct Quad {
+  static __m128 pairs(const float* a, const float* b) {  // {a[0], a[1], b[0], b[1]}
+    return _mm_loadh_pi(_mm_loadl_pi(_mm_setzero_ps(), reinterpret_cast<const __m64*>(a)),
+                        reinterpret_cast<const __m64*>(b));
+  }
+  static void store_pairs(float* a, float* b, __m128 v) {
+    _mm_storel_pi(reinterpret_cast<__m64*>(a), v);
+    _mm_storeh_pi(reinterpret_cast<__m64*>(b), v);
+  }
+  static float sum(__m128 x) {
+    alignas(16) float t[4];
+    _mm_store_ps(t, x);
+    return ((t[0] + t[1]) + t[2]) + t[3];
+  }
+
+  // The corners nw, ne, sw, se of channels c .. c + 3 (base: channel c's plane, `plane` apart).
+  static void corners(const float* base, int64_t plane, int64_t top, int64_t bottom, __m128 v[4]) {
+    const float* p0 = base;
+    const float* p1 = p0 + plane;
+    const float* p2 = p1 + plane;
+    const float* p3 = p2 + plane;
+    const __m128 t01 = pairs(p0 + top, p1 + top), t23 = pairs(p2 + top, p3 + top);
+    const __m128 b01 = pairs(p0 + bottom, p1 + bottom), b23 = pairs(p2 + bottom, p3 + bottom);
+    v[0] = _mm_shuffle_ps(t01, t23, _MM_SHUFFLE(2, 0, 2, 0));
+    v[1] = _mm_shuffle_ps(t01, t23, _MM_SHUFFLE(3, 1, 3, 1));
+    v[2] = _mm_shuffle_ps(b01, b23, _MM_SHUFFLE(2, 0, 2, 0));
+    v[3] = _mm_shuffle_ps(b01, b23, _MM_SHUFFLE(3, 1, 3, 1));
+  }
+  static __m128 interpolate(const __m128 w[4], const __m128 v[4]) {
+    return _mm_add_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(v[0], w[0]), _mm_mul_ps(v[1], w[1])), _mm_mul_ps(v[2], w[2])),
+                      _mm_mul_ps(v[3], w[3]));
+  }
+  static void weights(const Bilinear<float>& s, __m128 w[4]) {
+    for (int k = 0; k < 4; ++k) w[k] = _mm_set1_ps(s.weight[k]);
+  }
+
+  // row[c] += alpha * sample for the channels c in [0, nc - nc % 4); returns that count.
+  static int64_t forward(const Bilinear<float>& s, const float* base, int64_t plane, int64_t nc, float alpha,
+                         float* row) {
+    const int64_t top = s.offset[0], bottom = s.offset[2];
+    __m128 w[4];
+    weights(s, w);
+    const __m128 a = _mm_set1_ps(alpha);
+    int64_t c = 0;
+    for (; c + 4 <= nc; c += 4) {
+      __m128 v[4];
+      corners(base + c * plane, plane, top, bottom, v);
+      _mm_storeu_ps(row + c, _mm_add_ps(_mm_loadu_ps(row + c), _mm_mul_ps(a, interpolate(w, v))));
+    }
+    return c;
+  }
+
+  // The backward of forward over the same channels, returning their count: alpha * g[c] scattered
+  // into the gradient planes (gbase), and in sums the channel sums of g * sample (kSum only: for
+  // d/d alpha), of alpha * g * d(sample)/d(pixel x) and of alpha * g * d(sample)/d(pixel y).
+  template <bool kSum>
+  static int64_t backward(const Bilinear<float>& s, const float* base, float* gbase, int64_t plane, int64_t nc,
+                          float alpha, const float* g, float sums[3]) {
+    const int64_t top = s.offset[0], bottom = s.offset[2];
+    __m128 w[4];
+    weights(s, w);
+    const __m128 a = _mm_set1_ps(alpha), wy = _mm_set1_ps(s.wy), wx = _mm_set1_ps(s.wx);
+    const __m128 wy0 = _mm_set1_ps(1.0f - s.wy), wx0 = _mm_set1_ps(1.0f - s.wx);
+    __m128 g_alpha = _mm_setzero_ps(), g_x = _mm_setzero_ps(), g_y = _mm_setzero_ps();
+    int64_t c = 0;
+    for (; c + 4 <= nc; c += 4) {
+      __m128 v[4];
+      corners(base + c * plane, plane, top, bottom, v);
+      const __m128 gc = _mm_loadu_ps(g + c);
+      if (kSum) g_alpha = _mm_add_ps(g_alpha, _mm_mul_ps(gc, interpolate(w, v)));
+      const __m128 dx = _mm_add_ps(_mm_mul_ps(_mm_sub_ps(v[1], v[0]), wy0), _mm_mul_ps(_mm_sub_ps(v[3], v[2]), wy));
+      const __m128 dy = _mm_add_ps(_mm_mul_ps(_mm_sub_ps(v[2], v[0]), wx0), _mm_mul_ps(_mm_sub_ps(v[3], v[1]), wx));
+      const __m128 gs = _mm_mul_ps(a, gc);
+      g_x = _mm_add_ps(g_x, _mm_mul_ps(gs, dx));
+      g_y = _mm_add_ps(g_y, _mm_mul_ps(gs, dy));
+      const __m128 u0 = _mm_mul_ps(w[0], gs), u1 = _mm_mul_ps(w[1], gs);
+      const __m128 u2 = _mm_mul_ps(w[2], gs), u3 = _mm_mul_ps(w[3], gs);
+      float* q0 = gbase + c * plane;
+      float* q1 = q0 + plane;
+      float* q2 = q1 + plane;
+      float* q3 = q2 + plane;
+      store_pairs(q0 + top, q1 + top, _mm_add_ps(pairs(q0 + top, q1 + top), _mm_unpacklo_ps(u0, u1)));
+      store_pairs(q2 + top, q3 + top, _mm_add_ps(pairs(q2 + top, q3 + top), _mm_unpackhi_ps(u0, u1)));
+      store_pairs(q0 + bottom, q1 + bottom, _mm_add_ps(pairs(q0 + bottom, q1 + bottom), _mm_unpacklo_ps(u2, u3)));
+      store_pairs(q2 + bottom, q3 + bottom, _mm_add_ps(pairs(q2 + bottom, q3 + bottom), _mm_unpackhi_ps(u2, u3)));
+    }
+    sums[0] = sum(g_alpha);
+    sums[1] = sum(g_x);
+    sums[2] = sum(g_y);
+    return c;
+  }
+};
+#else
+#define LIVIP3D_MC_QUAD 0
+#endif
+
 // Forward, in parallel over (channel block, b). A task walks the valid pairs camera by camera, so
 // that it reads only one camera's planes of its channel block at a time (a few MB: the pages stay in
 // the TLB), and adds the entries of each (query, channel) in camera-major, level-minor order, the
@@ -249,6 +355,7 @@ void forward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feat
   const int64_t fb = std::getenv("MC_FB") ? std::atoi(std::getenv("MC_FB")) : 16;
   const int64_t blocks = (C + fb - 1) / fb;
   const int ahead = pf_ahead();
+  const bool vector = std::getenv("MC_NOVEC") == nullptr;
   const int64_t sub = std::getenv("MC_SUB") ? std::atoi(std::getenv("MC_SUB")) : fb;
   parallel_tasks(blocks * p.batch, [&](int64_t task) {
     {
@@ -270,7 +377,13 @@ void forward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feat
               const acc_t alpha = table.weights[bq * E + cam * L + l];
               if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
                 const int64_t top = bil.offset[0], bottom = bil.offset[2];
-                for (int64_t c = 0; c < ns; ++c) {
+                int64_t c = 0;
+#if LIVIP3D_MC_QUAD
+                if constexpr (std::is_same_v<scalar_t, float> && std::is_same_v<acc_t, float>) {
+                  if (vector) c = Quad::forward(bil, base, plane, ns, alpha, row);
+                }
+#endif
+                for (; c < ns; ++c) {
                   const scalar_t* pl = base + c * plane;
                   const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
                                       static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
@@ -364,6 +477,7 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
   const scalar_t* go = upstream.const_data_ptr<scalar_t>();
   const int64_t tasks = blocks * p.batch * p.cams;
   const int ahead = pf_ahead();
+  const bool vector = std::getenv("MC_NOVEC") == nullptr;
   const bool fake_f = std::getenv("MC_FAKEF") != nullptr, fake_g = std::getenv("MC_FAKEG") != nullptr;
   parallel_tasks(tasks, [&](int64_t task) {
     acc_t g[kChannelBlock];
@@ -399,7 +513,19 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
           acc_t g_alpha = acc_t(0), g_x = acc_t(0), g_y = acc_t(0);
           if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
             const int64_t top = bil.offset[0], bottom = bil.offset[2];
-            for (int64_t c = 0; c < nc; ++c) {
+            int64_t c = 0;
+#if LIVIP3D_MC_QUAD
+            if constexpr (std::is_same_v<scalar_t, float> && std::is_same_v<acc_t, float>) {
+              if (vector) {
+                float sums[3];
+                c = Quad::backward<!kGather>(bil, base, gbase, plane, nc, alpha, g, sums);
+                g_alpha = sums[0];
+                g_x = sums[1];
+                g_y = sums[2];
+              }
+            }
+#endif
+            for (; c < nc; ++c) {
               const scalar_t* pl = base + c * plane;
               const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
                                   static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
