@@ -5,6 +5,7 @@ argument checks in real and fake mode, a randomized sweep of tiny shapes, and CU
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -109,6 +110,62 @@ def test_backward_is_deterministic(np_rng):
         torch.set_num_threads(threads)
     for x, y in zip(a, b):
         assert torch.equal(x, y)
+
+
+def _paper_like_problem(np_rng, channels, queries=300, sizes=((58, 100), (29, 50), (15, 25), (8, 13))):
+    """Six nuScenes-like cameras, float32, most queries seen by one camera: most taps have all four
+    corners inside, the case the CPU kernel samples four channels at a time."""
+    lidar2img = nuscenes_rig(1).float()
+    ref = torch.from_numpy(np_rng.random((1, queries, 3))).float()
+    ref[..., 2] = 0.35 + 0.35 * ref[..., 2]
+    logits = torch.from_numpy(np_rng.normal(size=(1, queries, 6 * len(sizes)))).float()
+    feats = [torch.from_numpy(np_rng.normal(size=(1, 6, channels, h, w))).float() for h, w in sizes]
+    grad_out = torch.from_numpy(np_rng.normal(size=(1, queries, channels))).float()
+    return feats, ref, lidar2img, logits, grad_out
+
+
+def test_channels_are_independent_bitwise(np_rng):
+    """The output and the feature gradients of each channel are those of that channel sampled alone:
+    the CPU kernel's four-channel path and its one-channel tail do the same arithmetic (C = 7: one
+    group of four, then three single channels)."""
+    feats, ref, lidar2img, logits, grad_out = _paper_like_problem(np_rng, channels=7)
+    args = (ref, lidar2img, logits, NUSCENES_RANGE, (900, 1600), "softmax")
+    out, mask, grads = forward_backward(ops.multi_camera_sample, feats, *args, grad_out)
+    assert mask.any(-1).float().mean() > 0.9
+    for c in range(7):
+        one = [f[:, :, c:c + 1] for f in feats]
+        out_c, mask_c, grads_c = forward_backward(ops.multi_camera_sample, one, *args, grad_out[..., c:c + 1])
+        assert torch.equal(mask_c, mask)
+        assert torch.equal(out_c, out[..., c:c + 1]), f"channel {c}"
+        for level, (g, g_c) in enumerate(zip(grads[:-2], grads_c[:-2])):
+            assert torch.equal(g_c, g[:, :, c:c + 1]), f"channel {c}, level {level}"
+
+
+def test_large_gradients_reuse_their_memory(np_rng):
+    """Feature gradients of >= 8 MB come from a pool of mappings on Linux: a backward after the
+    previous gradients were overwritten (NaN) and freed gets exactly the same, correct gradients
+    from the recycled memory, and one while they are still alive gets them too."""
+    feats, ref, lidar2img, logits, grad_out = _paper_like_problem(
+        np_rng, channels=64, sizes=((116, 200), (58, 100), (29, 50)))
+    assert sum(f.numel() for f in feats) * 4 >= 8 << 20
+    args = (feats, ref, lidar2img, logits, NUSCENES_RANGE, (900, 1600), "softmax", grad_out)
+    _, _, expected = forward_backward(reference, *args)
+    _, _, first = forward_backward(ops.multi_camera_sample, *args)
+    assert_grads_close(first, expected, GRAD_TOL[torch.float32])
+    kept = [g.clone() for g in first]
+    pointer = first[0].data_ptr()
+    for g in first:
+        g.fill_(math.nan)
+    del first, g
+    _, _, second = forward_backward(ops.multi_camera_sample, *args)
+    if sys.platform.startswith("linux"):
+        assert second[0].data_ptr() == pointer  # the poisoned memory was reused
+    for a, b in zip(second, kept):
+        assert torch.equal(a, b)
+    _, _, third = forward_backward(ops.multi_camera_sample, *args)  # second still alive
+    assert third[0].data_ptr() != second[0].data_ptr()
+    for a, b in zip(third, kept):
+        assert torch.equal(a, b)
 
 
 def test_mixed_input_dtypes_compute_in_float64(np_rng):

@@ -1,27 +1,37 @@
 // multi_camera_sample and multi_camera_gather on the CPU.
 // First, per (b, q) in parallel: the projection into every camera, the mask and the entry weights
-// (no feature reads). Forward: in parallel over (channel block, b), camera by camera, every valid
-// (query, camera) pair samples its levels and adds alpha * sample in opmath; the invalid cameras
-// are never sampled and no per-camera sample tensor exists (the gather writes its samples out).
-// Backward, deterministic whatever the thread count:
-//   1. the per-query table again;
-//   2. per (channel block, b, camera), in parallel: walk the queries in order, scattering
+// (no feature reads); then, serially, the valid (query, camera) pairs listed per (b, camera) in
+// query order with their bilinear taps in every level. Forward: in parallel over (channel block,
+// b, query range), camera by camera and level by level, every valid pair samples the level and
+// adds alpha * sample in opmath; the invalid cameras are never sampled and no per-camera sample
+// tensor exists (the gather writes its samples out). Backward, deterministic whatever the thread
+// count:
+//   1. the table again;
+//   2. per (channel block, b, camera), in parallel: walk the camera's pairs in order, scattering
 //      alpha * grad_out into that block of every level's gradient and summing, over the block's
 //      channels, d(loss)/d(alpha) and d(loss)/d(pixel) of each valid entry into a partial; a task
 //      owns its gradient planes, so no atomics and a fixed summation order;
 //   3. per (b, q): reduce the partials over channel blocks in block order, then the logit and the
 //      reference-point gradients through the weights and the projection.
+// The threads pull tasks one at a time (parallel_tasks), the float taps with all four corners
+// inside are sampled four channels at a time (Quad), and the feature gradients come from a pool of
+// mappings (zero_level_grads).
+//
+// What bounds it (2-core VM, paper shapes): the taps' cache lines. A tap reads two lines per row
+// pair in each channel plane (the planes lie H * W elements apart), ~0.9 M distinct feature lines
+// per call, and the backward as many gradient lines; a line from memory takes ~180 ns there.
+// Software prefetching of the next pair's lines was tried and made both passes slower (7-30 %):
+// the out-of-order core already keeps its line fill buffers busy with the independent channels.
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
-#include <chrono>
-#include <cstdio>
 #include <deque>
 #include <memory>
 #include <mutex>
@@ -44,9 +54,17 @@ namespace {
 using camera::Bilinear;
 using camera::Projection;
 
-// Channels per backward task: fixed (not derived from the thread count) so that the reduction
-// order, and thus the result, is the same on every machine.
-constexpr int64_t kChannelBlock = 16;
+// Channels per task, fixed (not derived from the thread count) so that the backward's reduction
+// order, and thus every result, is the same on every machine. Wider blocks spread the per-tap
+// work (the tap, the weight, the partials) over more channels; the backward's stays narrower
+// because its task's planes (features and gradients) should stay in the 2 MB L2 (measured on the
+// 2-core VM, single-threaded: forward 64 ~12 % faster than 16; backward 32 ~13 % faster than 16,
+// 128 slower again).
+constexpr int64_t kForwardBlock = 64;
+constexpr int64_t kBackwardBlock = 32;
+// The forward splits the queries into ranges until it has about this many tasks, so that two
+// threads pulling tasks end together.
+constexpr int64_t kForwardTasks = 16;
 
 // The small inputs in the computation dtype, contiguous, with the sizes. logits is undefined for
 // multi_camera_gather (no weights).
@@ -98,10 +116,6 @@ struct Problem {
 template <typename Fn>
 void parallel_tasks(int64_t tasks, const Fn& fn) {
   if (tasks <= 0) return;
-  if (std::getenv("MC_STATIC")) {
-    at::parallel_for(0, tasks, 1, [&](int64_t b, int64_t e) { for (int64_t t = b; t < e; ++t) fn(t); });
-    return;
-  }
   std::atomic<int64_t> next{0};
   const int64_t workers = std::min<int64_t>(at::get_num_threads(), tasks);
   at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
@@ -137,7 +151,7 @@ struct QueryState {
 // Everything about the queries that no feature value enters, computed once per call: the projection
 // and validity of every (query, camera), the entry weights of every query, and the valid pairs
 // grouped by (b, camera) in query order, each with its bilinear tap in every level. The kernels walk
-// these pair lists, so they never look at an invalid pair and can see the next pair's taps ahead.
+// these pair lists and never look at an invalid pair.
 template <typename acc_t>
 struct QueryTable {
   std::vector<Projection<acc_t>> proj;  // (B * Nq, Ncam)
@@ -176,61 +190,24 @@ struct QueryTable {
         }
       }
     }
-    const int64_t pairs = pair_start.back();
-    taps.resize(pairs * L);
+    taps.resize(pairs() * L);
     for (int64_t bc = 0; bc < p.batch * cams; ++bc) {
       const int64_t cam = bc % cams;
       for (int64_t k = pair_start[bc]; k < pair_start[bc + 1]; ++k) {
         const Projection<acc_t>& pr = proj[pair_query[k] * cams + cam];
-        for (int64_t l = 0; l < L; ++l) taps[k * L + l] = camera::bilinear_zeros(pr.gx, pr.gy, p.heights[l], p.widths[l]);
+        for (int64_t l = 0; l < L; ++l) {
+          taps[k * L + l] = camera::bilinear_zeros(pr.gx, pr.gy, p.heights[l], p.widths[l]);
+        }
       }
     }
   }
   int64_t pairs() const { return pair_start.back(); }
+  // The first pair of (b, cam) = bc whose query is b * Nq + q or later.
+  int64_t first_pair(int64_t bc, int64_t bq) const {
+    return std::lower_bound(pair_query.begin() + pair_start[bc], pair_query.begin() + pair_start[bc + 1], bq) -
+           pair_query.begin();
+  }
 };
-
-// Pairs ahead of the one being sampled whose feature lines are prefetched. A tap reads one or two
-// cache lines per row in each of the channel planes, which lie H * W elements apart: no hardware
-// prefetcher follows that, and a line from memory takes ~190 ns on the 2-core VM this was tuned on,
-// against ~10 ns per line when prefetched (the samples of a pair then overlap the next pair's loads).
-int pf_ahead() {
-  const int v = std::getenv("MC_PF_AHEAD") ? std::atoi(std::getenv("MC_PF_AHEAD")) : 0;
-  return v;
-}
-int pf_loc() {
-  static const int v = std::getenv("MC_PF_LOC") ? std::atoi(std::getenv("MC_PF_LOC")) : 1;
-  return v;
-}
-template <int kRw>
-inline void pf(const void* a) {
-  switch (pf_loc()) {
-    case 0: __builtin_prefetch(a, kRw, 0); break;
-    case 1: __builtin_prefetch(a, kRw, 1); break;
-    case 2: __builtin_prefetch(a, kRw, 2); break;
-    default: __builtin_prefetch(a, kRw, 3); break;
-  }
-}
-
-// Prefetches the corner lines of one tap in nc channel planes starting at base (kRw = 1: for writing).
-template <int kRw, typename T, typename acc_t>
-inline void prefetch_tap(const Bilinear<acc_t>& bil, const T* base, int64_t plane, int64_t nc) {
-  if (bil.inside[0] && bil.inside[3]) {
-    const int64_t top = bil.offset[0], bottom = bil.offset[2];
-    for (int64_t c = 0; c < nc; ++c) {
-      const T* pl = base + c * plane;
-      pf<kRw>(pl + top);
-      pf<kRw>(pl + top + 1);
-      pf<kRw>(pl + bottom);
-      pf<kRw>(pl + bottom + 1);
-    }
-    return;
-  }
-  for (int64_t c = 0; c < nc; ++c) {
-    for (int k = 0; k < 4; ++k) {
-      if (bil.inside[k]) pf<kRw>(base + c * plane + bil.offset[k]);
-    }
-  }
-}
 
 #if defined(__SSE2__)
 #define LIVIP3D_MC_QUAD 1
@@ -337,65 +314,60 @@ struct Quad {
 #define LIVIP3D_MC_QUAD 0
 #endif
 
-// Forward, in parallel over (channel block, b). A task walks the valid pairs camera by camera, so
-// that it reads only one camera's planes of its channel block at a time (a few MB: the pages stay in
-// the TLB), and adds the entries of each (query, channel) in camera-major, level-minor order, the
-// reference's order.
+// Forward, in parallel over (channel block, b, query range): a task owns its block of its queries'
+// output rows. It walks the valid pairs camera by camera and, within a camera, level by level, so
+// that it reads one level of one camera's planes of its block at a time, and adds the entries of
+// each (query, channel) in camera-major, level-minor order, the reference's order.
 template <typename scalar_t, typename acc_t>
 void forward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats, at::Tensor& out,
                     at::Tensor& mask) {
   const int64_t C = p.channels, E = p.entries(), L = p.levels;
   const QueryTable<acc_t> table(p);
   std::copy(table.valid.begin(), table.valid.end(), mask.mutable_data_ptr<bool>());
-  at::Tensor sums = std::is_same_v<scalar_t, acc_t> ? out.zero_()
-                                                    : at::zeros(out.sizes(), out.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
+  at::Tensor sums = std::is_same_v<scalar_t, acc_t>
+                        ? out.zero_()
+                        : at::zeros(out.sizes(), out.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
   acc_t* acc = sums.mutable_data_ptr<acc_t>();
   std::vector<const scalar_t*> level_data;
   for (const at::Tensor& f : feats) level_data.push_back(f.const_data_ptr<scalar_t>());
-  const int64_t fb = std::getenv("MC_FB") ? std::atoi(std::getenv("MC_FB")) : 16;
-  const int64_t blocks = (C + fb - 1) / fb;
-  const int ahead = pf_ahead();
-  const bool vector = std::getenv("MC_NOVEC") == nullptr;
-  const int64_t sub = std::getenv("MC_SUB") ? std::atoi(std::getenv("MC_SUB")) : fb;
-  parallel_tasks(blocks * p.batch, [&](int64_t task) {
-    {
-      const int64_t block = task / p.batch, b = task % p.batch;
-      const int64_t c0 = block * fb, nc = std::min(fb, C - c0);
-      for (int64_t cam = 0; cam < p.cams; ++cam) {
-        const int64_t bc = b * p.cams + cam;
-        const int64_t first = table.pair_start[bc], last = table.pair_start[bc + 1];
-        for (int64_t l = 0; l < L; ++l) {
-          const int64_t plane = p.heights[l] * p.widths[l];
-          for (int64_t s0 = 0; s0 < nc; s0 += sub) {
-            const int64_t ns = std::min(sub, nc - s0);
-            const scalar_t* base = level_data[l] + (std::getenv("MC_FAKEF") ? 0 : (bc * C + c0 + s0) * plane);
-            for (int64_t k = first; k < last; ++k) {
-              const int64_t bq = table.pair_query[k];
-              acc_t* row = acc + bq * C + c0 + s0;
-              if (ahead > 0 && k + ahead < last) prefetch_tap<0>(table.taps[(k + ahead) * L + l], base, plane, ns);
-              const Bilinear<acc_t> bil = table.taps[k * L + l];  // a copy: the stores below cannot alias it
-              const acc_t alpha = table.weights[bq * E + cam * L + l];
-              if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
-                const int64_t top = bil.offset[0], bottom = bil.offset[2];
-                int64_t c = 0;
+  const int64_t blocks = (C + kForwardBlock - 1) / kForwardBlock;
+  const int64_t ranges =
+      std::max<int64_t>(1, std::min(p.queries, (kForwardTasks + blocks * p.batch - 1) / (blocks * p.batch)));
+  parallel_tasks(blocks * p.batch * ranges, [&](int64_t task) {
+    const int64_t block = task / (p.batch * ranges), b = task / ranges % p.batch, range = task % ranges;
+    const int64_t c0 = block * kForwardBlock, nc = std::min(kForwardBlock, C - c0);
+    const int64_t q_begin = b * p.queries + range * p.queries / ranges;
+    const int64_t q_end = b * p.queries + (range + 1) * p.queries / ranges;
+    for (int64_t cam = 0; cam < p.cams; ++cam) {
+      const int64_t bc = b * p.cams + cam;
+      const int64_t first = table.first_pair(bc, q_begin), last = table.first_pair(bc, q_end);
+      for (int64_t l = 0; l < L; ++l) {
+        const int64_t plane = p.heights[l] * p.widths[l];
+        const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
+        for (int64_t k = first; k < last; ++k) {
+          const int64_t bq = table.pair_query[k];
+          acc_t* row = acc + bq * C + c0;
+          const Bilinear<acc_t> bil = table.taps[k * L + l];  // a copy: the stores below cannot alias it
+          const acc_t alpha = table.weights[bq * E + cam * L + l];
+          if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
+            const int64_t top = bil.offset[0], bottom = bil.offset[2];
+            int64_t c = 0;
 #if LIVIP3D_MC_QUAD
-                if constexpr (std::is_same_v<scalar_t, float> && std::is_same_v<acc_t, float>) {
-                  if (vector) c = Quad::forward(bil, base, plane, ns, alpha, row);
-                }
+            if constexpr (std::is_same_v<scalar_t, float> && std::is_same_v<acc_t, float>) {
+              c = Quad::forward(bil, base, plane, nc, alpha, row);
+            }
 #endif
-                for (; c < ns; ++c) {
-                  const scalar_t* pl = base + c * plane;
-                  const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
-                                      static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
-                  row[c] += alpha * camera::interpolate(bil, v);
-                }
-              } else {
-                for (int64_t c = 0; c < ns; ++c) {
-                  acc_t v[4];
-                  camera::corner_values(bil, base + c * plane, v);
-                  row[c] += alpha * camera::interpolate(bil, v);
-                }
-              }
+            for (; c < nc; ++c) {
+              const scalar_t* pl = base + c * plane;
+              const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
+                                  static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
+              row[c] += alpha * camera::interpolate(bil, v);
+            }
+          } else {
+            for (int64_t c = 0; c < nc; ++c) {
+              acc_t v[4];
+              camera::corner_values(bil, base + c * plane, v);
+              row[c] += alpha * camera::interpolate(bil, v);
             }
           }
         }
@@ -405,8 +377,8 @@ void forward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feat
   if (!std::is_same_v<scalar_t, acc_t>) out.copy_(sums);
 }
 
-// multi_camera_gather's forward, in parallel over (channel block, b) like forward_kernel: every
-// valid entry's sample, zeros for the invalid cameras.
+// multi_camera_gather's forward, in parallel over (channel block, b): every valid entry's sample,
+// zeros for the invalid cameras.
 template <typename scalar_t, typename acc_t>
 void gather_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats, at::Tensor& sampled,
                    at::Tensor& mask) {
@@ -416,35 +388,29 @@ void gather_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats
   scalar_t* out = sampled.mutable_data_ptr<scalar_t>();
   std::vector<const scalar_t*> level_data;
   for (const at::Tensor& f : feats) level_data.push_back(f.const_data_ptr<scalar_t>());
-  const int64_t blocks = (C + kChannelBlock - 1) / kChannelBlock;
-  const int ahead = pf_ahead();
-  at::parallel_for(0, blocks * p.batch, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t task = begin; task < end; ++task) {
-      const int64_t block = task / p.batch, b = task % p.batch;
-      const int64_t c0 = block * kChannelBlock, nc = std::min(kChannelBlock, C - c0);
-      for (int64_t q = 0; q < p.queries; ++q) {
-        const int64_t bq = b * p.queries + q;
-        for (int64_t cam = 0; cam < p.cams; ++cam) {
-          if (table.valid[bq * p.cams + cam]) continue;
-          scalar_t* row = out + (bq * p.cams + cam) * L * C + c0;
-          for (int64_t l = 0; l < L; ++l) std::fill(row + l * C, row + l * C + nc, scalar_t(0));
-        }
-      }
+  const int64_t blocks = (C + kBackwardBlock - 1) / kBackwardBlock;
+  parallel_tasks(blocks * p.batch, [&](int64_t task) {
+    const int64_t block = task / p.batch, b = task % p.batch;
+    const int64_t c0 = block * kBackwardBlock, nc = std::min(kBackwardBlock, C - c0);
+    for (int64_t bq = b * p.queries; bq < (b + 1) * p.queries; ++bq) {
       for (int64_t cam = 0; cam < p.cams; ++cam) {
-        const int64_t bc = b * p.cams + cam;
-        const int64_t first = table.pair_start[bc], last = table.pair_start[bc + 1];
-        for (int64_t k = first; k < last; ++k) {
-          scalar_t* row = out + (table.pair_query[k] * p.cams + cam) * L * C + c0;
-          for (int64_t l = 0; l < L; ++l) {
-            const int64_t plane = p.heights[l] * p.widths[l];
-            const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
-            if (ahead > 0 && k + ahead < last) prefetch_tap<0>(table.taps[(k + ahead) * L + l], base, plane, nc);
-            const Bilinear<acc_t> bil = table.taps[k * L + l];  // a copy: the stores below cannot alias it
-            for (int64_t c = 0; c < nc; ++c) {
-              acc_t v[4];
-              camera::corner_values(bil, base + c * plane, v);
-              row[l * C + c] = static_cast<scalar_t>(camera::interpolate(bil, v));
-            }
+        if (table.valid[bq * p.cams + cam]) continue;
+        scalar_t* row = out + (bq * p.cams + cam) * L * C + c0;
+        for (int64_t l = 0; l < L; ++l) std::fill(row + l * C, row + l * C + nc, scalar_t(0));
+      }
+    }
+    for (int64_t cam = 0; cam < p.cams; ++cam) {
+      const int64_t bc = b * p.cams + cam;
+      for (int64_t k = table.pair_start[bc]; k < table.pair_start[bc + 1]; ++k) {
+        scalar_t* row = out + (table.pair_query[k] * p.cams + cam) * L * C + c0;
+        for (int64_t l = 0; l < L; ++l) {
+          const int64_t plane = p.heights[l] * p.widths[l];
+          const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
+          const Bilinear<acc_t> bil = table.taps[k * L + l];
+          for (int64_t c = 0; c < nc; ++c) {
+            acc_t v[4];
+            camera::corner_values(bil, base + c * plane, v);
+            row[l * C + c] = static_cast<scalar_t>(camera::interpolate(bil, v));
           }
         }
       }
@@ -465,7 +431,7 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
 
   // 2. Feature gradients and per-block partials (d/d alpha, d/d pixel x, d/d pixel y) of every
   // (pair, level): each is written once, by the task of its block.
-  const int64_t blocks = (C + kChannelBlock - 1) / kChannelBlock;
+  const int64_t blocks = (C + kBackwardBlock - 1) / kBackwardBlock;
   std::vector<acc_t> partial_v(blocks * pairs * L * 3);
   acc_t* partial = partial_v.data();
   std::vector<const scalar_t*> level_data;
@@ -475,92 +441,77 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
     grad_data.push_back(grad_levels[l].mutable_data_ptr<acc_t>());
   }
   const scalar_t* go = upstream.const_data_ptr<scalar_t>();
-  const int64_t tasks = blocks * p.batch * p.cams;
-  const int ahead = pf_ahead();
-  const bool vector = std::getenv("MC_NOVEC") == nullptr;
-  const bool fake_f = std::getenv("MC_FAKEF") != nullptr, fake_g = std::getenv("MC_FAKEG") != nullptr;
-  parallel_tasks(tasks, [&](int64_t task) {
-    acc_t g[kChannelBlock];
-    {
-      // Block-major order: a thread's contiguous range of tasks spans every camera, so the
-      // threads share the (unevenly) visible cameras evenly.
-      const int64_t block = task / (p.batch * p.cams), bc = task % (p.batch * p.cams);
-      const int64_t cam = bc % p.cams;
-      const int64_t c0 = block * kChannelBlock, nc = std::min(kChannelBlock, C - c0);
-      const int64_t first = table.pair_start[bc], last = table.pair_start[bc + 1];
-
-      for (int64_t k = first; k < last; ++k) {
-        const int64_t bq = table.pair_query[k];
-        if (!kGather) {
-          for (int64_t c = 0; c < nc; ++c) g[c] = static_cast<acc_t>(go[bq * C + c0 + c]);
+  parallel_tasks(blocks * p.batch * p.cams, [&](int64_t task) {
+    // Block-major order: the tasks taken one after the other span every camera, so the threads
+    // share the (unevenly) visible cameras evenly.
+    const int64_t block = task / (p.batch * p.cams), bc = task % (p.batch * p.cams);
+    const int64_t cam = bc % p.cams;
+    const int64_t c0 = block * kBackwardBlock, nc = std::min(kBackwardBlock, C - c0);
+    acc_t g[kBackwardBlock];
+    for (int64_t k = table.pair_start[bc]; k < table.pair_start[bc + 1]; ++k) {
+      const int64_t bq = table.pair_query[k];
+      if (!kGather) {
+        for (int64_t c = 0; c < nc; ++c) g[c] = static_cast<acc_t>(go[bq * C + c0 + c]);
+      }
+      for (int64_t l = 0; l < L; ++l) {
+        const int64_t plane = p.heights[l] * p.widths[l];
+        const int64_t e = cam * L + l;
+        const scalar_t* base = level_data[l] + (bc * C + c0) * plane;
+        acc_t* gbase = grad_data[l] + (bc * C + c0) * plane;
+        const Bilinear<acc_t> bil = table.taps[k * L + l];  // a copy: the stores below cannot alias it
+        if (kGather) {
+          const scalar_t* row = go + (bq * E + e) * C + c0;
+          for (int64_t c = 0; c < nc; ++c) g[c] = static_cast<acc_t>(row[c]);
         }
-        for (int64_t l = 0; l < L; ++l) {
-          const int64_t plane = p.heights[l] * p.widths[l];
-          const int64_t e = cam * L + l;
-          const scalar_t* base = level_data[l] + (fake_f ? 0 : (bc * C + c0) * plane);
-          acc_t* gbase = grad_data[l] + (fake_g ? 0 : (bc * C + c0) * plane);
-          if (ahead > 0 && k + ahead < last) {
-            const Bilinear<acc_t>& next = table.taps[(k + ahead) * L + l];
-            prefetch_tap<0>(next, base, plane, nc);
-            prefetch_tap<1>(next, gbase, plane, nc);
-          }
-          const Bilinear<acc_t> bil = table.taps[k * L + l];  // a copy: the stores below cannot alias it
-          if (kGather) {
-            const scalar_t* row = go + (bq * E + e) * C + c0;
-            for (int64_t c = 0; c < nc; ++c) g[c] = static_cast<acc_t>(row[c]);
-          }
-          const acc_t alpha = kGather ? acc_t(1) : table.weights[bq * E + e];
-          acc_t g_alpha = acc_t(0), g_x = acc_t(0), g_y = acc_t(0);
-          if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
-            const int64_t top = bil.offset[0], bottom = bil.offset[2];
-            int64_t c = 0;
+        const acc_t alpha = kGather ? acc_t(1) : table.weights[bq * E + e];
+        acc_t g_alpha = acc_t(0), g_x = acc_t(0), g_y = acc_t(0);
+        if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
+          const int64_t top = bil.offset[0], bottom = bil.offset[2];
+          int64_t c = 0;
 #if LIVIP3D_MC_QUAD
-            if constexpr (std::is_same_v<scalar_t, float> && std::is_same_v<acc_t, float>) {
-              if (vector) {
-                float sums[3];
-                c = Quad::backward<!kGather>(bil, base, gbase, plane, nc, alpha, g, sums);
-                g_alpha = sums[0];
-                g_x = sums[1];
-                g_y = sums[2];
-              }
-            }
+          if constexpr (std::is_same_v<scalar_t, float> && std::is_same_v<acc_t, float>) {
+            float sums[3];
+            c = Quad::backward<!kGather>(bil, base, gbase, plane, nc, alpha, g, sums);
+            g_alpha = sums[0];
+            g_x = sums[1];
+            g_y = sums[2];
+          }
 #endif
-            for (; c < nc; ++c) {
-              const scalar_t* pl = base + c * plane;
-              const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
-                                  static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
-              acc_t dx, dy;
-              if (!kGather) g_alpha += g[c] * camera::interpolate(bil, v);
-              camera::interpolate_pixel_grad(bil, v, &dx, &dy);
-              const acc_t gs = alpha * g[c];
-              g_x += gs * dx;
-              g_y += gs * dy;
-              acc_t* gp = gbase + c * plane;
-              gp[top] += bil.weight[0] * gs;
-              gp[top + 1] += bil.weight[1] * gs;
-              gp[bottom] += bil.weight[2] * gs;
-              gp[bottom + 1] += bil.weight[3] * gs;
-            }
-          } else {
-            for (int64_t c = 0; c < nc; ++c) {
-              acc_t v[4], dx, dy;
-              camera::corner_values(bil, base + c * plane, v);
-              if (!kGather) g_alpha += g[c] * camera::interpolate(bil, v);
-              camera::interpolate_pixel_grad(bil, v, &dx, &dy);
-              const acc_t gs = alpha * g[c];
-              g_x += gs * dx;
-              g_y += gs * dy;
-              acc_t* gp = gbase + c * plane;
-              for (int j = 0; j < 4; ++j) {
-                if (bil.inside[j]) gp[bil.offset[j]] += bil.weight[j] * gs;
-              }
+          for (; c < nc; ++c) {
+            const scalar_t* pl = base + c * plane;
+            const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
+                                static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
+            acc_t dx, dy;
+            if (!kGather) g_alpha += g[c] * camera::interpolate(bil, v);
+            camera::interpolate_pixel_grad(bil, v, &dx, &dy);
+            const acc_t gs = alpha * g[c];
+            g_x += gs * dx;
+            g_y += gs * dy;
+            acc_t* gp = gbase + c * plane;
+            gp[top] += bil.weight[0] * gs;
+            gp[top + 1] += bil.weight[1] * gs;
+            gp[bottom] += bil.weight[2] * gs;
+            gp[bottom + 1] += bil.weight[3] * gs;
+          }
+        } else {
+          for (int64_t c = 0; c < nc; ++c) {
+            acc_t v[4], dx, dy;
+            camera::corner_values(bil, base + c * plane, v);
+            if (!kGather) g_alpha += g[c] * camera::interpolate(bil, v);
+            camera::interpolate_pixel_grad(bil, v, &dx, &dy);
+            const acc_t gs = alpha * g[c];
+            g_x += gs * dx;
+            g_y += gs * dy;
+            acc_t* gp = gbase + c * plane;
+            for (int j = 0; j < 4; ++j) {
+              if (bil.inside[j]) gp[bil.offset[j]] += bil.weight[j] * gs;
             }
           }
-          acc_t* part = partial + ((block * pairs + k) * L + l) * 3;
-          part[0] = g_alpha;
-          part[1] = g_x * bil.scale_x;
-          part[2] = g_y * bil.scale_y;
         }
+        acc_t* part = partial + ((block * pairs + k) * L + l) * 3;
+        part[0] = g_alpha;
+        part[1] = g_x * bil.scale_x;
+        part[2] = g_y * bil.scale_y;
       }
     }
   });
@@ -606,12 +557,12 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
 }
 
 // The feature gradients (~190 MB at paper scale) must come zeroed, and getting that many zero bytes
-// is a large part of the backward: fresh pages cost a page fault each and the kernel zeroes them as
-// slowly as a memset (~25 ms for 190 MB on the 2-core VM; ~45 ms more when the faults happen inside
-// the scatter, scattered over its random updates). So the gradients' memory is kept: all levels
-// share one mapping, which goes back to a small pool when the last of them is freed, and the next
-// backward of the same size zeroes it with non-temporal stores (~8 ms) instead of mapping new pages.
-// The pool keeps at most kPoolMappings freed mappings (the memory stays reserved meanwhile).
+// was most of the backward: fresh pages cost a page fault each, the kernel zeroes them about as fast
+// as a memset (~25 ms for 190 MB on the 2-core VM), and faulting them in from inside the scatter,
+// one random update at a time, cost ~45 ms more. So the gradients' memory is kept: all levels share
+// one mapping, which goes back to a small pool when the last of them is freed, and the next backward
+// of the same size zeroes it with streaming stores (~8 ms) instead of mapping new pages. The pool
+// keeps at most kKeep freed mappings (that memory stays reserved while they wait).
 struct Mapping {
   void* base;
   size_t length;
@@ -619,7 +570,7 @@ struct Mapping {
 
 class MappingPool {
  public:
-  static constexpr size_t kPoolMappings = 2;
+  static constexpr size_t kKeep = 2;
   static constexpr size_t kHuge = size_t(2) << 20;
 
   // Never destroyed: a gradient may be freed during static destruction.
@@ -628,9 +579,11 @@ class MappingPool {
     return *pool;
   }
 
-  // A mapping of length bytes (a multiple of kHuge), aligned to kHuge; fresh: new zero pages,
-  // else a pooled one with stale contents. base is nullptr when mmap fails.
+  // A mapping of length bytes (a multiple of kHuge) starting on a kHuge boundary. *fresh: new zero
+  // pages, else a pooled mapping with stale contents. base is nullptr where no mapping is available.
   Mapping take(size_t length, bool* fresh) {
+    *fresh = true;
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
     {
       std::lock_guard<std::mutex> lock(mutex_);
       for (auto it = free_.begin(); it != free_.end(); ++it) {
@@ -642,34 +595,41 @@ class MappingPool {
         }
       }
     }
-    *fresh = true;
     void* raw = mmap(nullptr, length + kHuge, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
     if (raw == MAP_FAILED) return {nullptr, 0};
-    // Trim to a huge-page-aligned start, so that the whole mapping can be backed by huge pages.
+    // Trimmed to start on a huge-page boundary, so that all of it can be backed by huge pages (fewer
+    // faults, and the scatter's random updates miss the TLB less).
     const uintptr_t start = (reinterpret_cast<uintptr_t>(raw) + kHuge - 1) & ~(uintptr_t(kHuge) - 1);
     const size_t head = start - reinterpret_cast<uintptr_t>(raw);
     if (head > 0) munmap(raw, head);
-    if (kHuge - head > 0) munmap(reinterpret_cast<void*>(start + length), kHuge - head);
+    munmap(reinterpret_cast<void*>(start + length), kHuge - head);
     madvise(reinterpret_cast<void*>(start), length, MADV_HUGEPAGE);  // a hint only
     return {reinterpret_cast<void*>(start), length};
+#else
+    (void)length;
+    return {nullptr, 0};
+#endif
   }
 
   void give(const Mapping& m) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
     std::lock_guard<std::mutex> lock(mutex_);
     free_.push_front(m);
-    while (free_.size() > kPoolMappings) {
+    while (free_.size() > kKeep) {
       munmap(free_.back().base, free_.back().length);
       free_.pop_back();
     }
+#else
+    (void)m;
+#endif
   }
 
  private:
   std::mutex mutex_;
-  std::deque<Mapping> free_;  // most recently freed first
+  std::deque<Mapping> free_;  // the most recently freed first
 };
 
-// Zeroes [d, d + n) with stores that bypass the caches: the backward touches only a few lines per
-// plane, and the rest need not pass through the cache on the way to memory.
+// Zeroes [d, d + n) with stores that bypass the caches (no read of the stale lines first).
 void stream_zero(char* d, size_t n) {
 #if defined(__SSE2__)
   size_t i = 0;
@@ -683,7 +643,8 @@ void stream_zero(char* d, size_t n) {
 #endif
 }
 
-// Zero gradients (in the computation dtype) of the levels, from the pool where that pays.
+// Zero gradients of the levels in the computation dtype (options): from the pool when they are
+// large, else at::zeros.
 std::vector<at::Tensor> zero_level_grads(const std::vector<at::Tensor>& feats, const at::TensorOptions& options) {
   constexpr size_t kPage = 4096;
   const size_t elem = c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
@@ -693,24 +654,25 @@ std::vector<at::Tensor> zero_level_grads(const std::vector<at::Tensor>& feats, c
     offsets.push_back(total);
     total += (static_cast<size_t>(f.numel()) * elem + kPage - 1) / kPage * kPage;
   }
-  std::vector<at::Tensor> grads;
-  const size_t length = (total + MappingPool::kHuge - 1) / MappingPool::kHuge * MappingPool::kHuge;
+  constexpr size_t kHuge = MappingPool::kHuge;
+  const size_t length = (total + kHuge - 1) / kHuge * kHuge;
   bool fresh = true;
-  const Mapping m = total >= 4 * MappingPool::kHuge ? MappingPool::get().take(length, &fresh) : Mapping{nullptr, 0};
+  const Mapping m = total >= 4 * kHuge ? MappingPool::get().take(length, &fresh) : Mapping{nullptr, 0};
+  std::vector<at::Tensor> grads;
   if (m.base == nullptr) {
     for (const at::Tensor& f : feats) grads.push_back(at::zeros(f.sizes(), options));
     return grads;
   }
   char* base = static_cast<char*>(m.base);
-  if (fresh) {
-    // Fault the zero pages in now, both threads at once, rather than one by one inside the scatter.
-    at::parallel_for(0, static_cast<int64_t>(length / kPage), 64, [&](int64_t begin, int64_t end) {
-      for (int64_t i = begin; i < end; ++i) base[i * kPage] = 0;
-    });
-  } else {
-    const int64_t chunks = static_cast<int64_t>(length / MappingPool::kHuge);
-    parallel_tasks(chunks, [&](int64_t chunk) { stream_zero(base + chunk * MappingPool::kHuge, MappingPool::kHuge); });
-  }
+  parallel_tasks(static_cast<int64_t>(length / kHuge), [&](int64_t chunk) {
+    char* d = base + chunk * kHuge;
+    if (fresh) {
+      // Fault the (zero) pages in now, both threads at once, rather than one by one in the scatter.
+      for (size_t i = 0; i < kHuge; i += kPage) d[i] = 0;
+    } else {
+      stream_zero(d, kHuge);
+    }
+  });
   const std::shared_ptr<Mapping> owner(new Mapping(m), [](Mapping* mapping) {
     MappingPool::get().give(*mapping);
     delete mapping;
@@ -773,9 +735,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
   const at::Tensor grad_out = grad_out_in.contiguous();
   const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, logits);
   const auto acc_opts = feats[0].options().dtype(compute);
-  auto t0 = std::chrono::steady_clock::now();
   std::vector<at::Tensor> grad_levels = zero_level_grads(feats, acc_opts);
-  if (std::getenv("MC_T")) std::fprintf(stderr, "zero %.2f ms\n", std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   at::Tensor grad_ref = at::empty(reference_points.sizes(), acc_opts);
   at::Tensor grad_logits = at::empty(logits.sizes(), acc_opts);
   dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
