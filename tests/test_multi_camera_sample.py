@@ -390,6 +390,13 @@ def test_empty_queries_and_batch(np_rng):
     out, mask = ops.multi_camera_sample([f[:0] for f in feats], ref[:0], lidar2img[:0], logits[:0], SMALL_RANGE,
                                         (48, 64))
     assert out.shape == (0, 5, 4) and mask.shape == (0, 5, 3)
+    # No channels: an empty output, the mask still computed, empty feature gradients.
+    no_channels = [f[:, :, :0].detach().requires_grad_() for f in feats]
+    out, mask = ops.multi_camera_sample(no_channels, ref, lidar2img, logits, SMALL_RANGE, image_size)
+    _, e_mask = reference(no_channels, ref, lidar2img, logits, SMALL_RANGE, image_size)
+    assert out.shape == (2, 5, 0) and torch.equal(mask, e_mask)
+    grads = torch.autograd.grad(out.sum(), no_channels)
+    assert [g.shape for g in grads] == [f.shape for f in no_channels]
 
 
 # ---------------------------------------------------------------------------- bad arguments

@@ -20,8 +20,8 @@
 // What bounds it (2-core VM, paper shapes): the taps' cache lines. A tap reads two lines per row
 // pair in each channel plane (the planes lie H * W elements apart), ~0.9 M distinct feature lines
 // per call, and the backward as many gradient lines; a line from memory takes ~180 ns there.
-// Software prefetching of the next pair's lines was tried and made both passes slower (7-30 %):
-// the out-of-order core already keeps its line fill buffers busy with the independent channels.
+// Software prefetching of the next pair's lines was tried and made both passes slower (7-30 %),
+// presumably because the independent channels already keep the core's line fill buffers busy.
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
@@ -55,11 +55,10 @@ using camera::Bilinear;
 using camera::Projection;
 
 // Channels per task, fixed (not derived from the thread count) so that the backward's reduction
-// order, and thus every result, is the same on every machine. Wider blocks spread the per-tap
-// work (the tap, the weight, the partials) over more channels; the backward's stays narrower
-// because its task's planes (features and gradients) should stay in the 2 MB L2 (measured on the
-// 2-core VM, single-threaded: forward 64 ~12 % faster than 16; backward 32 ~13 % faster than 16,
-// 128 slower again).
+// order, and thus every result, is the same on every machine. Wider blocks spread the per-tap work
+// (the tap, its weight, the partials) over more channels, up to a point (measured on the 2-core VM
+// at paper shapes: forward 64 ~12 % faster than 16; backward 32 ~13 % faster than 16, 64 about as
+// fast, 128 slower again).
 constexpr int64_t kForwardBlock = 64;
 constexpr int64_t kBackwardBlock = 32;
 // The forward splits the queries into ranges until it has about this many tasks, so that two
@@ -331,8 +330,8 @@ void forward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feat
   std::vector<const scalar_t*> level_data;
   for (const at::Tensor& f : feats) level_data.push_back(f.const_data_ptr<scalar_t>());
   const int64_t blocks = (C + kForwardBlock - 1) / kForwardBlock;
-  const int64_t ranges =
-      std::max<int64_t>(1, std::min(p.queries, (kForwardTasks + blocks * p.batch - 1) / (blocks * p.batch)));
+  const int64_t others = std::max<int64_t>(1, blocks * p.batch);
+  const int64_t ranges = std::max<int64_t>(1, std::min(p.queries, (kForwardTasks + others - 1) / others));
   parallel_tasks(blocks * p.batch * ranges, [&](int64_t task) {
     const int64_t block = task / (p.batch * ranges), b = task / ranges % p.batch, range = task % ranges;
     const int64_t c0 = block * kForwardBlock, nc = std::min(kForwardBlock, C - c0);
