@@ -201,7 +201,7 @@ struct QueryTable {
     }
   }
   int64_t pairs() const { return pair_start.back(); }
-  // The first pair of (b, cam) = bc whose query is b * Nq + q or later.
+  // The first pair of bc = b * Ncam + cam whose query index (b * Nq + q) is bq or more.
   int64_t first_pair(int64_t bc, int64_t bq) const {
     return std::lower_bound(pair_query.begin() + pair_start[bc], pair_query.begin() + pair_start[bc + 1], bq) -
            pair_query.begin();
@@ -212,9 +212,10 @@ struct QueryTable {
 #define LIVIP3D_MC_QUAD 1
 // The sampling arithmetic of one float tap with all four corners inside, four channels at a time
 // (SSE, every x86-64 CPU). Lane by lane it is camera::interpolate's and
-// camera::interpolate_pixel_grad's arithmetic (no contraction into fused multiply-adds), so the
-// output and the feature gradient get the scalar loops' exact values; only the sums over channels
-// of d/d alpha and d/d pixel are added in another (fixed) order. The two corners of a row are
+// camera::interpolate_pixel_grad's arithmetic, so the output and the feature gradient get the
+// scalar loops' exact values (neither is contracted into fused multiply-adds: -std=c++20 implies
+// -ffp-contract=off, and no FMA is enabled); only the sums over channels of d/d alpha and d/d pixel
+// are added in another (fixed) order. The two corners of a row are
 // adjacent: each channel's row is one 8-byte load, and four channels' rows are transposed into one
 // vector per corner.
 struct Quad {
