@@ -557,12 +557,13 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
 }
 
 // The feature gradients (~190 MB at paper scale) must come zeroed, and getting that many zero bytes
-// was most of the backward: fresh pages cost a page fault each, the kernel zeroes them about as fast
-// as a memset (~25 ms for 190 MB on the 2-core VM), and faulting them in from inside the scatter,
-// one random update at a time, cost ~45 ms more. So the gradients' memory is kept: all levels share
-// one mapping, which goes back to a small pool when the last of them is freed, and the next backward
-// of the same size zeroes it with streaming stores (~8 ms) instead of mapping new pages. The pool
-// keeps at most kKeep freed mappings (that memory stays reserved while they wait).
+// was most of the backward: fresh pages cost a page fault each and the kernel zeroes them about as
+// fast as a memset (~25-30 ms for 190 MB on the 2-core VM when faulted in up front); faulted in one
+// by one from inside the scatter's random updates, they added ~45 ms to it. So the gradients'
+// memory is kept: all levels share one mapping, which goes back to a small pool when the last of
+// them is freed, and the next backward of the same size zeroes it with streaming stores (~8 ms)
+// instead of mapping new pages. The pool keeps at most kKeep freed mappings (that memory stays
+// reserved while they wait).
 struct Mapping {
   void* base;
   size_t length;
