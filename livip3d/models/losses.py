@@ -11,20 +11,41 @@ import torch.nn.functional as F
 from ..metrics.assignment import linear_sum_assignment
 from .decoder import encode_boxes
 
-__all__ = ["assign_queries", "sigmoid_focal_loss", "trajectory_loss", "LossWeights", "frame_loss", "clip_loss"]
+__all__ = ["assign_queries", "sigmoid_focal_loss", "trajectory_loss", "LossWeights", "frame_loss", "clip_loss",
+           "metric_box_code"]
 
 #: Per-entry weights of the L1 box loss on the 10-number box code (DETR3D: velocities 0.2).
 BOX_CODE_WEIGHTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+#: Entries of the box code that are centres (cx, cy, cz), normalized to [0, 1] over the range.
+_CENTRE_ENTRIES = (0, 1, 4)
+
+
+def metric_box_code(code: torch.Tensor, pc_range: Sequence[float]) -> torch.Tensor:
+    """(..., 10) box code with its centres (cx, cy, cz) in metres instead of [0, 1] over the range:
+    the space of the L1 box loss and of the matching cost (DETR3D regresses centres in metres).
+
+    On the normalized code a 1 m centre error costs 1 / 102.4 of what a 1 m velocity error or a
+    doubled box length costs, so neither the loss nor the Hungarian matching would care where a
+    box is; in metres the centre terms dominate the box loss, as they must for detection."""
+    low = code.new_tensor(pc_range[:3])
+    extent = code.new_tensor(pc_range[3:]) - low
+    scale = torch.ones(code.shape[-1], dtype=code.dtype, device=code.device)
+    offset = torch.zeros_like(scale)
+    scale[list(_CENTRE_ENTRIES)] = extent
+    offset[list(_CENTRE_ENTRIES)] = low
+    return code * scale + offset
 
 
 def assign_queries(cls_logits: torch.Tensor, box_code: torch.Tensor, track_gt_ids: torch.Tensor,
                    gt_boxes: torch.Tensor, gt_labels: torch.Tensor, gt_track_ids: torch.Tensor,
-                   pc_range: Sequence[float], box_weight: float = 1.0) -> torch.Tensor:
+                   pc_range: Sequence[float], box_weight: float = 0.25) -> torch.Tensor:
     """The ground-truth agent of each decoder query in one frame.
 
     The first T queries are tracks: each keeps its ground-truth track id (MOTR) and gets that
     agent's row if it is annotated in this frame. The learned queries are matched one to one to the
-    remaining agents by the Hungarian method, cost = -p(gt class) + box_weight * L1(box code).
+    remaining agents by the Hungarian method, cost = -p(gt class) + box_weight * L1(box code), the
+    L1 over the box code with centres in metres (`metric_box_code`), weighted as the box loss;
+    box_weight 0.25 is DETR3D's (its box loss weight).
 
     Args:
         cls_logits: (Nq, C), box_code: (Nq, 10): the last decoder layer's outputs.
@@ -47,9 +68,10 @@ def assign_queries(cls_logits: torch.Tensor, box_code: torch.Tensor, track_gt_id
         return gt_index
     with torch.no_grad():
         probs = torch.sigmoid(cls_logits[num_tracks:].float())  # (Nl, C)
-        target = encode_boxes(gt_boxes[free].float(), pc_range)  # (F, 10)
+        target = metric_box_code(encode_boxes(gt_boxes[free].float(), pc_range), pc_range)  # (F, 10)
+        predicted = metric_box_code(box_code[num_tracks:].float(), pc_range)
         weights = target.new_tensor(BOX_CODE_WEIGHTS)
-        l1 = (torch.abs(box_code[num_tracks:].float()[:, None] - target[None]) * weights).sum(-1)
+        l1 = (torch.abs(predicted[:, None] - target[None]) * weights).sum(-1)
         cost = -probs[:, gt_labels[free]] + box_weight * l1
     rows, cols = linear_sum_assignment(cost.cpu().numpy())
     gt_index[num_tracks + torch.as_tensor(rows, device=gt_index.device)] = free[torch.as_tensor(cols, device=free.device)]
@@ -100,7 +122,8 @@ class LossWeights:
 def frame_loss(output: dict, frame, pc_range: Sequence[float], weights: LossWeights | None = None) -> dict:
     """Losses of one frame from `LiViP3D`'s output dict (with ``gt_index``) and its `Frame`.
 
-    Classification and box losses on every decoder layer (auxiliary losses), normalized by the
+    Classification and box losses on every decoder layer (auxiliary losses; the box L1 on the code
+    with centres in metres, `metric_box_code`), normalized by the
     number of matched queries; the trajectory losses on the matched queries' predicted trajectories
     relative to the predicted centre against the ground-truth future relative to the true centre.
     Returns a dict of scalar tensors: classification, box, trajectory, mode, total.
@@ -113,10 +136,11 @@ def frame_loss(output: dict, frame, pc_range: Sequence[float], weights: LossWeig
     cls_logits, box_code = output["cls_logits"], output["box_code"]  # (layers, Nq, C), (layers, Nq, 10)
     targets = torch.zeros_like(cls_logits[0])
     targets[matched.nonzero().squeeze(1), frame.labels[rows]] = 1
-    box_target = encode_boxes(frame.boxes[rows].to(box_code.dtype), pc_range)
+    box_target = metric_box_code(encode_boxes(frame.boxes[rows].to(box_code.dtype), pc_range), pc_range)
     code_weights = box_code.new_tensor(BOX_CODE_WEIGHTS)
     classification = sum(sigmoid_focal_loss(layer, targets) for layer in cls_logits) / num_matched
-    box = sum((torch.abs(layer[matched] - box_target) * code_weights).sum() for layer in box_code) / num_matched
+    box = sum((torch.abs(metric_box_code(layer[matched], pc_range) - box_target) * code_weights).sum()
+              for layer in box_code) / num_matched
     # relative to the agent (prediction: the detected centre; truth: the annotated one), so that
     # trajectory errors are not box errors
     future = frame.future[rows].to(box_code.dtype) - frame.boxes[rows, None, :2].to(box_code.dtype)
