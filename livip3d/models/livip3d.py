@@ -76,7 +76,7 @@ class ModelConfig:
 
 
 PAPER = ModelConfig()
-TINY = ModelConfig(embed_dims=64, num_layers=2, num_queries=24, ffn_dims=128, dropout=0.0, voxel_size=(0.8, 0.8, 8.0),
+TINY = ModelConfig(embed_dims=64, num_layers=2, num_queries=100, ffn_dims=128, dropout=0.0, voxel_size=(0.8, 0.8, 8.0),
                    max_voxels=8000, pillar_channels=16, bev_channels=(16, 32, 64), bev_blocks=(1, 1, 1),
                    neck_channels=(16, 24, 24), image_backbone="small",
                    image_backbone_kwargs=dict(widths=(16, 32, 64), stem=8), gate_switch_step=2000)
@@ -260,7 +260,7 @@ def mean_lidar_weight(outputs: Sequence[dict], tracks_only: bool = True) -> floa
 
 
 def build_model(name: str = "tiny", backend: str = "fused", **overrides) -> LiViP3D:
-    """A `LiViP3D` by name: "tiny" (CPU: E = 64, 2 layers, 24 queries, 0.8 m pillars, small CNN) or
+    """A `LiViP3D` by name: "tiny" (CPU: E = 64, 2 layers, 100 queries, 0.8 m pillars, small CNN) or
     "paper" (SPEC §2: E = 256, 6 layers, 300 queries, 0.2 m pillars, ResNet-50 + FPN; needs
     torchvision unless ``image_backbone="small"`` is passed). `overrides` replace `ModelConfig` fields."""
     configs = {"tiny": TINY, "paper": PAPER}
