@@ -101,3 +101,35 @@ def test_prediction_shapes_and_mask():
     torch.testing.assert_close(interaction(current, changed, valid), features)
     assert interaction(torch.zeros(0, 16), torch.zeros(0, 4, 16), torch.zeros(0, 4, dtype=torch.bool)).shape == (0, 16)
     assert math.isfinite(float(trajectories.detach().sum()))
+
+
+def test_matching_and_box_loss_care_about_position_in_metres():
+    """The Hungarian matching and the box loss see centres in metres (DETR3D): a query 1 m from an
+    agent but with the wrong size and velocity wins over one of the right shape 8 m away, and a
+    1 m centre error costs as much as a 1 m size error would in the code's other entries."""
+    from livip3d.models.losses import assign_queries, frame_loss, metric_box_code
+
+    big = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    agent = torch.tensor([[10.0, 5.0, -1.0, 1.9, 4.6, 1.7, 0.3, 4.0, 1.0]])
+    near = agent.clone()
+    near[0, 0] += 1.0
+    near[0, 3:6] *= 2.0  # twice the size
+    near[0, 7:9] = 0.0  # standing
+    far = agent.clone()
+    far[0, 1] += 8.0
+    code = encode_boxes(torch.cat([far, near]), big)
+    logits = torch.zeros(2, 7)
+    index = assign_queries(logits, code, torch.zeros(0, dtype=torch.int64), agent, torch.tensor([0]),
+                           torch.tensor([3]), big)
+    assert index.tolist() == [-1, 0]
+    metres = metric_box_code(code, big)
+    torch.testing.assert_close(metres[:, [0, 1, 4]], torch.cat([far, near])[:, :3])
+    # the box loss of a 1 m centre error
+    frame = type("F", (), dict(labels=torch.tensor([0]), boxes=agent, future=torch.zeros(1, 12, 2),
+                                future_valid=torch.zeros(1, 12, dtype=torch.bool)))()
+    shifted = agent.clone()
+    shifted[0, 0] += 1.0
+    out = dict(gt_index=torch.tensor([0]), cls_logits=torch.zeros(1, 1, 7),
+               box_code=encode_boxes(shifted, big)[None], relative_trajectories=torch.zeros(1, 6, 12, 2),
+               mode_logits=torch.zeros(1, 6))
+    torch.testing.assert_close(frame_loss(out, frame, big)["box"], torch.tensor(1.0))
