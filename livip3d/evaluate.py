@@ -15,6 +15,7 @@ Examples::
     python -m livip3d.evaluate --untrained --config tiny --scenes 20      # the untrained baseline
     python -m livip3d.evaluate --checkpoint runs/tiny/last.pt --json runs/tiny/eval.json
     python -m livip3d.evaluate --checkpoint runs/tiny/last.pt --split train --scenes 5  # fit check
+    python -m livip3d.evaluate --checkpoint runs/tiny/last.pt --drop lidar --drop camera  # blind
 
 ``--split train`` reads the first scenes of the checkpoint's training sequence instead (how well
 the model fits what it was trained on; with ``--train-scenes N`` those are the N scenes it cycled).
@@ -75,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a SceneConfig field of the held-out scenes (default: the checkpoint's scene config)")
     p.add_argument("--score-threshold", type=float, default=0.0,
                    help="drop tracks scoring below this before matching (mAP uses all); 0 keeps the tracker's output")
+    p.add_argument("--drop", action="append", choices=("camera", "lidar"), default=None,
+                   help="run without this sensor (its QGDF feature is zero; repeatable): the single-modality "
+                        "ablations, and with both a check that the model's outputs depend on its sensors")
     p.add_argument("--all-queries", action="store_true",
                    help="evaluate every decoder query, not only the live tracks")
     p.add_argument("--json", metavar="PATH", help="also write the metrics (and per-class results) as JSON here")
@@ -91,8 +95,9 @@ def ground_truth(frame: Frame) -> dict:
 
 @torch.no_grad()
 def run_scenes(model: LiViP3D, scenes: SceneConfig, seeds: Sequence[int], device: str | torch.device = "cpu",
-               tracks_only: bool = True) -> dict:
-    """Runs `model` (eval mode, inference tracking) on the scenes of `seeds` (one clip each).
+               tracks_only: bool = True, modalities: Sequence[str] = ("camera", "lidar")) -> dict:
+    """Runs `model` (eval mode, inference tracking) on the scenes of `seeds` (one clip each), with
+    the sensors in `modalities` (a dropped one feeds zeros to QGDF).
 
     Returns a dict: predictions and ground_truth (lists over frames, `end_to_end_metrics` inputs),
     lidar_weight (mean LiDAR gate weight over the tracks), seconds_per_frame (model time only).
@@ -103,7 +108,7 @@ def run_scenes(model: LiViP3D, scenes: SceneConfig, seeds: Sequence[int], device
         frames = [f.to(device) for f in clip(make_scene(scenes, seed=seed), 0,
                                              min(3, scenes.num_frames)).frames]
         began = time.perf_counter()
-        result = model(frames, use_ground_truth=False)
+        result = model(frames, use_ground_truth=False, modalities=modalities)
         if torch.device(device).type == "cuda":
             torch.cuda.synchronize(device)
         seconds += time.perf_counter() - began
@@ -190,18 +195,21 @@ def evaluate(argv: Sequence[str] | None = None, stream=None) -> dict:
         seeds = [train_scene_seed(run_seed, i) for i in indices]
     else:
         seeds = [eval_scene_seed(i) for i in indices]
-    run = run_scenes(model, scenes, seeds, device, tracks_only=not args.all_queries)
+    dropped = sorted(set(args.drop or ()))
+    modalities = tuple(m for m in ("camera", "lidar") if m not in dropped)
+    run = run_scenes(model, scenes, seeds, device, tracks_only=not args.all_queries, modalities=modalities)
     metrics = end_to_end_metrics(run["predictions"], run["ground_truth"], score_threshold=args.score_threshold,
                                  num_modes=model.config.num_modes, num_steps=model.config.num_steps,
                                  class_names=CLASS_NAMES)
     metrics.update(lidar_weight=run["lidar_weight"], seconds_per_frame=run["seconds_per_frame"],
                    num_frames=len(run["predictions"]), scene_seeds=seeds, split=args.split,
-                   checkpoint=args.checkpoint, step=step, config=name, backend=model.backend)
+                   checkpoint=args.checkpoint, step=step, config=name, backend=model.backend,
+                   dropped_sensors=dropped)
     source = args.checkpoint or f"untrained {name} model (seed {args.seed})"
     kind = "held-out" if args.split == "heldout" else "TRAINING"
     print(f"{source}: {name} config, {model.backend} backend, {len(indices)} {kind} scenes "
           f"(seeds {seeds[0]}..{seeds[-1]}), "
-          f"{metrics['num_frames']} frames", file=stream)
+          f"{metrics['num_frames']} frames" + (f", WITHOUT {' and '.join(dropped)}" if dropped else ""), file=stream)
     print(format_table(metrics, title), file=stream)
     counts = metrics["counts"]
     print(f"\nground truths {counts['num_gt']}, predictions {counts['num_pred']}, TP {counts['tp']}, "

@@ -45,6 +45,10 @@ def test_untrained_baseline_and_errors(capsys):
                                      "--all-queries", "--threads", "1"] + FAST_SCENES, stream=stream)
     assert "untrained" in stream.getvalue() and metrics["counts"]["num_pred"] > 0
     assert metrics["scene_seeds"] == [1_000_000_000]
+    blind = evaluate_cli.evaluate(["--untrained", "--config", "tiny", "--set", "num_queries=6", "--scenes", "1",
+                                   "--all-queries", "--threads", "1", "--drop", "lidar", "--drop", "camera"]
+                                  + FAST_SCENES, stream=stream)
+    assert blind["dropped_sensors"] == ["camera", "lidar"] and "WITHOUT camera and lidar" in stream.getvalue()
     assert evaluate_cli.main(["--checkpoint", "no/such.pt"]) == 2
     with pytest.raises(SystemExit):
         evaluate_cli.main(["--help"])
