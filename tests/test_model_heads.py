@@ -74,6 +74,37 @@ def test_tracker_training_follows_assignment():
     state, ids = tracker.update(state, torch.randn(3, 16), pos[:, 0], torch.rand(3, 3), torch.zeros(3),
                                 assigned_gt_ids=torch.tensor([-1, 7, 4]))
     assert state.gt_ids.tolist() == [7, 4] and ids.tolist() == [-1, 0, 1]
+    # a false track (an unmatched learned query above the birth score) lives one frame without a truth
+    _, pos, _ = tracker.queries(state)
+    false = torch.tensor([False, False, True, False, False])
+    state, ids = tracker.update(state, torch.randn(5, 16), pos[:, 0], torch.rand(5, 3), torch.zeros(5),
+                                assigned_gt_ids=torch.tensor([7, -1, -1, -1, -1]), false_tracks=false)
+    assert state.gt_ids.tolist() == [7, -1] and ids.tolist() == [0, -1, 2, -1, -1]
+    _, pos, _ = tracker.queries(state)
+    state, ids = tracker.update(state, torch.randn(5, 16), pos[:, 0], torch.rand(5, 3), torch.zeros(5),
+                                assigned_gt_ids=torch.tensor([7, -1, -1, -1, -1]))
+    assert state.track_ids.tolist() == [0] and ids.tolist() == [0, -1, -1, -1, -1]
+
+
+def test_training_makes_confident_unmatched_queries_false_tracks():
+    """In training, a learned query scoring above the birth threshold without a match becomes a
+    track without ground truth for the next frame (it must learn to score low), as at inference."""
+    from livip3d.data.scenes import make_scene, tiny_config
+    from livip3d.models import build_model, clip_loss
+
+    torch.manual_seed(0)
+    frames = make_scene(tiny_config(azimuth_steps=48, num_sweeps=2, image_size=(48, 80)), seed=0).frames[:2]
+    model = build_model("tiny", num_queries=8).train()
+    with torch.no_grad():  # every learned query confident
+        model.decoder.cls_branches[-1][-1].bias.fill_(5.0)
+    outputs = model(frames)
+    first = outputs[0]
+    unmatched = (first["gt_index"] < 0).sum().item()
+    assert unmatched > 0 and (first["track_ids"] >= 0).sum().item() == 8
+    second = outputs[1]
+    assert second["scores"].shape[0] == 16  # 8 tracks + 8 learned queries
+    assert (second["gt_index"][:8] < 0).sum().item() == unmatched  # the false tracks have no truth
+    assert torch.isfinite(clip_loss(outputs, frames, model.pc_range)["total"])
 
 
 def test_propagate_reference_points_ego_motion():

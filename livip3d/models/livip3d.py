@@ -79,7 +79,8 @@ PAPER = ModelConfig()
 TINY = ModelConfig(embed_dims=64, num_layers=2, num_queries=100, ffn_dims=128, dropout=0.0, voxel_size=(0.8, 0.8, 8.0),
                    max_voxels=8000, pillar_channels=16, bev_channels=(16, 32, 64), bev_blocks=(1, 1, 1),
                    neck_channels=(16, 24, 24), image_backbone="small",
-                   image_backbone_kwargs=dict(widths=(16, 32, 64), stem=8), gate_switch_step=2000)
+                   image_backbone_kwargs=dict(widths=(16, 32, 64), stem=8), gate_switch_step=2000,
+                   birth_score=0.3, death_score=0.25)
 
 
 class LiViP3D(nn.Module):
@@ -203,20 +204,23 @@ class LiViP3D(nn.Module):
                    relative_trajectories=relative,
                    trajectory_probs=torch.softmax(mode_logits, dim=-1), mode_logits=mode_logits,
                    gates=decoded["gates"][:, 0], cls_logits=cls_logits, box_code=box_code)
-        assigned = None
+        assigned = false_tracks = None
         if use_ground_truth:
             gt_index = assign_queries(cls_logits[-1], box_code[-1], state.gt_ids, frame.boxes, frame.labels,
                                       frame.track_ids, self.pc_range)
             out["gt_index"] = gt_index
             assigned = torch.where(gt_index >= 0, frame.track_ids[gt_index.clamp(min=0)] if len(frame.track_ids)
                                    else gt_index, torch.full_like(gt_index, -1))
+            # unmatched learned queries that inference would make tracks: false tracks for a frame
+            learned = torch.arange(gt_index.shape[0], device=gt_index.device) >= len(state)
+            false_tracks = learned & (gt_index < 0) & (scores.detach() >= self.tracker.birth_score)
         next_reference = decoded["reference_points"][0]
         if next_pose is not None:
             next_reference = propagate_reference_points(next_reference, boxes[:, 7:9].detach(),
                                                         self.config.frame_interval, frame.ego_pose, next_pose,
                                                         self.pc_range)
         state, track_ids = self.tracker.update(state, embedding, query_pos[:, 0], next_reference, scores.detach(),
-                                               assigned)
+                                               assigned, false_tracks)
         out["track_ids"] = track_ids
         return out, state
 

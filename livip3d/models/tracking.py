@@ -120,7 +120,12 @@ class Tracker(nn.Module):
 
     In training the life cycle follows the ground truth instead (MOTR): a learned query matched to
     a ground-truth agent becomes a track assigned to it, a track keeps its assignment while its
-    agent is annotated and is dropped when it is not.
+    agent is annotated and is dropped when it is not. Learned queries the caller marks as false
+    tracks (``false_tracks``: unmatched ones scoring above the birth threshold, which inference
+    would turn into tracks) become tracks without an assignment for one frame, so that track
+    queries learn to score low when they follow nothing (MOTR's false-positive track
+    augmentation); without it every track seen in training is a true one, and at inference a
+    false track born from one confident query stays confident.
     """
 
     def __init__(self, embed_dims: int = 256, num_queries: int = 300, memory_length: int = 4, num_heads: int = 8,
@@ -161,7 +166,8 @@ class Tracker(nn.Module):
 
     def update(self, state: TrackState, embedding: torch.Tensor, query_pos: torch.Tensor,
                next_reference_points: torch.Tensor, scores: torch.Tensor,
-               assigned_gt_ids: torch.Tensor | None = None) -> tuple[TrackState, torch.Tensor]:
+               assigned_gt_ids: torch.Tensor | None = None,
+               false_tracks: torch.Tensor | None = None) -> tuple[TrackState, torch.Tensor]:
         """The tracks after one frame, and each query's track id.
 
         Args:
@@ -172,6 +178,8 @@ class Tracker(nn.Module):
             scores: (Nq,) detection confidences.
             assigned_gt_ids: training only, (Nq,) the ground-truth track id each query is matched to
                 in this frame (-1: none). None: inference rules (score thresholds).
+            false_tracks: training only, optional (Nq,) bool: learned queries kept as tracks for
+                the next frame without an assignment (their ground-truth id stays -1).
         Returns:
             the next `TrackState`, and (Nq,) int64 track ids (-1 for queries that are not tracks).
         """
@@ -185,6 +193,8 @@ class Tracker(nn.Module):
             gt_ids = torch.full((num_query,), -1, dtype=torch.int64, device=embedding.device)
         else:
             keep = assigned_gt_ids >= 0
+            if false_tracks is not None:
+                keep = keep | (false_tracks & ~is_track)
             misses = torch.zeros_like(misses)
             gt_ids = assigned_gt_ids
         ids = torch.full((num_query,), -1, dtype=torch.int64, device=embedding.device)
