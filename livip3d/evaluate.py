@@ -47,6 +47,8 @@ TABLE_ROWS = (("minADE", "minADE_k (m)", "m"), ("minFDE", "minFDE_k (m)", "m"), 
               ("EPA", "EPA", ""), ("fp_ratio", "FP ratio", ""), ("recall", "Recall", ""),
               ("precision", "Precision", ""), ("mAP", "mAP", ""))
 #: Li-ViP3D++ on nuScenes val, as the paper reports it (SPEC §7).
+#: ModelConfig fields `--set` may change on a trained checkpoint: the track life cycle at inference.
+INFERENCE_FIELDS = ("birth_score", "death_score", "max_misses")
 PAPER_RESULTS = dict(minADE=1.11, minFDE=1.80, MR=0.209, EPA=0.505, fp_ratio=0.069, recall=0.571, precision=0.931,
                      mAP=0.616)
 
@@ -63,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --untrained: the model and scene config (a checkpoint carries its own)")
     p.add_argument("--seed", type=int, default=0, help="with --untrained: the weight-init seed")
     p.add_argument("--set", dest="model_set", action="append", default=None, metavar="FIELD=VALUE",
-                   help="with --untrained: override a ModelConfig field (as in livip3d.train)")
+                   help="override a ModelConfig field (as in livip3d.train): any with --untrained; with --checkpoint "
+                        f"only the inference-time tracking fields {INFERENCE_FIELDS} (e.g. --set birth_score=0.4)")
     p.add_argument("--scenes", type=int, default=20, help="number of held-out scenes (one 3-frame clip each)")
     p.add_argument("--first-scene", type=int, default=0, help="index of the first held-out scene")
     p.add_argument("--split", choices=("heldout", "train"), default="heldout",
@@ -179,6 +182,13 @@ def evaluate(argv: Sequence[str] | None = None, stream=None) -> dict:
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if args.checkpoint:
         model, payload = load_model(args.checkpoint, args.backend, device)
+        overrides = parse_overrides(args.model_set)
+        if set(overrides) - set(INFERENCE_FIELDS):
+            raise ValueError(f"--set with --checkpoint may only change {INFERENCE_FIELDS}, got "
+                             f"{sorted(set(overrides) - set(INFERENCE_FIELDS))}")
+        for key, value in overrides.items():
+            setattr(model.tracker, key, value)
+        model.config = dataclasses.replace(model.config, **overrides)
         scenes = SceneConfig(**payload["config"]["scene"])
         name, step = payload["config"]["name"], int(payload["step"])
         run_seed = int(payload["args"].get("seed", 0))

@@ -34,6 +34,11 @@ def test_table_for_one_step_checkpoint(checkpoint, tmp_path):
     fit = evaluate_cli.evaluate(["--checkpoint", str(checkpoint), "--scenes", "1", "--split", "train", "--threads", "1"],
                                 stream=io.StringIO())
     assert fit["scene_seeds"] == [0] and fit["split"] == "train"  # the run's first training scene
+    # the tracking thresholds of a checkpoint may be changed at inference, nothing else
+    every = evaluate_cli.evaluate(["--checkpoint", str(checkpoint), "--scenes", "1", "--threads", "1",
+                                   "--set", "birth_score=0.0"], stream=io.StringIO())
+    assert every["counts"]["num_pred"] > 0
+    assert evaluate_cli.main(["--checkpoint", str(checkpoint), "--set", "embed_dims=8"]) == 2
     saved = json.loads((tmp_path / "m.json").read_text())
     for key in ("minADE", "minFDE", "MR", "EPA", "precision", "recall", "fp_ratio", "mAP", "per_class"):
         assert key in saved, key
