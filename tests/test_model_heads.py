@@ -74,6 +74,37 @@ def test_tracker_training_follows_assignment():
     state, ids = tracker.update(state, torch.randn(3, 16), pos[:, 0], torch.rand(3, 3), torch.zeros(3),
                                 assigned_gt_ids=torch.tensor([-1, 7, 4]))
     assert state.gt_ids.tolist() == [7, 4] and ids.tolist() == [-1, 0, 1]
+    # a false track (an unmatched learned query above the birth score) lives one frame without a truth
+    _, pos, _ = tracker.queries(state)
+    false = torch.tensor([False, False, True, False, False])
+    state, ids = tracker.update(state, torch.randn(5, 16), pos[:, 0], torch.rand(5, 3), torch.zeros(5),
+                                assigned_gt_ids=torch.tensor([7, -1, -1, -1, -1]), false_tracks=false)
+    assert state.gt_ids.tolist() == [7, -1] and ids.tolist() == [0, -1, 2, -1, -1]
+    _, pos, _ = tracker.queries(state)
+    state, ids = tracker.update(state, torch.randn(5, 16), pos[:, 0], torch.rand(5, 3), torch.zeros(5),
+                                assigned_gt_ids=torch.tensor([7, -1, -1, -1, -1]))
+    assert state.track_ids.tolist() == [0] and ids.tolist() == [0, -1, -1, -1, -1]
+
+
+def test_training_makes_confident_unmatched_queries_false_tracks():
+    """In training, a learned query scoring above the birth threshold without a match becomes a
+    track without ground truth for the next frame (it must learn to score low), as at inference."""
+    from livip3d.data.scenes import make_scene, tiny_config
+    from livip3d.models import build_model, clip_loss
+
+    torch.manual_seed(0)
+    frames = make_scene(tiny_config(azimuth_steps=48, num_sweeps=2, image_size=(48, 80)), seed=0).frames[:2]
+    model = build_model("tiny", num_queries=8).train()
+    with torch.no_grad():  # every learned query confident
+        model.decoder.cls_branches[-1][-1].bias.fill_(5.0)
+    outputs = model(frames)
+    first = outputs[0]
+    unmatched = (first["gt_index"] < 0).sum().item()
+    assert unmatched > 0 and (first["track_ids"] >= 0).sum().item() == 8
+    second = outputs[1]
+    assert second["scores"].shape[0] == 16  # 8 tracks + 8 learned queries
+    assert (second["gt_index"][:8] < 0).sum().item() == unmatched  # the false tracks have no truth
+    assert torch.isfinite(clip_loss(outputs, frames, model.pc_range)["total"])
 
 
 def test_propagate_reference_points_ego_motion():
@@ -101,3 +132,35 @@ def test_prediction_shapes_and_mask():
     torch.testing.assert_close(interaction(current, changed, valid), features)
     assert interaction(torch.zeros(0, 16), torch.zeros(0, 4, 16), torch.zeros(0, 4, dtype=torch.bool)).shape == (0, 16)
     assert math.isfinite(float(trajectories.detach().sum()))
+
+
+def test_matching_and_box_loss_care_about_position_in_metres():
+    """The Hungarian matching and the box loss see centres in metres (DETR3D): a query 1 m from an
+    agent but with the wrong size and velocity wins over one of the right shape 8 m away, and a
+    1 m centre error costs as much as a 1 m size error would in the code's other entries."""
+    from livip3d.models.losses import assign_queries, frame_loss, metric_box_code
+
+    big = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    agent = torch.tensor([[10.0, 5.0, -1.0, 1.9, 4.6, 1.7, 0.3, 4.0, 1.0]])
+    near = agent.clone()
+    near[0, 0] += 1.0
+    near[0, 3:6] *= 2.0  # twice the size
+    near[0, 7:9] = 0.0  # standing
+    far = agent.clone()
+    far[0, 1] += 8.0
+    code = encode_boxes(torch.cat([far, near]), big)
+    logits = torch.zeros(2, 7)
+    index = assign_queries(logits, code, torch.zeros(0, dtype=torch.int64), agent, torch.tensor([0]),
+                           torch.tensor([3]), big)
+    assert index.tolist() == [-1, 0]
+    metres = metric_box_code(code, big)
+    torch.testing.assert_close(metres[:, [0, 1, 4]], torch.cat([far, near])[:, :3])
+    # the box loss of a 1 m centre error
+    frame = type("F", (), dict(labels=torch.tensor([0]), boxes=agent, future=torch.zeros(1, 12, 2),
+                                future_valid=torch.zeros(1, 12, dtype=torch.bool)))()
+    shifted = agent.clone()
+    shifted[0, 0] += 1.0
+    out = dict(gt_index=torch.tensor([0]), cls_logits=torch.zeros(1, 1, 7),
+               box_code=encode_boxes(shifted, big)[None], relative_trajectories=torch.zeros(1, 6, 12, 2),
+               mode_logits=torch.zeros(1, 6))
+    torch.testing.assert_close(frame_loss(out, frame, big)["box"], torch.tensor(1.0))
