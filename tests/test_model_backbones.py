@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from livip3d import ops, reference
-from livip3d.models.backbones import BEVBackbone, BEVNeck, FPN, ImageEncoder, ResNet50Backbone
+from livip3d.models.backbones import BEVBackbone, BEVNeck, FPN, ImageEncoder
 from livip3d.models.backend import ops_for
 
 
@@ -58,20 +58,6 @@ def test_resnet50_backbone_when_torchvision():
     encoder = ImageEncoder("resnet50", out_channels=32)
     levels, _ = encoder(torch.rand(1, 1, 3, 64, 64))
     assert [tuple(lvl.shape[-2:]) for lvl in levels] == [(8, 8), (4, 4), (2, 2), (1, 1)]
-
-
-def test_resnet50_without_torchvision_says_so(monkeypatch):
-    import builtins
-    real_import = builtins.__import__
-
-    def fake_import(name, *args, **kwargs):
-        if name == "torchvision":
-            raise ImportError("no torchvision")
-        return real_import(name, *args, **kwargs)
-
-    monkeypatch.setattr(builtins, "__import__", fake_import)
-    with pytest.raises(ImportError, match="torchvision"):
-        ResNet50Backbone()
 
 
 def test_ops_for_takes_fused_multi_camera_once_merged(monkeypatch):

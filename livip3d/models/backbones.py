@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["BEVBackbone", "BEVNeck", "FPN", "SmallImageBackbone", "ResNet50Backbone", "ImageEncoder",
+__all__ = ["BEVBackbone", "BEVNeck", "Bottleneck", "FPN", "SmallImageBackbone", "ResNet50Backbone", "ImageEncoder",
            "build_image_backbone"]
 
 
@@ -130,17 +130,100 @@ class SmallImageBackbone(nn.Module):
         return outs
 
 
-class ResNet50Backbone(nn.Module):
-    """torchvision's ResNet-50 (random init, no weights downloaded), C3..C5 at strides 8/16/32
-    with 512/1024/2048 channels. Needs torchvision (an optional dependency)."""
+class Bottleneck(nn.Module):
+    """torchvision's ResNet bottleneck (v1.5: the stride sits on the 3x3 conv): 1x1 -> 3x3 -> 1x1
+    (expansion 4), BN after each conv, ReLU, identity or 1x1-conv + BN shortcut. Attribute names
+    are torchvision's (conv1, bn1, conv2, bn2, conv3, bn3, relu, downsample), so state_dicts match."""
 
-    def __init__(self) -> None:
+    expansion = 4
+
+    def __init__(self, inplanes: int, planes: int, stride: int = 1, downsample: nn.Module | None = None) -> None:
         super().__init__()
+        width = planes
+        self.conv1 = nn.Conv2d(inplanes, width, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(width)
+        self.conv2 = nn.Conv2d(width, width, 3, stride=stride, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(width)
+        self.conv3 = nn.Conv2d(width, planes * self.expansion, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(planes * self.expansion)
+        self.relu = nn.ReLU(inplace=True)
+        self.downsample = downsample
+        self.stride = stride
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.relu(self.bn2(self.conv2(out)))
+        out = self.bn3(self.conv3(out))
+        return self.relu(out + identity)
+
+
+class _BuiltinResNet50(nn.Module):
+    """The torchvision ResNet-50 architecture without its classifier, in plain torch (for machines
+    without torchvision): conv1 7x7/2 (64) + bn1 + relu + maxpool 3x3/2, then layer1..layer4 of
+    [3, 4, 6, 3] bottlenecks of widths 64/128/256/512 (outputs 256/512/1024/2048). Initialised as
+    torchvision does (Kaiming normal fan-out for convs, BN weight 1 and bias 0); no weights loaded."""
+
+    def __init__(self, layers: Sequence[int] = (3, 4, 6, 3)) -> None:
+        super().__init__()
+        self.inplanes = 64
+        self.conv1 = nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
+        self.layer1 = self._make_layer(64, layers[0], 1)
+        self.layer2 = self._make_layer(128, layers[1], 2)
+        self.layer3 = self._make_layer(256, layers[2], 2)
+        self.layer4 = self._make_layer(512, layers[3], 2)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def _make_layer(self, planes: int, blocks: int, stride: int) -> nn.Sequential:
+        downsample = None
+        if stride != 1 or self.inplanes != planes * Bottleneck.expansion:
+            downsample = nn.Sequential(nn.Conv2d(self.inplanes, planes * Bottleneck.expansion, 1, stride=stride,
+                                                 bias=False),
+                                       nn.BatchNorm2d(planes * Bottleneck.expansion))
+        layers = [Bottleneck(self.inplanes, planes, stride, downsample)]
+        self.inplanes = planes * Bottleneck.expansion
+        layers += [Bottleneck(self.inplanes, planes) for _ in range(1, blocks)]
+        return nn.Sequential(*layers)
+
+
+def _resnet50_trunk(source: str) -> nn.Module:
+    """A randomly initialised ResNet-50 with conv1 .. layer4 attributes: torchvision's when
+    ``source`` is "torchvision", the built-in copy when "builtin", torchvision's if importable
+    else the built-in one when "auto"."""
+    if source not in ("auto", "torchvision", "builtin"):
+        raise ValueError(f"resnet50 source must be 'auto', 'torchvision' or 'builtin', got {source!r}")
+    if source != "builtin":
         try:
             import torchvision
-        except ImportError as error:  # optional extra
-            raise ImportError("the resnet50 image backbone needs torchvision; install it or use 'small'") from error
-        net = torchvision.models.resnet50(weights=None)
+        except ImportError as error:  # optional extra: fall back to the built-in copy
+            if source == "torchvision":
+                raise ImportError("resnet50 source='torchvision' needs torchvision installed") from error
+        else:
+            return torchvision.models.resnet50(weights=None)
+    return _BuiltinResNet50()
+
+
+class ResNet50Backbone(nn.Module):
+    """ResNet-50 trunk (random init, no weights downloaded), C3..C5 at strides 8/16/32 with
+    512/1024/2048 channels (23.5M parameters). torchvision's network when torchvision is installed,
+    else a built-in copy of the same architecture (same modules, parameter names and shapes);
+    ``source`` ("auto", "torchvision", "builtin") forces one. ``self.source`` says which was used.
+
+    Layout (the same either way): ``stem`` = conv1, bn1, relu, maxpool, layer1 (stride 4, 256
+    channels); ``stages`` = layer2, layer3, layer4."""
+
+    def __init__(self, source: str = "auto") -> None:
+        super().__init__()
+        net = _resnet50_trunk(source)
+        self.source = "builtin" if isinstance(net, _BuiltinResNet50) else "torchvision"
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1)
         self.stages = nn.ModuleList([net.layer2, net.layer3, net.layer4])
         self.out_channels = (512, 1024, 2048)
@@ -155,11 +238,12 @@ class ResNet50Backbone(nn.Module):
 
 
 def build_image_backbone(name: str, **kwargs) -> nn.Module:
-    """"small" (`SmallImageBackbone`, kwargs passed on) or "resnet50" (`ResNet50Backbone`)."""
+    """"small" (`SmallImageBackbone`, kwargs passed on) or "resnet50" (`ResNet50Backbone`; kwarg
+    ``source``: "auto" (torchvision when installed, else the built-in copy), "torchvision", "builtin")."""
     if name == "small":
         return SmallImageBackbone(**kwargs)
     if name == "resnet50":
-        return ResNet50Backbone()
+        return ResNet50Backbone(**kwargs)
     raise ValueError(f"image backbone must be 'small' or 'resnet50', got {name!r}")
 
 
