@@ -18,7 +18,7 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from . import bench_bev, bench_detr3d, bench_multi_camera, bench_pillars
+from . import bench_bev, bench_detr3d, bench_model, bench_multi_camera, bench_pillars
 from .timing import environment, fmt_float, fmt_ms, fmt_str, print_table, write_json
 
 BENCHMARKS: dict[str, Callable[[torch.device, bool], list[dict[str, Any]]]] = {
@@ -26,7 +26,11 @@ BENCHMARKS: dict[str, Callable[[torch.device, bool], list[dict[str, Any]]]] = {
     "multi_camera": bench_multi_camera.run,
     "detr3d": bench_detr3d.run,
     "bev": bench_bev.run,
+    "model": bench_model.run,
 }
+# "model" (the whole Li-ViP3D++ model per frame: minutes on a GPU, ~20-30 s on a 2-core CPU) runs
+# only when asked for (--ops model), so the default run stays the op microbenchmarks.
+DEFAULT_OPS = ("pillars", "multi_camera", "detr3d", "bev")
 
 COLUMNS = [
     ("op", "op", fmt_str),
@@ -72,8 +76,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--cuda-graphs", action="store_true",
                         help="time CUDA variants as replays of a captured CUDA graph (GPU time without the "
                              "host's launch and autograd overhead); variants that cannot be captured run eagerly")
-    parser.add_argument("--ops", default=",".join(BENCHMARKS),
-                        help=f"comma-separated benchmarks to run, from: {', '.join(BENCHMARKS)}")
+    parser.add_argument("--ops", default=",".join(DEFAULT_OPS),
+                        help=f"comma-separated benchmarks to run, from: {', '.join(BENCHMARKS)} "
+                             f"(default: {','.join(DEFAULT_OPS)}; 'model' only when named)")
     args = parser.parse_args(argv)
     args.ops = [name.strip() for name in args.ops.split(",") if name.strip()]
     unknown = [name for name in args.ops if name not in BENCHMARKS]
