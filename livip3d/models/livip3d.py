@@ -265,8 +265,8 @@ def mean_lidar_weight(outputs: Sequence[dict], tracks_only: bool = True) -> floa
 
 def build_model(name: str = "tiny", backend: str = "fused", **overrides) -> LiViP3D:
     """A `LiViP3D` by name: "tiny" (CPU: E = 64, 2 layers, 100 queries, 0.8 m pillars, small CNN) or
-    "paper" (SPEC §2: E = 256, 6 layers, 300 queries, 0.2 m pillars, ResNet-50 + FPN; needs
-    torchvision unless ``image_backbone="small"`` is passed). `overrides` replace `ModelConfig` fields."""
+    "paper" (SPEC §2: E = 256, 6 layers, 300 queries, 0.2 m pillars, ResNet-50 + FPN: torchvision's
+    when installed, else the built-in copy). `overrides` replace `ModelConfig` fields."""
     configs = {"tiny": TINY, "paper": PAPER}
     if name not in configs:
         raise ValueError(f"model name must be one of {tuple(configs)}, got {name!r}")

@@ -87,3 +87,11 @@ def check_limits(max_points: int, max_voxels: int) -> None:
         raise ValueError(f"max_points must be at least 1, got {max_points}")
     if max_voxels < 1:
         raise ValueError(f"max_voxels must be at least 1, got {max_voxels}")
+
+
+def float32_under_autocast(op_name: str) -> None:
+    """Under torch.autocast (CUDA or CPU), run `op_name` with its floating inputs cast to float32,
+    as autocast runs grid_sample: the sampling ops take one dtype for all their tensors, and a
+    bf16 feature map meeting a float32 query would otherwise be an error. float64 stays float64."""
+    for device_type in ("cuda", "cpu"):
+        torch.library.register_autocast(op_name, device_type, torch.float32)

@@ -9,7 +9,7 @@ import math
 
 import torch
 
-from ._common import not_differentiable
+from ._common import float32_under_autocast, not_differentiable
 
 
 def bev_deformable_attention(
@@ -135,3 +135,4 @@ torch.library.register_autograd(
     "livip3d::_bev_deformable_attention_backward",
     not_differentiable("bev_deformable_attention's backward", "double backward is not implemented"),
 )
+float32_under_autocast("livip3d::bev_deformable_attention")

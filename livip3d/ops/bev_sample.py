@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import torch
 
-from ._common import not_differentiable
+from ._common import float32_under_autocast, not_differentiable
 
 
 def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch.Tensor:
@@ -86,3 +86,4 @@ torch.library.register_autograd("livip3d::bev_sample", _backward, setup_context=
 torch.library.register_autograd(
     "livip3d::_bev_sample_backward", not_differentiable("bev_sample's backward", "double backward is not implemented"),
 )
+float32_under_autocast("livip3d::bev_sample")

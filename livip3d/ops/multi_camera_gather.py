@@ -9,7 +9,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import float_list, not_differentiable
+from ._common import float32_under_autocast, float_list, not_differentiable
 from .multi_camera_sample import ImageSize, _check_inputs, _compute_dtype, _image_size_tensor, _levels
 
 __all__ = ["multi_camera_gather"]
@@ -92,3 +92,4 @@ torch.library.register_autograd(
     "livip3d::_multi_camera_gather_backward",
     not_differentiable("multi_camera_gather's backward", "double backward is not implemented"),
 )
+float32_under_autocast("livip3d::multi_camera_gather")

@@ -12,7 +12,7 @@ from typing import Sequence, Union
 import torch
 from torch._subclasses.fake_tensor import FakeTensor
 
-from ._common import float_list, not_differentiable
+from ._common import float32_under_autocast, float_list, not_differentiable
 
 __all__ = ["multi_camera_sample"]
 
@@ -223,3 +223,4 @@ torch.library.register_autograd(
     "livip3d::_multi_camera_sample_backward",
     not_differentiable("multi_camera_sample's backward", "double backward is not implemented"),
 )
+float32_under_autocast("livip3d::multi_camera_sample")
