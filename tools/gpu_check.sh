@@ -15,7 +15,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-$PWD/gpu-out}
 mkdir -p "$out"
-sanitize=0 bench=1 tests=() bench_args=()
+sanitize=0 bench=1 model=0 tests=() bench_args=()
 for arg in "$@"; do
   case $arg in
     --sanitize) sanitize=1 ;;
@@ -54,6 +54,13 @@ if [ "$bench" = 1 ]; then
   step "benchmarks of the differentiable ops as CUDA-graph replays (GPU time without host overhead)"
   python -m benchmarks "${bench_args[@]}" --ops multi_camera,bev --cuda-graphs --json "$out/bench-graphs.json" \
     2>&1 | tee "$out/bench-graphs.log" | grep -v '^\['
+  [ "${PIPESTATUS[0]}" = 0 ] || status=1
+fi
+
+if [ "$model" = 1 ]; then
+  step "model benchmark (paper model per-frame latency)"
+  python -m benchmarks "${bench_args[@]}" --ops model --json "$out/bench-model.json" 2>&1 | tee "$out/bench-model.log" \
+    | grep -v '^\['
   [ "${PIPESTATUS[0]}" = 0 ] || status=1
 fi
 
