@@ -18,7 +18,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-$PWD/gpu-out}
 mkdir -p "$out"
-sanitize=0 bench=1 tests=() bench_args=()
+sanitize=0 bench=1 model=0 tests=() bench_args=()
 while [ $# -gt 0 ]; do
   case $1 in
     --sanitize) sanitize=1 ;;
@@ -74,6 +74,13 @@ if [ "$bench" = 1 ]; then
       > "$out/ncu.txt" 2>&1
     echo "ncu exit $? ($(grep -c 'Section: GPU Speed Of Light' "$out/ncu.txt") kernels profiled)"
   fi
+fi
+
+if [ "$model" = 1 ]; then
+  step "model benchmark (paper model per-frame latency)"
+  python -m benchmarks "${bench_args[@]}" --ops model --json "$out/bench-model.json" 2>&1 | tee "$out/bench-model.log" \
+    | grep -v '^\['
+  [ "${PIPESTATUS[0]}" = 0 ] || status=1
 fi
 
 if [ "$sanitize" = 1 ]; then
