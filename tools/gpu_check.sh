@@ -25,6 +25,7 @@ while [ $# -gt 0 ]; do
     --no-bench) bench=0 ;;
     --quick) tests=(-k cuda); bench_args=(--quick) ;;
     --tests) shift; tests=(-k "$1") ;;
+    --model) model=1 ;;
     *) echo "unknown argument: $1" >&2; exit 2 ;;
   esac
   shift
