@@ -48,7 +48,7 @@ TABLE_ROWS = (("minADE", "minADE_k (m)", "m"), ("minFDE", "minFDE_k (m)", "m"), 
               ("precision", "Precision", ""), ("mAP", "mAP", ""))
 #: Li-ViP3D++ on nuScenes val, as the paper reports it (SPEC §7).
 #: ModelConfig fields `--set` may change on a trained checkpoint: the track life cycle at inference.
-INFERENCE_FIELDS = ("birth_score", "death_score", "max_misses")
+INFERENCE_FIELDS = ("birth_score", "death_score", "max_misses", "birth_nms_radius", "birth_nms_class_aware")
 PAPER_RESULTS = dict(minADE=1.11, minFDE=1.80, MR=0.209, EPA=0.505, fp_ratio=0.069, recall=0.571, precision=0.931,
                      mAP=0.616)
 

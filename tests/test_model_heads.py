@@ -6,7 +6,7 @@ import torch
 from livip3d.models.decoder import Decoder, decode_boxes, encode_boxes
 from livip3d.models.prediction import MapFreeInteraction, TrajectoryDecoder
 from livip3d.models.qgdf import QGDF
-from livip3d.models.tracking import TemporalMemoryAttention, Tracker, propagate_reference_points
+from livip3d.models.tracking import TemporalMemoryAttention, Tracker, propagate_reference_points, suppress_births
 
 PC_RANGE = (-10.0, -10.0, -3.0, 10.0, 10.0, 3.0)
 
@@ -105,6 +105,54 @@ def test_training_makes_confident_unmatched_queries_false_tracks():
     assert second["scores"].shape[0] == 16  # 8 tracks + 8 learned queries
     assert (second["gt_index"][:8] < 0).sum().item() == unmatched  # the false tracks have no truth
     assert torch.isfinite(clip_loss(outputs, frames, model.pc_range)["total"])
+
+
+def test_suppress_births_hand_built():
+    # queries 0, 1: existing tracks (0 lives on, 1 dies this frame); 2..6: candidate births
+    is_track = torch.tensor([True, True, False, False, False, False, False])
+    kept = torch.tensor([True, False, True, True, True, True, True])
+    candidates = ~is_track
+    centers = torch.tensor([[0.0, 0.0], [10.0, 0.0], [1.5, 0.0], [10.5, 0.0], [20.0, 0.0], [21.0, 0.0], [30.0, 0.0]])
+    scores = torch.tensor([0.9, 0.1, 0.8, 0.5, 0.4, 0.6, 0.5])
+    labels = torch.tensor([0, 0, 0, 0, 0, 6, 0])
+    born = suppress_births(candidates, is_track, kept, centers, scores, 2.0)
+    # 2: 1.5 m from live track 0 -> no; 3: track 1 dies, so it does not suppress -> yes;
+    # 5 (0.6) beats 4 (0.4) 1 m away -> 5 yes, 4 no; 6 alone -> yes
+    assert born.tolist() == [False, False, False, True, False, True, True]
+    # class-aware: 4 (class 0) and 5 (class 6) no longer suppress each other
+    born = suppress_births(candidates, is_track, kept, centers, scores, 2.0, labels)
+    assert born.tolist() == [False, False, False, True, True, True, True]
+    # radius 0: off; the distance is inclusive (exactly 2 m suppresses)
+    assert torch.equal(suppress_births(candidates, is_track, kept, centers, scores, 0.0), candidates)
+    centers[2] = torch.tensor([2.0, 0.0])
+    assert not suppress_births(candidates, is_track, kept, centers, scores, 2.0)[2]
+    # equal scores: the lower query index wins (deterministic)
+    two = suppress_births(torch.tensor([True, True]), torch.tensor([False, False]), torch.tensor([True, True]),
+                          torch.tensor([[0.0, 0.0], [1.0, 0.0]]), torch.tensor([0.5, 0.5]), 2.0)
+    assert two.tolist() == [True, False]
+
+
+def test_tracker_inference_birth_nms():
+    torch.manual_seed(0)
+    tracker = Tracker(16, num_queries=4, memory_length=2, num_heads=4, ffn_dims=32, birth_nms_radius=2.0)
+    state = tracker.empty_state()
+    _, pos, _ = tracker.queries(state)
+    centers = torch.tensor([[0.0, 0.0], [0.5, 0.0], [5.0, 5.0], [5.5, 5.0]])
+    state, ids = tracker.update(state, torch.randn(4, 16), pos[:, 0], torch.rand(4, 3),
+                                torch.tensor([0.6, 0.9, 0.2, 0.5]), centers=centers, labels=torch.zeros(4, dtype=torch.long))
+    assert ids.tolist() == [-1, 0, -1, 1] and len(state) == 2 and state.next_id == 2
+    # next frame: learned query 1 fires again at the same place as track 0 -> not born again
+    _, pos, _ = tracker.queries(state)
+    centers = torch.tensor([[0.6, 0.0], [5.5, 5.0], [0.0, 0.0], [0.7, 0.2], [40.0, 0.0], [9.0, 9.0]])
+    state, ids = tracker.update(state, torch.randn(6, 16), pos[:, 0], torch.rand(6, 3),
+                                torch.tensor([0.9, 0.8, 0.1, 0.95, 0.7, 0.1]), centers=centers)
+    assert ids.tolist() == [0, 1, -1, -1, 2, -1]
+    try:
+        tracker.update(state, torch.randn(7, 16), pos[:1, 0].expand(7, 16), torch.rand(7, 3), torch.rand(7))
+    except ValueError as error:
+        assert "centers" in str(error)
+    else:
+        raise AssertionError("birth NMS without centers must fail")
 
 
 def test_propagate_reference_points_ego_motion():

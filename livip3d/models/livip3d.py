@@ -70,6 +70,8 @@ class ModelConfig:
     birth_score: float = 0.4
     death_score: float = 0.35
     max_misses: int = 5
+    birth_nms_radius: float = 0.0
+    birth_nms_class_aware: bool = False
     num_modes: int = 6
     num_steps: int = 12
     frame_interval: float = 0.5
@@ -136,7 +138,8 @@ class LiViP3D(nn.Module):
         for layer in self.decoder.layers:  # one shared schedule (deepcopy made copies)
             layer.cross_attn.gate_schedule = self.gate_schedule
         self.tracker = Tracker(c.embed_dims, c.num_queries, c.memory_length, c.num_heads, c.ffn_dims, c.dropout,
-                               c.birth_score, c.death_score, c.max_misses)
+                               c.birth_score, c.death_score, c.max_misses, c.birth_nms_radius,
+                               c.birth_nms_class_aware)
         self.interaction = MapFreeInteraction(c.embed_dims, c.num_heads, c.ffn_dims, c.dropout, c.memory_length)
         self.trajectory = TrajectoryDecoder(c.embed_dims, c.num_modes, c.num_steps)
 
@@ -220,7 +223,8 @@ class LiViP3D(nn.Module):
                                                         self.config.frame_interval, frame.ego_pose, next_pose,
                                                         self.pc_range)
         state, track_ids = self.tracker.update(state, embedding, query_pos[:, 0], next_reference, scores.detach(),
-                                               assigned, false_tracks)
+                                               assigned, false_tracks, centers=boxes[:, :2].detach(),
+                                               labels=labels)
         out["track_ids"] = track_ids
         return out, state
 

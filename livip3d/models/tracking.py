@@ -12,7 +12,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-__all__ = ["TrackState", "TemporalMemoryAttention", "Tracker", "propagate_reference_points"]
+__all__ = ["TrackState", "TemporalMemoryAttention", "Tracker", "propagate_reference_points", "suppress_births"]
 
 
 @dataclass
@@ -80,6 +80,48 @@ def propagate_reference_points(reference_points: torch.Tensor, velocity: torch.T
     return ((moved - low) / extent).clamp(0, 1)
 
 
+def suppress_births(candidates: torch.Tensor, is_track: torch.Tensor, kept_tracks: torch.Tensor,
+                    centers: torch.Tensor, scores: torch.Tensor, radius: float,
+                    labels: torch.Tensor | None = None) -> torch.Tensor:
+    """Birth-time duplicate suppression (a BEV centre-distance NMS over new tracks only).
+
+    A candidate birth is dropped when its centre lies within `radius` m (≤) of a track that
+    lives on after this frame or of a higher-scored candidate birth kept in the same frame.
+    Candidates are visited by descending score (ties: lower query index first), so the result is
+    deterministic. With `labels`, only queries of the same label suppress each other
+    (class-aware); else any class does. Existing tracks are never removed here.
+
+    Args:
+        candidates: (Nq,) bool, queries that would become new tracks.
+        is_track, kept_tracks: (Nq,) bool, queries that are existing tracks / that stay tracks.
+        centers: (Nq, 2) BEV box centres (m) in this frame; scores: (Nq,); labels: (Nq,) or None.
+        radius: metres; <= 0 keeps every candidate.
+    Returns: (Nq,) bool, the candidates that are born.
+    """
+    if radius <= 0 or not bool(candidates.any()):
+        return candidates
+    device = candidates.device
+    # the few candidates and tracks are handled on the host (a handful per frame)
+    cand = candidates.nonzero().squeeze(1).cpu()
+    order = torch.argsort(-scores.detach().cpu()[cand].double(), stable=True)
+    cand = cand[order]
+    xy = centers.detach().cpu().double()
+    lab = labels.cpu() if labels is not None else None
+    anchors = (kept_tracks & is_track).nonzero().squeeze(1).cpu().tolist()
+    born = torch.zeros_like(candidates, device="cpu")
+    for index in cand.tolist():
+        if anchors:
+            others = torch.tensor(anchors)
+            near = torch.linalg.vector_norm(xy[others] - xy[index], dim=-1) <= radius
+            if lab is not None:
+                near &= lab[others] == lab[index]
+            if bool(near.any()):
+                continue
+        born[index] = True
+        anchors.append(index)
+    return born.to(device)
+
+
 class TemporalMemoryAttention(nn.Module):
     """Each query attends to its own past embeddings only (never to other tracks):
     MHA (Hh heads) with the query as the single target and its M memory slots as keys/values ->
@@ -117,6 +159,10 @@ class Tracker(nn.Module):
         memory_length: FIFO length of the memory bank (4).
         birth_score: a learned query becomes a track at score >= 0.4 (inference).
         death_score, max_misses: a track with score < 0.35 for 5 consecutive frames is dropped.
+        birth_nms_radius: inference only: a learned query is not born as a new track within this
+            BEV distance (m) of a track that lives on or of a higher-scored birth of the same frame
+            (`suppress_births`; 0: off, SPEC's rule alone). birth_nms_class_aware: only tracks
+            of the same label suppress a birth.
 
     In training the life cycle follows the ground truth instead (MOTR): a learned query matched to
     a ground-truth agent becomes a track assigned to it, a track keeps its assignment while its
@@ -130,10 +176,11 @@ class Tracker(nn.Module):
 
     def __init__(self, embed_dims: int = 256, num_queries: int = 300, memory_length: int = 4, num_heads: int = 8,
                  ffn_dims: int = 512, dropout: float = 0.1, birth_score: float = 0.4, death_score: float = 0.35,
-                 max_misses: int = 5) -> None:
+                 max_misses: int = 5, birth_nms_radius: float = 0.0, birth_nms_class_aware: bool = False) -> None:
         super().__init__()
         self.embed_dims, self.num_queries, self.memory_length = embed_dims, num_queries, memory_length
         self.birth_score, self.death_score, self.max_misses = birth_score, death_score, max_misses
+        self.birth_nms_radius, self.birth_nms_class_aware = birth_nms_radius, birth_nms_class_aware
         self.query_embedding = nn.Embedding(num_queries, 2 * embed_dims)
         self.reference_points = nn.Linear(embed_dims, 3)
         self.memory_attention = TemporalMemoryAttention(embed_dims, num_heads, ffn_dims, dropout)
@@ -167,7 +214,8 @@ class Tracker(nn.Module):
     def update(self, state: TrackState, embedding: torch.Tensor, query_pos: torch.Tensor,
                next_reference_points: torch.Tensor, scores: torch.Tensor,
                assigned_gt_ids: torch.Tensor | None = None,
-               false_tracks: torch.Tensor | None = None) -> tuple[TrackState, torch.Tensor]:
+               false_tracks: torch.Tensor | None = None, centers: torch.Tensor | None = None,
+               labels: torch.Tensor | None = None) -> tuple[TrackState, torch.Tensor]:
         """The tracks after one frame, and each query's track id.
 
         Args:
@@ -180,6 +228,8 @@ class Tracker(nn.Module):
                 in this frame (-1: none). None: inference rules (score thresholds).
             false_tracks: training only, optional (Nq,) bool: learned queries kept as tracks for
                 the next frame without an assignment (their ground-truth id stays -1).
+            centers, labels: inference only, (Nq, 2) BEV box centres (m) and (Nq,) labels of this
+                frame, for the birth-time duplicate suppression (needed when birth_nms_radius > 0).
         Returns:
             the next `TrackState`, and (Nq,) int64 track ids (-1 for queries that are not tracks).
         """
@@ -190,6 +240,12 @@ class Tracker(nn.Module):
             low = scores < self.death_score
             misses = torch.where(low, misses + 1, torch.zeros_like(misses))
             keep = torch.where(is_track, misses < self.max_misses, scores >= self.birth_score)
+            if self.birth_nms_radius > 0:
+                if centers is None:
+                    raise ValueError("birth_nms_radius > 0 needs the queries' centers")
+                births = suppress_births(keep & ~is_track, is_track, keep, centers, scores, self.birth_nms_radius,
+                                         labels if self.birth_nms_class_aware else None)
+                keep = (keep & is_track) | births
             gt_ids = torch.full((num_query,), -1, dtype=torch.int64, device=embedding.device)
         else:
             keep = assigned_gt_ids >= 0
