@@ -37,17 +37,32 @@ def test_tiny_forward_backward(frames):
 
 def test_tiny_inference_tracks_and_metrics(frames):
     torch.manual_seed(0)
-    model = build_model("tiny", birth_score=0.0).eval()
+    model = build_model("tiny", birth_score=0.0, birth_nms_radius=0.0).eval()
     with torch.no_grad():
         outputs = model(frames)
     first = outputs[0]["track_ids"]
-    assert (first >= 0).all()  # birth score 0: every learned query is born
+    assert (first >= 0).all()  # birth score 0 and no birth NMS: every learned query is born
     assert outputs[1]["track_ids"][: len(first)].tolist() == first.tolist()  # ids persist
     metrics = end_to_end_metrics([detections(o) for o in outputs],
                                  [dict(centers=f.boxes[:, :2].numpy(), labels=f.labels.numpy(),
                                        future=f.future.numpy(), future_valid=f.future_valid.numpy()) for f in frames])
     assert "EPA" in metrics and "mAP" in metrics
     assert 0.1 <= mean_lidar_weight(outputs) <= 0.9  # the early gate floor is 0.1
+
+
+def test_tiny_birth_nms_leaves_no_close_same_class_births(frames):
+    torch.manual_seed(0)
+    model = build_model("tiny", birth_score=0.0).eval()  # the tiny config's birth NMS (3 m, class-aware)
+    radius = model.config.birth_nms_radius
+    assert radius > 0 and model.config.birth_nms_class_aware
+    with torch.no_grad():
+        first = model(frames[:1])[0]
+    born = first["track_ids"] >= 0
+    assert 0 < int(born.sum()) < born.numel()
+    xy, labels = first["boxes"][born, :2], first["labels"][born]
+    distance = torch.cdist(xy, xy) + torch.eye(len(xy)) * 1e9
+    same = labels[:, None] == labels[None, :]
+    assert not bool(((distance <= radius) & same).any())
 
 
 def test_state_dict_round_trip_keeps_schedule(frames):

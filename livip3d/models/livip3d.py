@@ -82,7 +82,7 @@ TINY = ModelConfig(embed_dims=64, num_layers=2, num_queries=100, ffn_dims=128, d
                    max_voxels=8000, pillar_channels=16, bev_channels=(16, 32, 64), bev_blocks=(1, 1, 1),
                    neck_channels=(16, 24, 24), image_backbone="small",
                    image_backbone_kwargs=dict(widths=(16, 32, 64), stem=8), gate_switch_step=2000,
-                   birth_score=0.3, death_score=0.25)
+                   birth_score=0.3, death_score=0.25, birth_nms_radius=3.0, birth_nms_class_aware=True)
 
 
 class LiViP3D(nn.Module):
