@@ -38,6 +38,10 @@ def test_table_for_one_step_checkpoint(checkpoint, tmp_path):
     every = evaluate_cli.evaluate(["--checkpoint", str(checkpoint), "--scenes", "1", "--threads", "1",
                                    "--set", "birth_score=0.0"], stream=io.StringIO())
     assert every["counts"]["num_pred"] > 0
+    # ... including the birth NMS (the tiny config's 3 m): turning it off never gives fewer tracks
+    no_nms = evaluate_cli.evaluate(["--checkpoint", str(checkpoint), "--scenes", "1", "--threads", "1",
+                                    "--set", "birth_score=0.0", "--set", "birth_nms_radius=0.0"], stream=io.StringIO())
+    assert no_nms["counts"]["num_pred"] >= every["counts"]["num_pred"]
     assert evaluate_cli.main(["--checkpoint", str(checkpoint), "--set", "embed_dims=8"]) == 2
     saved = json.loads((tmp_path / "m.json").read_text())
     for key in ("minADE", "minFDE", "MR", "EPA", "precision", "recall", "fp_ratio", "mAP", "per_class"):
