@@ -335,17 +335,12 @@ std::vector<at::Tensor> prepare_levels(at::TensorList mlvl_feats, const at::Tens
   return feats;
 }
 
-// Zeroed gradient buffers shaped and strided like the levels (dense), views of one allocation: one
-// memset launch for all levels (the ~190 MB of it is most of the backward's time at paper scale).
+// Zeroed gradient buffers shaped and strided like the levels (dense). One allocation each: an
+// op's outputs must not alias each other (one buffer with views would save three memset launches).
 std::vector<at::Tensor> zeroed_like(const std::vector<at::Tensor>& feats, at::ScalarType dtype) {
-  int64_t total = 0;
-  for (const at::Tensor& f : feats) total += f.numel();
-  const at::Tensor flat = at::zeros({total}, feats[0].options().dtype(dtype));
   std::vector<at::Tensor> out;
-  int64_t start = 0;
   for (const at::Tensor& f : feats) {
-    out.push_back(flat.narrow(0, start, f.numel()).as_strided(f.sizes(), f.strides()));
-    start += f.numel();
+    out.push_back(at::empty_strided(f.sizes(), f.strides(), f.options().dtype(dtype)).zero_());
   }
   return out;
 }
