@@ -120,16 +120,32 @@ def _step(fn: Callable, inputs: dict[str, Any], backward: bool) -> Callable[[], 
     return forward_backward
 
 
-def _agrees(got, expected) -> tuple[bool, float]:
-    """Same mask, allclose outputs (and gradients) at float32 accuracy, non-zero outputs."""
+def _agrees(got, expected, exact) -> tuple[bool, float]:
+    """Same mask as the float32 reference, outputs (and gradients) as close to the float64
+    reference `exact` as the float32 reference is (within 2x, plus 1e-6 of the scale), non-zero
+    outputs. A fixed tolerance against the float32 reference does not work: float32 projections of
+    points ~1000 px out differ in their last ulps between any two implementations, which moves
+    bilinear weights by a few 1e-5 of the output scale. The error returned is against `exact`."""
     ok = torch.equal(got[1], expected[1]) and bool(got[1].any())
     errors = []
-    pairs = [(got[0], expected[0])] + (list(zip(got[2], expected[2])) if len(got) > 2 else [])
-    for a, e in pairs:
-        scale = max(1.0, float(e.abs().max()))
-        errors.append(float((a.double() - e.double()).abs().max()) / scale)
-        ok = ok and bool((e != 0).any()) and torch.allclose(a, e, rtol=1e-4, atol=1e-5 * scale)
+    pairs = [(got[0], expected[0], exact[0])]
+    if len(got) > 2:
+        pairs += list(zip(got[2], expected[2], exact[2]))
+    for a, e, x in pairs:
+        scale = max(1.0, float(x.abs().max()))
+        error = float((a.double() - x).abs().max()) / scale
+        reference_error = float((e.double() - x).abs().max()) / scale
+        errors.append(error)
+        ok = ok and bool((e != 0).any()) and error <= 2 * reference_error + 1e-6
     return bool(ok), max(errors)
+
+
+def _in_float64(inputs: dict[str, Any]) -> dict[str, Any]:
+    """The same inputs in float64, for the exact reference of the agreement check."""
+    return dict(mlvl_feats=[f.double() for f in inputs["mlvl_feats"]],
+                reference_points=inputs["reference_points"].double(),
+                lidar2img=camera_rig().to(inputs["lidar2img"].device), logits=inputs["logits"].double(),
+                grad_out=inputs["grad_out"].double())
 
 
 def bytes_moved(inputs: dict[str, Any], mask: torch.Tensor, backward: bool) -> int:
@@ -197,7 +213,8 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
             reference_fn = _step(detr3d_softmax_reference, inputs, backward)
             fused_fn = _step(fused, inputs, backward)
             expected, got = reference_fn(), fused_fn()
-            agrees, err = _agrees(got, expected)
+            exact = _step(detr3d_softmax_reference, _in_float64(inputs), backward)()
+            agrees, err = _agrees(got, expected, exact)
             mask = got[1]
             if not backward:
                 seen = mask.sum(-1).float()
@@ -212,7 +229,7 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
                 # The levels channels-last (C innermost), read in place: each tap one coalesced read.
                 cl_inputs = dict(inputs, mlvl_feats=[channels_last(f) for f in inputs["mlvl_feats"]])
                 cl_fn = _step(fused, cl_inputs, backward)
-                cl_agrees, cl_err = _agrees(cl_fn(), expected)
+                cl_agrees, cl_err = _agrees(cl_fn(), expected, exact)
                 variants["fused (channels-last levels)"] = (cl_fn, cl_agrees, cl_err)
             _log(f"{label}: timing {variant_of}")
             stats = measure_interleaved({name: fn for name, (fn, _, _) in variants.items()}, device=device,
