@@ -234,10 +234,9 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
             _log(f"{label}: timing {variant_of}")
             stats = measure_interleaved({name: fn for name, (fn, _, _) in variants.items()}, device=device,
                                         quick=quick)
-            reference_ms = None
+            reference_ms = stats["reference (DETR3D sampling + masked softmax)"]["median_ms"]
             for name, (fn, ok, error) in variants.items():
                 st = stats[name]
-                reference_ms = reference_ms or st["median_ms"]
                 row = dict(op=f"{OP} ({variant_of})", variant=name, cloud=label, queries=queries, **st,
                            bytes=moved, gb_per_s=moved / (st["median_ms"] * 1e-3) / 1e9,
                            peak_mib=peak_memory_mib(fn, device), agrees=ok,

@@ -107,7 +107,19 @@ class FPN(nn.Module):
         return outs
 
 
-class SmallImageBackbone(nn.Module):
+class _StagedBackbone(nn.Module):
+    """An image trunk as `stem` then `stages` (an nn.ModuleList): returns every stage's output."""
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        x = self.stem(images)
+        outs = []
+        for stage in self.stages:
+            x = stage(x)
+            outs.append(x)
+        return outs
+
+
+class SmallImageBackbone(_StagedBackbone):
     """A small CNN for CPU runs: a stride-4 stem, then stages at strides 8, 16, 32 (widths
     ``widths``), each conv-BN-ReLU twice. Output: 3 maps at strides 8/16/32, finest first."""
 
@@ -120,14 +132,6 @@ class SmallImageBackbone(nn.Module):
             previous = width
         self.stages = nn.ModuleList(stages)
         self.out_channels = tuple(widths)
-
-    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
-        x = self.stem(images)
-        outs = []
-        for stage in self.stages:
-            x = stage(x)
-            outs.append(x)
-        return outs
 
 
 class Bottleneck(nn.Module):
@@ -211,7 +215,7 @@ def _resnet50_trunk(source: str) -> nn.Module:
     return _BuiltinResNet50()
 
 
-class ResNet50Backbone(nn.Module):
+class ResNet50Backbone(_StagedBackbone):
     """ResNet-50 trunk (random init, no weights downloaded), C3..C5 at strides 8/16/32 with
     512/1024/2048 channels (23.5M parameters). torchvision's network when torchvision is installed,
     else a built-in copy of the same architecture (same modules, parameter names and shapes);
@@ -227,14 +231,6 @@ class ResNet50Backbone(nn.Module):
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1)
         self.stages = nn.ModuleList([net.layer2, net.layer3, net.layer4])
         self.out_channels = (512, 1024, 2048)
-
-    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
-        x = self.stem(images)
-        outs = []
-        for stage in self.stages:
-            x = stage(x)
-            outs.append(x)
-        return outs
 
 
 def build_image_backbone(name: str, **kwargs) -> nn.Module:
