@@ -330,6 +330,34 @@ def test_value_layouts_agree(device, gen):
             assert got[0].is_contiguous(memory_format=torch.channels_last)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_cpu_forward_chunks_and_layouts(dtype, threads, gen):
+    """The CPU forward cuts its work into chunks the threads claim (256 tasks on a channels-last map;
+    (b, h, up to 1024 queries) on a channel-major one, sampled plane by plane in row order): with
+    several chunks of each kind and a last partial one, both layouts give the same bits, whatever the
+    thread count, and match the reference."""
+    shape = (2, 1100, 24, 3, 9, 13, 3, 7, 0.9)  # 2 x 1100 x 3 tasks; 1100 queries: two query chunks
+    inputs = [t.to(dtype) for t in make_inputs(shape, "edges", 3.0, dtype=torch.float64, generator=gen)]
+    # the reference in the op's dtype, or in float32 from the same rounded inputs for bfloat16
+    expected_dtype = torch.float32 if dtype == torch.bfloat16 else dtype
+    expected = run(reference, [t.to(expected_dtype) for t in inputs], shape, 1.5)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        outputs = {name: run(ops.bev_deformable_attention, [value] + inputs[1:], shape, 1.5)
+                   for name, value in value_layouts(inputs[0]) if name != "strided"}
+    finally:
+        torch.set_num_threads(previous)
+    for a, e in zip(outputs["contiguous"], outputs["channels_last"]):
+        assert torch.equal(a, e)
+    # float32: 5e4 outputs, so a few land a little past TOL's atol of 1e-6 (FMA vs torch rounding)
+    tol = {torch.bfloat16: dict(rtol=2e-2, atol=2e-2), torch.float32: dict(rtol=1e-4, atol=1e-5),
+           torch.float64: TOL[torch.float64]}[dtype]
+    for a, e in zip(outputs["contiguous"], expected):
+        torch.testing.assert_close(a.to(expected_dtype), e, **tol)
+
+
 CUDA_CASES = {
     # name: (B, Nq, E, Hh, H, W, P, hidden, temperature): the lane mappings' corner cases
     "paper_heads_d32_hid32": (1, 37, 256, 8, 13, 11, 4, 32, 1.5),

@@ -207,6 +207,79 @@ inline void mlp_base_pass(const MlpPacked<acc_t>& m, const acc_t* query, int64_t
   }
 }
 
+// mlp_base_pass of two queries at once, the same arithmetic per query: each pass's sum over d is one
+// chain of dependent FMAs per vector, so interleaving two queries (and up to 4 vectors each) keeps
+// the FMA units busy where one query alone waits on their latency.
+template <typename acc_t, int JV>
+inline void mlp_base_pair(const MlpPacked<acc_t>& m, const acc_t* query0, const acc_t* query1, int64_t d_n,
+                          acc_t* base0, acc_t* base1) {
+  using V = Vecs<acc_t>;
+  using Vec = typename V::Vec;
+  constexpr int64_t W = V::kWidth;
+  for (int64_t j0 = 0; j0 < m.hp; j0 += JV * W) {
+    Vec a0[JV], a1[JV];
+    for (int r = 0; r < JV; ++r) a0[r] = a1[r] = V::load(m.b1.data() + j0 + r * W);
+    for (int64_t d = 0; d < d_n; ++d) {
+      const acc_t* row = m.wq_t.data() + d * m.hp + j0;
+      const Vec q0 = V::splat(query0[d]), q1 = V::splat(query1[d]);
+      for (int r = 0; r < JV; ++r) {
+        const Vec w = V::load(row + r * W);
+        a0[r] = V::madd(w, q0, a0[r]);
+        a1[r] = V::madd(w, q1, a1[r]);
+      }
+    }
+    for (int r = 0; r < JV; ++r) {
+      V::store(base0 + j0 + r * W, a0[r]);
+      V::store(base1 + j0 + r * W, a1[r]);
+    }
+  }
+}
+
+// Vectors per base pass: the most, up to 4, that divide hp / W (two queries x 4 accumulators fit
+// the 16 vector registers of SSE / AVX2).
+template <typename T>
+inline int base_pass_vectors(int64_t hp) {
+  const int64_t v = hp / Vecs<T>::kWidth;
+  return v % 4 == 0 ? 4 : (v % 2 == 0 ? 2 : 1);
+}
+
+// base (count x hp) of count query rows (row i at query + i * row_stride, D channels), two at a time;
+// qtmp: 2 x dp scratch for the rows in opmath.
+template <typename scalar_t, typename acc_t>
+inline void mlp_bases(const MlpPacked<acc_t>& m, const scalar_t* query, int64_t row_stride, int64_t count,
+                      int64_t d_n, acc_t* qtmp, acc_t* base) {
+  const int64_t hp = m.hp, dp = m.dp;
+  auto row = [&](int64_t i, int slot) -> const acc_t* {
+    const scalar_t* src = query + i * row_stride;
+    if constexpr (std::is_same_v<scalar_t, acc_t>) {
+      return src;
+    } else {
+      acc_t* dst = qtmp + slot * dp;
+      for (int64_t d = 0; d < d_n; ++d) dst[d] = static_cast<acc_t>(src[d]);
+      return dst;
+    }
+  };
+  const int jv = base_pass_vectors<acc_t>(hp);
+  int64_t i = 0;
+  for (; i + 1 < count; i += 2) {
+    const acc_t *q0 = row(i, 0), *q1 = row(i + 1, 1);
+    acc_t *b0 = base + i * hp, *b1 = b0 + hp;
+    switch (jv) {
+      case 4: mlp_base_pair<acc_t, 4>(m, q0, q1, d_n, b0, b1); break;
+      case 2: mlp_base_pair<acc_t, 2>(m, q0, q1, d_n, b0, b1); break;
+      default: mlp_base_pair<acc_t, 1>(m, q0, q1, d_n, b0, b1); break;
+    }
+  }
+  if (i < count) {
+    const acc_t* q0 = row(i, 0);
+    switch (jv) {
+      case 4: mlp_base_pass<acc_t, 4>(m, q0, d_n, base + i * hp); break;
+      case 2: mlp_base_pass<acc_t, 2>(m, q0, d_n, base + i * hp); break;
+      default: mlp_base_pass<acc_t, 1>(m, q0, d_n, base + i * hp); break;
+    }
+  }
+}
+
 // The MLP of NP points of a head at once (each w1 column load serves the NP points): pre[p][j] =
 // base[j] + sum_d w1[j, d] * sample[p][d] + w1[j, 2D] * dx[p] + w1[j, 2D + 1] * dy[p] and
 // logit[p] = b2 + sum_j w2[j] * relu(pre[p][j]).
@@ -253,14 +326,15 @@ inline void mlp_points_pass(const MlpPacked<acc_t>& m, const acc_t* base, const 
   for (int p = 0; p < NP; ++p) logit[p] = m.b2 + V::hsum(lacc[p]);
 }
 
+// The MLP of the P points of one head: pre (P x hp) and the logits (P), from base (hp) and the
+// samples (P x dp).
 template <typename acc_t, int JV>
-inline void mlp_points_all(const MlpPacked<acc_t>& m, Scratch<acc_t>& k, int64_t p_n, int64_t d_n, int64_t dp) {
+inline void mlp_points_all(const MlpPacked<acc_t>& m, const acc_t* base, const acc_t* samples, const acc_t* dx,
+                           const acc_t* dy, int64_t p_n, int64_t d_n, int64_t dp, acc_t* pre, acc_t* logits) {
   int64_t p = 0;
-  const acc_t* base = k.base.data();
   auto run = [&](auto np) {
     constexpr int NP = decltype(np)::value;
-    mlp_points_pass<acc_t, NP, JV>(m, base, k.samples.data() + p * dp, dp, k.dx.data() + p, k.dy.data() + p, d_n,
-                                   k.pre.data() + p * m.hp, k.weights.data() + p);
+    mlp_points_pass<acc_t, NP, JV>(m, base, samples + p * dp, dp, dx + p, dy + p, d_n, pre + p * m.hp, logits + p);
     p += NP;
   };
   while (p_n - p >= 4) run(std::integral_constant<int, 4>{});
@@ -304,13 +378,28 @@ inline void prefetch_sample_write(const bev::Bilinear<acc_t>& bil, T* gh, int64_
   }
 }
 
+// tanh of n values in the precision of acc_t (the float build's tanh_floats, else tanh_acc), for
+// the raw offsets of many tasks at once: tanh_floats is a polynomial whose latency, one task's 2P
+// values at a time, was a fifth of the forward.
+template <typename acc_t>
+inline void tanh_range(const acc_t* raw, acc_t* out, int64_t n) {
+  if constexpr (std::is_same_v<acc_t, float>) {
+    if (n > 0) tanh_floats(raw, out, n);
+  } else {
+    for (int64_t i = 0; i < n; ++i) out[i] = tanh_acc(raw[i]);
+  }
+}
+
 // First half of the forward of one (b, q, h): the sampling locations (centre and P points) and
-// their deltas, and a prefetch of the value they read (and of the value gradient where gv is given).
-// It runs a few tasks ahead of head_finish so the gathers of the next tasks overlap the MLP of this
-// one: the op is bound by memory latency.
+// their deltas, and (where prefetch is set) a prefetch of the value they read (and of the value
+// gradient where gv is given). It runs a few tasks ahead of the sampling so the gathers of the next
+// tasks overlap the MLP of this one: the op is bound by memory latency. th: tanh of the task's 2P raw
+// offsets (x, y interleaved) where the caller computed them for many tasks at once; nullptr:
+// computed here.
 template <typename scalar_t, typename acc_t>
 inline void head_locate(const Sizes<acc_t>& s, const scalar_t* value, const scalar_t* ref, const scalar_t* offsets,
-                        int64_t b, int64_t q, int64_t h, Scratch<acc_t>& k, acc_t* gv = nullptr) {
+                        int64_t b, int64_t q, int64_t h, Scratch<acc_t>& k, acc_t* gv = nullptr,
+                        const acc_t* th = nullptr, bool prefetch = true) {
   const acc_t limit = bev::grid_clamp_limit<acc_t>();
   const int64_t d_n = s.head_dim, p_n = s.num_points;
   const scalar_t* r = ref + (b * s.num_query + q) * 2;
@@ -320,24 +409,19 @@ inline void head_locate(const Sizes<acc_t>& s, const scalar_t* value, const scal
   k.cy = acc_t(2) * static_cast<acc_t>(r[1]) - acc_t(1);
   k.centre = bev::bilinear_border(bev::clamp(k.cx, -limit, limit), bev::clamp(k.cy, -limit, limit), s.height,
                                   s.width, s.map.row, s.map.col);
-  prefetch_sample(k.centre, vh, s.map.channel, d_n);
+  if (prefetch) prefetch_sample(k.centre, vh, s.map.channel, d_n);
   if (gv != nullptr) prefetch_sample_write(k.centre, gv + head_offset, s.map.channel, d_n);
-  const scalar_t* off = offsets + ((b * s.num_query + q) * s.num_heads + h) * p_n * 2;
-  if constexpr (std::is_same_v<acc_t, float>) {
-    // tanh of the 2P raw offsets at once (interleaved x, y), then split.
-    acc_t* raw = k.pre.data();  // free until head_finish: 2P <= P * hp
-    acc_t* th = raw + 2 * p_n;
+  if (th == nullptr) {
+    const scalar_t* off = offsets + ((b * s.num_query + q) * s.num_heads + h) * p_n * 2;
+    acc_t* raw = k.pre.data();  // free until the MLP: 4P <= P * hp
+    acc_t* out = raw + 2 * p_n;
     for (int64_t i = 0; i < 2 * p_n; ++i) raw[i] = static_cast<acc_t>(off[i]);
-    if (p_n > 0) tanh_floats(raw, th, 2 * p_n);
-    for (int64_t p = 0; p < p_n; ++p) {
-      k.tx[p] = th[2 * p];
-      k.ty[p] = th[2 * p + 1];
-    }
-  } else {
-    for (int64_t p = 0; p < p_n; ++p) {
-      k.tx[p] = tanh_acc(static_cast<acc_t>(off[2 * p]));
-      k.ty[p] = tanh_acc(static_cast<acc_t>(off[2 * p + 1]));
-    }
+    tanh_range(raw, out, 2 * p_n);
+    th = out;
+  }
+  for (int64_t p = 0; p < p_n; ++p) {
+    k.tx[p] = th[2 * p];
+    k.ty[p] = th[2 * p + 1];
   }
   for (int64_t p = 0; p < p_n; ++p) {
     // bev::bounded_offset: (tanh(raw) * scale) * per_axis.
@@ -347,12 +431,28 @@ inline void head_locate(const Sizes<acc_t>& s, const scalar_t* value, const scal
     k.guy[p] = k.cy + k.dy[p];
     k.points[p] = bev::bilinear_border(bev::clamp(k.gux[p], -limit, limit), bev::clamp(k.guy[p], -limit, limit),
                                        s.height, s.width, s.map.row, s.map.col);
-    prefetch_sample(k.points[p], vh, s.map.channel, d_n);
+    if (prefetch) prefetch_sample(k.points[p], vh, s.map.channel, d_n);
     if (gv != nullptr) prefetch_sample_write(k.points[p], gv + head_offset, s.map.channel, d_n);
   }
 }
 
-// Second half: the P samples, the MLP pre-activations and the softmax weights.
+// The MLP of one head's P points and the softmax: k.pre (P x hp) and k.weights, from base (hp), the
+// samples (P x dp) and k.dx, k.dy.
+template <typename acc_t>
+inline void head_mlp(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const acc_t* base, const acc_t* samples,
+                     Scratch<acc_t>& k) {
+  const int64_t d_n = s.head_dim, p_n = s.num_points, dp = m.dp;
+  const acc_t *dx = k.dx.data(), *dy = k.dy.data();
+  switch (pass_vectors<acc_t>(m.hp)) {
+    case 4: mlp_points_all<acc_t, 4>(m, base, samples, dx, dy, p_n, d_n, dp, k.pre.data(), k.weights.data()); break;
+    case 2: mlp_points_all<acc_t, 2>(m, base, samples, dx, dy, p_n, d_n, dp, k.pre.data(), k.weights.data()); break;
+    default: mlp_points_all<acc_t, 1>(m, base, samples, dx, dy, p_n, d_n, dp, k.pre.data(), k.weights.data()); break;
+  }
+  softmax_t(k.weights.data(), p_n, s.temperature);
+}
+
+// Second half (the backward's recomputation): the P samples, the query in opmath, the MLP
+// pre-activations and the softmax weights.
 template <typename scalar_t, typename acc_t>
 inline void head_finish(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const scalar_t* value,
                         const scalar_t* query, int64_t b, int64_t q, int64_t h, Scratch<acc_t>& k) {
@@ -361,56 +461,226 @@ inline void head_finish(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const 
   for (int64_t p = 0; p < p_n; ++p) sample_head(k.points[p], vh, s.map.channel, d_n, k.samples.data() + p * dp);
   const scalar_t* qh = query + (b * s.num_query + q) * s.channels + h * d_n;
   for (int64_t d = 0; d < d_n; ++d) k.query[d] = static_cast<acc_t>(qh[d]);
-  switch (pass_vectors<acc_t>(m.hp)) {
-    case 4:
-      mlp_base_pass<acc_t, 4>(m, k.query.data(), d_n, k.base.data());
-      mlp_points_all<acc_t, 4>(m, k, p_n, d_n, dp);
-      break;
-    case 2:
-      mlp_base_pass<acc_t, 2>(m, k.query.data(), d_n, k.base.data());
-      mlp_points_all<acc_t, 2>(m, k, p_n, d_n, dp);
-      break;
-    default:
-      mlp_base_pass<acc_t, 1>(m, k.query.data(), d_n, k.base.data());
-      mlp_points_all<acc_t, 1>(m, k, p_n, d_n, dp);
-      break;
+  switch (base_pass_vectors<acc_t>(m.hp)) {
+    case 4: mlp_base_pass<acc_t, 4>(m, k.query.data(), d_n, k.base.data()); break;
+    case 2: mlp_base_pass<acc_t, 2>(m, k.query.data(), d_n, k.base.data()); break;
+    default: mlp_base_pass<acc_t, 1>(m, k.query.data(), d_n, k.base.data()); break;
   }
-  softmax_t(k.weights.data(), p_n, s.temperature);
+  head_mlp(s, m, k.base.data(), k.samples.data(), k);
 }
 
-// Tasks (b, q, h) first .. last - 1 of the forward (h fastest).
+// The outputs of one (b, q, h): context[d] = sum_p weight[p] * sample[p][d] (in p order) and the
+// centre sample, converted to scalar_t.
+template <typename scalar_t, typename acc_t>
+inline void head_outputs(const acc_t* weights, const acc_t* samples, int64_t dp, int64_t p_n, int64_t d_n,
+                         const acc_t* centre_sample, scalar_t* oc, scalar_t* ox) {
+  int64_t d0 = 0;
+  if constexpr (std::is_same_v<scalar_t, acc_t>) {
+    using V = Vecs<acc_t>;
+    for (; d0 + V::kWidth <= d_n; d0 += V::kWidth) {
+      typename V::Vec acc = {};
+      for (int64_t p = 0; p < p_n; ++p) acc = V::madd(V::splat(weights[p]), V::load(samples + p * dp + d0), acc);
+      V::store(ox + d0, acc);
+    }
+  }
+  for (int64_t d = d0; d < d_n; ++d) {
+    acc_t acc = acc_t(0);
+    for (int64_t p = 0; p < p_n; ++p) acc = madd1(weights[p], samples[p * dp + d], acc);
+    ox[d] = static_cast<scalar_t>(acc);
+  }
+  if (centre_sample != nullptr) {
+    for (int64_t d = 0; d < d_n; ++d) oc[d] = static_cast<scalar_t>(centre_sample[d]);
+  }
+}
+
+// One tap set of a sample for the plane sweep: the neighbours' element offsets, weights and a
+// bit per valid neighbour.
+template <typename acc_t>
+struct PlaneTaps {
+  int64_t offset[4];
+  acc_t weight[4];
+  int32_t valid;     // bit c: neighbour c is inside the map
+  int32_t row, col;  // of the first neighbour
+};
+
+// Per-thread buffers of the forward, kept across the chunks of work a thread takes.
+template <typename acc_t>
+struct ForwardScratch {
+  std::vector<Scratch<acc_t>> ring;
+  std::vector<acc_t> raw, th, base, qtmp, centre, samples, dx, dy;
+  std::vector<PlaneTaps<acc_t>> taps;
+  std::vector<int32_t> order, by_col, start;
+  ForwardScratch(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, int64_t ring_size, int64_t max_tasks,
+                 bool planar)
+      : raw(max_tasks * 2 * s.num_points), th(max_tasks * 2 * s.num_points), base(max_tasks * m.hp),
+        qtmp(2 * m.dp), centre(m.dp) {
+    ring.reserve(ring_size);
+    for (int64_t i = 0; i < ring_size; ++i) ring.emplace_back(s, m.hp, m.dp);
+    if (planar) {
+      const int64_t samples_n = max_tasks * (1 + s.num_points);
+      samples.assign(samples_n * m.dp, acc_t(0));  // the channel padding stays 0
+      dx.resize(max_tasks * s.num_points);
+      dy.resize(max_tasks * s.num_points);
+      taps.resize(samples_n);
+      order.resize(samples_n);
+      by_col.resize(samples_n);
+      start.resize(std::max(s.height, s.width) + 1);
+    }
+  }
+};
+
+// Tasks (b, q, h) first .. last - 1 of the forward (h fastest) on a map whose head channels are
+// contiguous at a pixel (channels-last): first the tanh of every raw offset and the query part of the
+// MLP for all the tasks (vectorized across tasks), then per task the samples, located a few tasks
+// ahead so their prefetches overlap the MLP of the current task.
 template <typename scalar_t, typename acc_t>
 void forward_range(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const scalar_t* pv, const scalar_t* pr,
                    const scalar_t* po, const scalar_t* pq, scalar_t* out_centre, scalar_t* out_context,
-                   int64_t first, int64_t last) {
-  const int64_t kAhead = bev_ahead();  // tasks located (and prefetched) ahead
-  const int64_t d_n = s.head_dim, p_n = s.num_points, dp = m.dp;
-  std::vector<Scratch<acc_t>> ring;
-  ring.reserve(kAhead + 1);
-  for (int64_t i = 0; i <= kAhead; ++i) ring.emplace_back(s, m.hp, dp);
-  std::vector<acc_t> centre_sample(dp), ctx(dp);
+                   int64_t first, int64_t last, ForwardScratch<acc_t>& fs) {
+  const int64_t kAhead = static_cast<int64_t>(fs.ring.size()) - 1;  // tasks located (and prefetched) ahead
+  const int64_t d_n = s.head_dim, p_n = s.num_points, dp = m.dp, hp = m.hp, n = last - first;
+  // The offsets of task t start at t * 2P and its query row at t * D (E = heads * D).
+  const acc_t* raw;
+  if constexpr (std::is_same_v<scalar_t, acc_t>) {
+    raw = po + first * 2 * p_n;
+  } else {
+    for (int64_t i = 0; i < n * 2 * p_n; ++i) fs.raw[i] = static_cast<acc_t>(po[first * 2 * p_n + i]);
+    raw = fs.raw.data();
+  }
+  tanh_range(raw, fs.th.data(), n * 2 * p_n);
+  mlp_bases(m, pq + first * d_n, d_n, n, d_n, fs.qtmp.data(), fs.base.data());
   auto locate = [&](int64_t t) {
     const int64_t bq = t / s.num_heads;
-    head_locate(s, pv, pr, po, bq / s.num_query, bq % s.num_query, t % s.num_heads, ring[t % (kAhead + 1)]);
+    head_locate(s, pv, pr, po, bq / s.num_query, bq % s.num_query, t % s.num_heads, fs.ring[(t - first) % (kAhead + 1)],
+                static_cast<acc_t*>(nullptr), fs.th.data() + (t - first) * 2 * p_n);
   };
   for (int64_t t = first; t < last && t < first + kAhead; ++t) locate(t);
   for (int64_t t = first; t < last; ++t) {
     if (t + kAhead < last) locate(t + kAhead);
-    Scratch<acc_t>& k = ring[t % (kAhead + 1)];
-    const int64_t bq = t / s.num_heads, b = bq / s.num_query, q = bq % s.num_query, h = t % s.num_heads;
-    head_finish(s, m, pv, pq, b, q, h, k);
-    sample_head(k.centre, pv + b * s.map.batch + h * d_n * s.map.channel, s.map.channel, d_n, centre_sample.data());
-    for (int64_t d = 0; d < d_n; ++d) ctx[d] = acc_t(0);
-    for (int64_t p = 0; p < p_n; ++p) {
-      const acc_t w = k.weights[p];
-      const acc_t* sp = k.samples.data() + p * dp;
-      for (int64_t d = 0; d < d_n; ++d) ctx[d] = madd1(w, sp[d], ctx[d]);
-    }
+    Scratch<acc_t>& k = fs.ring[(t - first) % (kAhead + 1)];
+    const int64_t bq = t / s.num_heads, b = bq / s.num_query, h = t % s.num_heads;
+    const scalar_t* vh = pv + b * s.map.batch + h * d_n * s.map.channel;
+    for (int64_t p = 0; p < p_n; ++p) sample_head(k.points[p], vh, s.map.channel, d_n, k.samples.data() + p * dp);
+    head_mlp(s, m, fs.base.data() + (t - first) * hp, k.samples.data(), k);
     scalar_t* oc = out_centre + bq * s.channels + h * d_n;
     scalar_t* ox = out_context + bq * s.channels + h * d_n;
-    for (int64_t d = 0; d < d_n; ++d) {
-      oc[d] = static_cast<scalar_t>(centre_sample[d]);
-      ox[d] = static_cast<scalar_t>(ctx[d]);
+    if constexpr (std::is_same_v<scalar_t, acc_t>) {
+      sample_head(k.centre, vh, s.map.channel, d_n, oc);
+      head_outputs(k.weights.data(), k.samples.data(), dp, p_n, d_n, static_cast<const acc_t*>(nullptr), oc, ox);
+    } else {
+      sample_head(k.centre, vh, s.map.channel, d_n, fs.centre.data());
+      head_outputs(k.weights.data(), k.samples.data(), dp, p_n, d_n, fs.centre.data(), oc, ox);
+    }
+  }
+}
+
+// Planes of the channel-major map read together in the plane sweep.
+constexpr int64_t kSweepPlanes = 8;
+
+// The forward of head h of batch b for queries q0 .. q1 - 1 on a channel-major (contiguous
+// (B, E, H, W)) map. Sampling one point there reads D planes a plane apart (D separate lines, D
+// pages), so instead all the (1 + P) x (q1 - q0) samples of the head are located first, ordered by
+// row (a counting sort), and the head's planes are swept kSweepPlanes at a time in that order: the
+// reads of a plane then go through it from top to bottom, which the hardware prefetchers follow.
+// The per-sample arithmetic is that of sample_head, so the result is that of every other layout.
+template <typename scalar_t, typename acc_t>
+void forward_planar(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const scalar_t* pv, const scalar_t* pr,
+                    const scalar_t* po, const scalar_t* pq, scalar_t* out_centre, scalar_t* out_context, int64_t b,
+                    int64_t h, int64_t q0, int64_t q1, ForwardScratch<acc_t>& fs) {
+  const int64_t d_n = s.head_dim, p_n = s.num_points, dp = m.dp, hp = m.hp, nq = q1 - q0, per_q = 1 + p_n;
+  const int64_t n_samples = nq * per_q;
+  Scratch<acc_t>& k = fs.ring[0];
+  // tanh of the head's raw offsets (a stride of heads * 2P apart per query).
+  for (int64_t i = 0; i < nq; ++i) {
+    const scalar_t* off = po + ((b * s.num_query + q0 + i) * s.num_heads + h) * 2 * p_n;
+    for (int64_t j = 0; j < 2 * p_n; ++j) fs.raw[i * 2 * p_n + j] = static_cast<acc_t>(off[j]);
+  }
+  tanh_range(fs.raw.data(), fs.th.data(), nq * 2 * p_n);
+  // Locations.
+  auto keep = [&](int64_t i, const bev::Bilinear<acc_t>& bil) {
+    PlaneTaps<acc_t>& tp = fs.taps[i];
+    tp.valid = 0;
+    for (int c = 0; c < 4; ++c) {
+      tp.offset[c] = bil.offset[c];
+      tp.weight[c] = bil.weight[c];
+      tp.valid |= bil.valid[c] ? 1 << c : 0;
+    }
+    tp.row = static_cast<int32_t>(bil.ay.i0);
+    tp.col = static_cast<int32_t>(bil.ax.i0);
+  };
+  for (int64_t i = 0; i < nq; ++i) {
+    head_locate(s, pv, pr, po, b, q0 + i, h, k, static_cast<acc_t*>(nullptr), fs.th.data() + i * 2 * p_n, false);
+    keep(i * per_q, k.centre);
+    for (int64_t p = 0; p < p_n; ++p) {
+      keep(i * per_q + 1 + p, k.points[p]);
+      fs.dx[i * p_n + p] = k.dx[p];
+      fs.dy[i * p_n + p] = k.dy[p];
+    }
+  }
+  // The samples in row-major order of their first neighbour (a radix sort: by column, then stably by
+  // row), so that every plane is read at increasing addresses.
+  auto counting_sort = [&](const int32_t* in, int32_t* out, int64_t buckets, auto key) {
+    std::fill(fs.start.begin(), fs.start.begin() + buckets + 1, 0);
+    for (int64_t o = 0; o < n_samples; ++o) ++fs.start[key(in ? in[o] : o) + 1];
+    for (int64_t v = 0; v < buckets; ++v) fs.start[v + 1] += fs.start[v];
+    for (int64_t o = 0; o < n_samples; ++o) {
+      const int32_t i = static_cast<int32_t>(in ? in[o] : o);
+      out[fs.start[key(i)]++] = i;
+    }
+  };
+  counting_sort(nullptr, fs.by_col.data(), s.width, [&](int64_t i) { return fs.taps[i].col; });
+  counting_sort(fs.by_col.data(), fs.order.data(), s.height, [&](int64_t i) { return fs.taps[i].row; });
+  // The sweep.
+  const int64_t cs = s.map.channel;
+  const scalar_t* vh = pv + b * s.map.batch + h * d_n * cs;
+  for (int64_t d0 = 0; d0 < d_n; d0 += kSweepPlanes) {
+    const int64_t planes = std::min<int64_t>(kSweepPlanes, d_n - d0);
+    const scalar_t* first_plane = vh + d0 * cs;
+    for (int64_t o = 0; o < n_samples; ++o) {
+      const int64_t i = fs.order[o];
+      const PlaneTaps<acc_t>& tp = fs.taps[i];
+      acc_t* out = fs.samples.data() + i * dp + d0;
+      for (int64_t dd = 0; dd < planes; ++dd) {
+        const scalar_t* plane = first_plane + dd * cs;
+        acc_t acc = acc_t(0);
+        for (int c = 0; c < 4; ++c) {
+          if (tp.valid & (1 << c)) acc = madd1(tp.weight[c], static_cast<acc_t>(plane[tp.offset[c]]), acc);
+        }
+        out[dd] = acc;
+      }
+    }
+  }
+  // The MLP, the softmax and the outputs per query.
+  mlp_bases(m, pq + (b * s.num_query + q0) * s.channels + h * d_n, s.channels, nq, d_n, fs.qtmp.data(),
+            fs.base.data());
+  for (int64_t i = 0; i < nq; ++i) {
+    const acc_t* centre = fs.samples.data() + i * per_q * dp;
+    const acc_t* points = centre + dp;
+    for (int64_t p = 0; p < p_n; ++p) {
+      k.dx[p] = fs.dx[i * p_n + p];
+      k.dy[p] = fs.dy[i * p_n + p];
+    }
+    head_mlp(s, m, fs.base.data() + i * hp, points, k);
+    const int64_t row = (b * s.num_query + q0 + i) * s.channels + h * d_n;
+    head_outputs(k.weights.data(), points, dp, p_n, d_n, centre, out_centre + row, out_context + row);
+  }
+}
+
+// One thread's share of the forward: the chunks of plan it claims from next until none is left.
+template <typename scalar_t, typename acc_t>
+void forward_chunks(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const scalar_t* pv, const scalar_t* pr,
+                    const scalar_t* po, const scalar_t* pq, scalar_t* out_centre, scalar_t* out_context,
+                    const ForwardPlan& plan, std::atomic<int64_t>& next) {
+  ForwardScratch<acc_t> fs(s, m, plan.planar ? 1 : plan.ahead + 1, plan.max_tasks, plan.planar);
+  const int64_t total_tasks = s.batch * s.num_query * s.num_heads;
+  for (int64_t c = next.fetch_add(1); c < plan.chunks; c = next.fetch_add(1)) {
+    if (plan.planar) {
+      const int64_t bh = c / plan.query_chunks, q0 = (c % plan.query_chunks) * plan.planar_queries;
+      const int64_t q1 = std::min(s.num_query, q0 + plan.planar_queries);
+      forward_planar(s, m, pv, pr, po, pq, out_centre, out_context, bh / s.num_heads, bh % s.num_heads, q0, q1, fs);
+    } else {
+      const int64_t first = c * plan.chunk_tasks, last = std::min(total_tasks, first + plan.chunk_tasks);
+      forward_range(s, m, pv, pr, po, pq, out_centre, out_context, first, last, fs);
     }
   }
 }

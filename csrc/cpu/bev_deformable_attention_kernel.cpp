@@ -1,8 +1,12 @@
 // bev_deformable_attention on the CPU: one fused pass per (b, q, h) computes the bounded offsets,
 // the grid, the bilinear border samples of the head's D channels, the attention MLP and the softmax
-// over the P points, keeping the P x D samples in a per-thread scratch. The backward recomputes that
-// forward per (b, q, h) and backpropagates analytically; it runs in parallel over the (b, h) heads,
-// which own disjoint channels of value, query and the outputs, so the value scatter needs no atomics.
+// over the P points, keeping the P x D samples in a per-thread scratch. The forward's work is cut into
+// chunks the threads claim in turn; on a channels-last map a chunk is a run of (b, q, h) tasks, on a
+// channel-major (contiguous) map it is one head's queries, whose samples are gathered plane by plane
+// in row order (forward_planar) with the same per-sample arithmetic, so both layouts give the same
+// bits. The backward recomputes that forward per (b, q, h) and backpropagates analytically; it runs in
+// parallel over the (b, h) heads, which own disjoint channels of value, query and the outputs, so the
+// value scatter needs no atomics.
 // MLP weight gradients are summed per head task and then reduced in task order; the reference_xy
 // gradient is kept per head and summed over heads in head order: the result does not depend on the
 // thread count. The hot loops live in bev_deformable_attention_impl.h, compiled here twice on x86-64
@@ -14,6 +18,7 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -130,9 +135,18 @@ struct BackwardArgs {
   int64_t mlp_size;
 };
 
-int64_t bev_ahead() {
-  static const int64_t v = std::getenv("LIVIP3D_BEV_AHEAD") ? std::atoi(std::getenv("LIVIP3D_BEV_AHEAD")) : 2;
-  return v;
+// How the forward's work is cut into the chunks the threads claim (forward_chunks).
+struct ForwardPlan {
+  bool planar;  // value channel-major: chunks (b, h, queries) for forward_planar; else tasks (b, q, h)
+  int64_t chunks, chunk_tasks, planar_queries, query_chunks, max_tasks, ahead;
+};
+
+// How many tasks ahead the value lines are prefetched: LIVIP3D_BEV_AHEAD in the environment, else
+// fallback (the forward's tasks are shorter than the backward's, so it looks further ahead: 8 against
+// 2 measured best on a 2-core Sapphire Rapids VM, 2026-12-12).
+int64_t bev_ahead(int64_t fallback = 2) {
+  static const char* env = std::getenv("LIVIP3D_BEV_AHEAD");
+  return env != nullptr ? std::max(0, std::atoi(env)) : fallback;
 }
 
 // The portable build of the kernels (16-byte vectors: SSE2 on x86-64, NEON on arm64).
@@ -194,15 +208,30 @@ std::tuple<at::Tensor, at::Tensor> bev_deformable_attention_cpu(
     scalar_t* out_centre = centre.mutable_data_ptr<scalar_t>();
     scalar_t* out_context = context.mutable_data_ptr<scalar_t>();
     const bool avx2 = use_avx2();
-    at::parallel_for(0, s.batch * s.num_query, 8, [&](int64_t begin, int64_t end) {
-      const int64_t first = begin * s.num_heads, last = end * s.num_heads;  // tasks (b, q, h)
+    // Work is cut into chunks that the threads claim one after another (not one equal share each): on
+    // a shared machine a thread that loses its core for a while then delays the call by at most a
+    // chunk. Chunks: kChunkTasks tasks (b, q, h) on a channels-last map; (b, h, up to kPlanarQueries
+    // queries) on a channel-major one (forward_planar).
+    constexpr int64_t kChunkTasks = 256, kPlanarQueries = 1024;
+    ForwardPlan plan;
+    plan.planar = s.map.channel != 1;
+    plan.chunk_tasks = kChunkTasks;
+    plan.planar_queries = kPlanarQueries;
+    plan.query_chunks = (s.num_query + kPlanarQueries - 1) / kPlanarQueries;
+    const int64_t total_tasks = s.batch * s.num_query * s.num_heads;
+    plan.chunks = plan.planar ? s.batch * s.num_heads * plan.query_chunks : (total_tasks + kChunkTasks - 1) / kChunkTasks;
+    plan.max_tasks = plan.planar ? std::min(s.num_query, kPlanarQueries) : std::min(total_tasks, kChunkTasks);
+    plan.ahead = bev_ahead(8);
+    std::atomic<int64_t> next_chunk{0};
+    const int64_t workers = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), plan.chunks));
+    at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
 #if LIVIP3D_BEV_X86
       if (avx2) {
-        avx2::forward_range(s, mlp, pv, pr, po, pq, out_centre, out_context, first, last);
+        avx2::forward_chunks(s, mlp, pv, pr, po, pq, out_centre, out_context, plan, next_chunk);
         return;
       }
 #endif
-      portable::forward_range(s, mlp, pv, pr, po, pq, out_centre, out_context, first, last);
+      portable::forward_chunks(s, mlp, pv, pr, po, pq, out_centre, out_context, plan, next_chunk);
     });
   });
   return {centre, context};
