@@ -1,8 +1,9 @@
 """Train Li-ViP3D++ on synthetic scenes generated on the fly: ``python -m livip3d.train``.
 
-Every step reads one 3-frame clip per process, a synthetic scene made from a seed that depends
-only on the run seed, the step and the rank (`livip3d.training.seeds`: training seeds never
-collide with the held-out scenes of ``livip3d.evaluate``), runs the model with ground-truth
+Every step reads one clip per process: the first ``--clip-length`` key frames (default 3) of a
+synthetic scene made from a seed that depends only on the run seed, the step and the rank
+(`livip3d.training.seeds`: training seeds never collide with the held-out scenes of
+``livip3d.evaluate``). It runs the model with ground-truth
 track assignment, and takes an AdamW step on the losses of SPEC §6 (`livip3d.models.clip_loss`)
 after gradient clipping. The learning rate warms up linearly and then follows a cosine
 (`livip3d.training.schedule`; the paper: AdamW, 1e-4, cosine annealing). The modality gate's
@@ -55,9 +56,9 @@ DEFAULT_LR = {"tiny": 1e-3, "paper": 1e-4}
 
 # Settings a resumed run takes from its checkpoint unless given again on the command line.
 _RESUMED = ("config", "backend", "lr", "weight_decay", "warmup_steps", "schedule_steps", "grad_clip", "seed",
-            "model_set", "scene_set", "train_scenes")
+            "model_set", "scene_set", "train_scenes", "clip_length")
 _DEFAULTS = dict(config="tiny", backend="fused", weight_decay=0.01, grad_clip=35.0, seed=0, model_set=(),
-                 scene_set=(), train_scenes=0)
+                 scene_set=(), train_scenes=0, clip_length=3)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-scenes", type=int, default=None,
                    help="cycle through this many training scenes (kept in memory) instead of a new scene every "
                         "step (default 0, or the checkpoint's); the scenes are the first N of the run seed's training sequence")
+    p.add_argument("--clip-length", type=int, default=None,
+                   help="key frames per training clip, the first ones of each scene (default 3, SPEC's clip, or the "
+                        "checkpoint's); evaluation always reads 3-frame clips")
     p.add_argument("--prefetch", type=int, default=2,
                    help="synthetic scenes generated ahead in a background thread (0: generate inline)")
     p.add_argument("--log-every", type=int, default=10,
@@ -180,6 +184,8 @@ def train(argv: Sequence[str] | None = None) -> TrainResult:
     args = build_parser().parse_args(argv)
     if args.steps < 0 or args.save_every < 0 or (args.train_scenes or 0) < 0:
         raise ValueError("--steps, --save-every and --train-scenes must be >= 0")
+    if args.clip_length is not None and args.clip_length < 1:
+        raise ValueError("--clip-length must be >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
     checkpoint = read_checkpoint(args.resume) if args.resume else None
@@ -234,7 +240,7 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
         def make(seed: int):
             if seed in cache:
                 return cache[seed]
-            frames = clip(make_scene(scenes, seed=seed), 0, min(3, scenes.num_frames)).frames
+            frames = clip(make_scene(scenes, seed=seed), 0, min(settings["clip_length"], scenes.num_frames)).frames
             if pool:
                 cache[seed] = frames
             return frames

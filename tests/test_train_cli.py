@@ -37,7 +37,7 @@ def test_help_documents_every_option(capsys):
     text = capsys.readouterr().out
     for option in ("--config", "--backend", "--steps", "--lr", "--seed", "--out", "--save-every", "--resume",
                    "--device", "--schedule-steps", "--warmup-steps", "--grad-clip", "--weight-decay",
-                   "--train-scenes", "--prefetch", "--set", "--scene-set"):
+                   "--train-scenes", "--clip-length", "--prefetch", "--set", "--scene-set"):
         assert option in text, option
     for action in train_cli.build_parser()._actions:
         assert action.help, action.option_strings
@@ -93,6 +93,27 @@ def test_progress_and_summary_on_stderr(tmp_path, capsys):
     assert "step 1/1" in err and "loss" in err and "it/s" in err and "ETA" in err
     assert "s/step" in err and "reference" in err
     assert train_cli.main(["--steps", "1", "--resume", str(tmp_path / "missing.pt")]) == 2
+
+
+def test_clip_length_is_saved_and_resumed(tmp_path, monkeypatch):
+    lengths = []
+    real = train_cli.clip
+
+    def spy(scene, start, length):
+        lengths.append(length)
+        return real(scene, start, length)
+
+    monkeypatch.setattr(train_cli, "clip", spy)
+    first = train_cli.train(FAST + ["--steps", "1", "--clip-length", "2", "--out", str(tmp_path), "--prefetch", "0"])
+    assert first.step == 1 and lengths == [2]
+    assert _state(tmp_path / "last.pt")["args"]["clip_length"] == 2
+    train_cli.train(["--resume", str(tmp_path / "last.pt"), "--steps", "2", "--quiet", "--threads", "1",
+                     "--device", "cpu", "--prefetch", "0"])
+    assert lengths == [2, 2]  # the resumed run keeps the checkpoint's clip length
+    train_cli.train(FAST + ["--steps", "1", "--out", str(tmp_path / "default"), "--prefetch", "0"])
+    assert lengths == [2, 2, 3]  # SPEC's 3-frame clip by default
+    with pytest.raises(ValueError, match="clip-length"):
+        train_cli.train(FAST + ["--steps", "1", "--clip-length", "0", "--out", str(tmp_path / "bad")])
 
 
 def _free_port() -> int:
