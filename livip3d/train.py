@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -43,7 +44,7 @@ from .data.scenes import clip, make_scene
 from .models import LiViP3D, build_model, clip_loss
 from .training import distributed
 from .training.checkpoint import model_from_checkpoint, read_checkpoint, save_checkpoint, set_rng_state
-from .training.prefetch import prefetched
+from .training.prefetch import first_frames, prefetched
 from .training.progress import ProgressBar
 from .training.schedule import learning_rate
 from .training.seeds import scene_config, train_scene_seed
@@ -103,6 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "checkpoint's); evaluation always reads 3-frame clips")
     p.add_argument("--prefetch", type=int, default=2,
                    help="synthetic scenes generated ahead in a background thread (0: generate inline)")
+    p.add_argument("--prefetch-in", choices=("process", "thread"), default="process",
+                   help="where --prefetch generates scenes: one spawned worker process, or a thread (which shares "
+                        "the GIL with the training loop: a tiny step ran 2.4x slower beside a thread generating scenes non-stop); the scenes, "
+                        "and so the training, are the same either way (with --train-scenes: a thread)")
     p.add_argument("--log-every", type=int, default=10,
                    help="steps between progress lines when stderr is not a terminal (on a terminal the bar "
                         "is redrawn every step)")
@@ -234,6 +239,7 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
             save_checkpoint(out / f"step_{step}.pt", **kwargs)
         save_checkpoint(out / "last.pt", **kwargs)
 
+    batches = None
     try:
         cache: dict = {}
 
@@ -245,7 +251,11 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
                 cache[seed] = frames
             return frames
 
-        for step, seed, frames in zip(range(start, args.steps), seeds, prefetched(make, seeds, args.prefetch)):
+        # a pool's scenes are made once, then cached: the thread; --prefetch 0: inline
+        in_process = args.prefetch > 0 and args.prefetch_in == "process" and not pool
+        source = functools.partial(first_frames, scenes, settings["clip_length"]) if in_process else make
+        batches = prefetched(source, seeds, args.prefetch, process=in_process)
+        for step, seed, frames in zip(range(start, args.steps), seeds, batches):
             began = time.perf_counter()
             frames = [f.to(info.device) for f in frames]
             model.set_training_step(step)
@@ -285,6 +295,8 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
         if not result.in_sync:
             raise RuntimeError("DistributedDataParallel ranks hold different parameters after training")
     finally:
+        if batches is not None:
+            batches.close()  # stops the prefetch worker
         if log:
             log.close()
     if show and result.step_times:

@@ -10,6 +10,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from livip3d import train as train_cli
+from livip3d.training.prefetch import prefetched
 from livip3d.training.progress import ProgressBar, format_duration
 from livip3d.training.schedule import learning_rate
 from livip3d.training.seeds import EVAL_SEED_BASE, eval_scene_seed, train_scene_seed
@@ -37,7 +38,7 @@ def test_help_documents_every_option(capsys):
     text = capsys.readouterr().out
     for option in ("--config", "--backend", "--steps", "--lr", "--seed", "--out", "--save-every", "--resume",
                    "--device", "--schedule-steps", "--warmup-steps", "--grad-clip", "--weight-decay",
-                   "--train-scenes", "--clip-length", "--prefetch", "--set", "--scene-set"):
+                   "--train-scenes", "--clip-length", "--prefetch", "--prefetch-in", "--set", "--scene-set"):
         assert option in text, option
     for action in train_cli.build_parser()._actions:
         assert action.help, action.option_strings
@@ -114,6 +115,31 @@ def test_clip_length_is_saved_and_resumed(tmp_path, monkeypatch):
     assert lengths == [2, 2, 3]  # SPEC's 3-frame clip by default
     with pytest.raises(ValueError, match="clip-length"):
         train_cli.train(FAST + ["--steps", "1", "--clip-length", "0", "--out", str(tmp_path / "bad")])
+
+
+def _square(key: int) -> int:
+    if key == 3:
+        raise KeyError("no scene 3")
+    return key * key
+
+
+@pytest.mark.parametrize("process", [False, True])
+def test_prefetch_keeps_order_and_hands_errors_on(process):
+    assert list(prefetched(_square, [0, 1, 2], 2, process=process)) == [0, 1, 4]
+    items = prefetched(_square, range(6), 2, process=process)
+    assert [next(items), next(items), next(items)] == [0, 1, 4]
+    with pytest.raises(KeyError, match="no scene 3"):
+        next(items)
+    early = prefetched(_square, [5, 6, 7, 8], 2, process=process)
+    assert next(early) == 25
+    early.close()  # stops the worker
+
+
+def test_process_and_thread_prefetch_train_the_same(tmp_path):
+    runs = [train_cli.train(FAST + ["--steps", "2", "--save-every", "0", "--out", str(tmp_path / where),
+                                    "--prefetch-in", where]) for where in ("process", "thread")]
+    assert [h["total"] for h in runs[0].history] == [h["total"] for h in runs[1].history]
+    assert [h["seed"] for h in runs[0].history] == [h["seed"] for h in runs[1].history]
 
 
 def _free_port() -> int:

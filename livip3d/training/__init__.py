@@ -6,6 +6,6 @@ concern per module:
 * `checkpoint`: saving / loading checkpoints (model, optimizer, step, config, RNG state).
 * `distributed`: `torch.distributed` set-up when launched by ``torchrun``.
 * `progress`: a dependency-free text progress bar.
-* `prefetch`: synthetic scenes generated in a background thread.
+* `prefetch`: synthetic scenes generated ahead, in a worker process (default) or a thread.
 * `png` / `raster`: a dependency-free PNG writer and a tiny RGB canvas to draw on.
 """
