@@ -1,8 +1,9 @@
 """Train Li-ViP3D++ on synthetic scenes generated on the fly: ``python -m livip3d.train``.
 
-Every step reads one 3-frame clip per process, a synthetic scene made from a seed that depends
-only on the run seed, the step and the rank (`livip3d.training.seeds`: training seeds never
-collide with the held-out scenes of ``livip3d.evaluate``), runs the model with ground-truth
+Every step reads one clip per process: the first ``--clip-length`` key frames (default 3) of a
+synthetic scene made from a seed that depends only on the run seed, the step and the rank
+(`livip3d.training.seeds`: training seeds never collide with the held-out scenes of
+``livip3d.evaluate``). It runs the model with ground-truth
 track assignment, and takes an AdamW step on the losses of SPEC §6 (`livip3d.models.clip_loss`)
 after gradient clipping. The learning rate warms up linearly and then follows a cosine
 (`livip3d.training.schedule`; the paper: AdamW, 1e-4, cosine annealing). The modality gate's
@@ -29,6 +30,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -42,7 +44,7 @@ from .data.scenes import clip, make_scene
 from .models import LiViP3D, build_model, clip_loss
 from .training import distributed
 from .training.checkpoint import model_from_checkpoint, read_checkpoint, save_checkpoint, set_rng_state
-from .training.prefetch import prefetched
+from .training.prefetch import first_frames, prefetched
 from .training.progress import ProgressBar
 from .training.schedule import learning_rate
 from .training.seeds import scene_config, train_scene_seed
@@ -55,9 +57,9 @@ DEFAULT_LR = {"tiny": 1e-3, "paper": 1e-4}
 
 # Settings a resumed run takes from its checkpoint unless given again on the command line.
 _RESUMED = ("config", "backend", "lr", "weight_decay", "warmup_steps", "schedule_steps", "grad_clip", "seed",
-            "model_set", "scene_set", "train_scenes")
+            "model_set", "scene_set", "train_scenes", "clip_length")
 _DEFAULTS = dict(config="tiny", backend="fused", weight_decay=0.01, grad_clip=35.0, seed=0, model_set=(),
-                 scene_set=(), train_scenes=0)
+                 scene_set=(), train_scenes=0, clip_length=3)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,8 +99,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-scenes", type=int, default=None,
                    help="cycle through this many training scenes (kept in memory) instead of a new scene every "
                         "step (default 0, or the checkpoint's); the scenes are the first N of the run seed's training sequence")
+    p.add_argument("--clip-length", type=int, default=None,
+                   help="key frames per training clip, the first ones of each scene (default 3, SPEC's clip, or the "
+                        "checkpoint's); evaluation always reads 3-frame clips")
     p.add_argument("--prefetch", type=int, default=2,
                    help="synthetic scenes generated ahead in a background thread (0: generate inline)")
+    p.add_argument("--prefetch-in", choices=("process", "thread"), default="process",
+                   help="where --prefetch generates scenes: one spawned worker process, or a thread (which shares "
+                        "the GIL with the training loop: a tiny step ran 2.4x slower beside a thread generating scenes non-stop); the scenes, "
+                        "and so the training, are the same either way (with --train-scenes: a thread)")
     p.add_argument("--log-every", type=int, default=10,
                    help="steps between progress lines when stderr is not a terminal (on a terminal the bar "
                         "is redrawn every step)")
@@ -180,6 +189,8 @@ def train(argv: Sequence[str] | None = None) -> TrainResult:
     args = build_parser().parse_args(argv)
     if args.steps < 0 or args.save_every < 0 or (args.train_scenes or 0) < 0:
         raise ValueError("--steps, --save-every and --train-scenes must be >= 0")
+    if args.clip_length is not None and args.clip_length < 1:
+        raise ValueError("--clip-length must be >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
     checkpoint = read_checkpoint(args.resume) if args.resume else None
@@ -228,18 +239,23 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
             save_checkpoint(out / f"step_{step}.pt", **kwargs)
         save_checkpoint(out / "last.pt", **kwargs)
 
+    batches = None
     try:
         cache: dict = {}
 
         def make(seed: int):
             if seed in cache:
                 return cache[seed]
-            frames = clip(make_scene(scenes, seed=seed), 0, min(3, scenes.num_frames)).frames
+            frames = clip(make_scene(scenes, seed=seed), 0, min(settings["clip_length"], scenes.num_frames)).frames
             if pool:
                 cache[seed] = frames
             return frames
 
-        for step, seed, frames in zip(range(start, args.steps), seeds, prefetched(make, seeds, args.prefetch)):
+        # a pool's scenes are made once, then cached: the thread; --prefetch 0: inline
+        in_process = args.prefetch > 0 and args.prefetch_in == "process" and not pool
+        source = functools.partial(first_frames, scenes, settings["clip_length"]) if in_process else make
+        batches = prefetched(source, seeds, args.prefetch, process=in_process)
+        for step, seed, frames in zip(range(start, args.steps), seeds, batches):
             began = time.perf_counter()
             frames = [f.to(info.device) for f in frames]
             model.set_training_step(step)
@@ -279,6 +295,8 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
         if not result.in_sync:
             raise RuntimeError("DistributedDataParallel ranks hold different parameters after training")
     finally:
+        if batches is not None:
+            batches.close()  # stops the prefetch worker
         if log:
             log.close()
     if show and result.step_times:
