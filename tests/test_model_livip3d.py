@@ -97,6 +97,40 @@ def test_missing_modalities_and_bad_input(frames):
             model([dataclasses.replace(frames[0], points=frames[0].points[:, :4])])
 
 
+def test_missing_cameras_are_never_read(frames):
+    """A camera marked missing (Frame.camera_valid) contributes nothing: its image may hold NaN or
+    anything else without changing the outputs, the rest of the rig is still used, and a full mask
+    is the same as none."""
+    torch.manual_seed(0)
+    model = build_model("tiny").double().eval()
+    frame = dataclasses.replace(frames[0], images=frames[0].images.double(), lidar2img=frames[0].lidar2img.double())
+    valid = torch.tensor([True, False, True, True, False, True])
+    nan_images = frame.images.clone()
+    nan_images[~valid] = float("nan")
+    other_images = frame.images.clone()
+    other_images[~valid] = torch.rand_like(other_images[~valid])
+    with torch.no_grad():
+        full = model([frame])[0]
+        same = model([dataclasses.replace(frame, camera_valid=torch.ones(6, dtype=torch.bool))])[0]
+        a = model([dataclasses.replace(frame, images=nan_images, camera_valid=valid)])[0]
+        b = model([dataclasses.replace(frame, images=other_images, camera_valid=valid)])[0]
+        none = model([dataclasses.replace(frame, images=nan_images, camera_valid=torch.zeros(6, dtype=torch.bool))])[0]
+    for key in ("boxes", "scores", "trajectories", "gates"):
+        torch.testing.assert_close(same[key], full[key], rtol=0, atol=0)
+        assert torch.isfinite(a[key]).all() and torch.isfinite(none[key]).all(), key
+        torch.testing.assert_close(b[key], a[key], rtol=0, atol=0)
+    assert not torch.equal(a["boxes"], full["boxes"])  # the two missing cameras did matter before
+    # training through a frame with missing cameras gives finite gradients
+    model.train()
+    model.zero_grad()
+    out = model([dataclasses.replace(frame, images=nan_images, camera_valid=valid)], use_ground_truth=False)[0]
+    (out["boxes"].sum() + out["trajectories"].sum()).backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    for bad in (torch.ones(5, dtype=torch.bool), torch.ones(6), [True] * 6):
+        with pytest.raises(ValueError, match="camera_valid"):
+            model([dataclasses.replace(frame, camera_valid=bad)])
+
+
 def test_fused_and_reference_backends_agree(frames):
     torch.manual_seed(0)
     model = build_model("tiny", backend="reference").double().eval()

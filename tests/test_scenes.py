@@ -85,12 +85,14 @@ def _check_frame(frame, config: SceneConfig):
         "past": ((m, config.num_past, 2), torch.float32),
         "past_valid": ((m, config.num_past), torch.bool),
         "num_lidar_points": ((m,), torch.int64),
+        "camera_valid": ((6,), torch.bool),
     }
     assert set(expected) == set(TENSOR_FIELDS)
     for name, (shape, dtype) in expected.items():
         value = getattr(frame, name)
         assert tuple(value.shape) == shape and value.dtype == dtype, f"{name}: {tuple(value.shape)} {value.dtype}"
     assert frame.image_size.tolist() == [height, width]
+    assert frame.camera_valid.all()  # synthetic cameras never fail
     assert frame.images.min() >= 0 and frame.images.max() <= 1
     assert torch.isfinite(frame.points).all() and torch.isfinite(frame.boxes).all()
     assert isinstance(frame.timestamp, float)

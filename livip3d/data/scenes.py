@@ -26,7 +26,9 @@ loader fills, one `Frame` per key frame, grouped into `Clip` s of consecutive ke
   ``LoadPointsFromMultiSweeps`` does), columns x, y, z (m), intensity (0..255), Δt (s, key
   frame time minus sweep time, >= 0); not cropped to any range.
 * ``images`` (6, 3, H, W) RGB in [0, 1] in `CAMERA_NAMES` order, unpadded (padding to a
-  multiple of 32 is the model's business); ``image_size`` (H, W) of these images.
+  multiple of 32 is the model's business); ``image_size`` (H, W) of these images;
+  ``camera_valid`` (6,) bool, False where a camera's image is missing (its slot may hold
+  anything: the model never reads it), or None when all six are present.
 * ``intrinsics`` (6, 3, 3) pinhole K; ``lidar2cam`` (6, 4, 4) = inv(cam2ego) @ lidar2ego
   (through the global frame when the camera and LiDAR timestamps differ); ``lidar2img`` =
   K4 @ lidar2cam (see `livip3d.data.camera_rig`). Images resized by a factor scale K's first
@@ -224,6 +226,9 @@ class Frame:
         past: (M, P, 2) float32 xy at the P = 4 previous key frames, most recent first.
         past_valid: (M, P) bool.
         num_lidar_points: (M,) int64 key-sweep points inside each box.
+        camera_valid: (6,) bool, False for a camera whose image is missing (a dropped frame, a
+            failed sensor), or None (the default) when all six are present. The model then
+            neither reads that image nor projects into that camera (see `LiViP3D.sensors`).
     """
 
     points: torch.Tensor
@@ -242,6 +247,7 @@ class Frame:
     past: torch.Tensor
     past_valid: torch.Tensor
     num_lidar_points: torch.Tensor
+    camera_valid: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> "Frame":
         """A copy with every tensor on `device`."""
@@ -580,6 +586,7 @@ def make_scene(config: SceneConfig | None = None, seed: int | None = None) -> Sc
             past=torch.from_numpy(past.reshape(len(gt), config.num_past, 2)).float(),
             past_valid=torch.from_numpy(agent_alive[gt][:, past_steps] & _in_range(past, pcr)),
             num_lidar_points=torch.from_numpy(_points_in_boxes(points[points[:, 4] == 0], boxes)),
+            camera_valid=torch.ones(len(CAMERA_NAMES), dtype=torch.bool),  # every synthetic camera works
             **{name: value.clone() for name, value in calibration.items()},
         ))
     return Scene(config=config, seed=seed, frames=frames, agent_labels=labels, agent_sizes=sizes,

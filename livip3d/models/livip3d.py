@@ -111,7 +111,10 @@ class LiViP3D(nn.Module):
 
     With ``use_ground_truth`` (default: ``self.training``) the tracks follow the ground-truth
     assignment (training); else the score thresholds decide. ``modalities`` may drop "camera" or
-    "lidar" (that branch's feature is zero: the paper's single-modality ablations).
+    "lidar" (that branch's feature is zero: the paper's single-modality ablations). Degraded
+    input: a frame's missing cameras are marked by ``frame.camera_valid`` (never read, see
+    `sensors`); an empty point cloud gives an all-zero pillar canvas; a wrong image count, a mis-shaped
+    calibration or points with too few channels raise a ValueError naming the field.
     """
 
     def __init__(self, config: ModelConfig = PAPER, backend: str = "fused") -> None:
@@ -165,12 +168,20 @@ class LiViP3D(nn.Module):
     def encode_images(self, images: torch.Tensor) -> tuple[list[torch.Tensor], tuple[int, int]]:
         """(Ncam, 3, H, W) images in [0, 1] -> L levels (1, Ncam, E, H_l, W_l) and the padded (H, W)."""
         if images.dim() != 4 or images.shape[0] != self.config.num_cameras or images.shape[1] != 3:
-            raise ValueError(f"images must be ({self.config.num_cameras}, 3, H, W), got shape {tuple(images.shape)}")
+            raise ValueError(f"images must be ({self.config.num_cameras}, 3, H, W), got shape {tuple(images.shape)}; "
+                             "for a missing camera keep its slot (any content) and set Frame.camera_valid")
         dtype = self.decoder.reg_branches[0][0].weight.dtype
         return self.image_encoder(images[None].to(dtype))
 
     def sensors(self, frame, modalities: Sequence[str]) -> dict:
-        """The QGDF sensor inputs of one frame (None for a dropped modality)."""
+        """The QGDF sensor inputs of one frame (None for a dropped modality).
+
+        Missing cameras (``frame.camera_valid`` False) are the documented degraded mode: their
+        images are replaced by zeros before the backbone (whatever the frame holds there, NaN
+        included, is never read) and their projection by one that sees nothing (depth -1 for every
+        point), so no query samples them and the camera weights are a softmax over the cameras
+        that remain; with every camera missing the image branch contributes zeros.
+        """
         unknown = set(modalities) - {"camera", "lidar"}
         if unknown:
             raise ValueError(f"modalities must be drawn from ('camera', 'lidar'), got {tuple(modalities)}")
@@ -178,13 +189,34 @@ class LiViP3D(nn.Module):
         if "camera" in modalities:
             if tuple(frame.lidar2img.shape) != (self.config.num_cameras, 4, 4):
                 raise ValueError(f"lidar2img must be ({self.config.num_cameras}, 4, 4), got {tuple(frame.lidar2img.shape)}")
-            out["mlvl_feats"], padded = self.encode_images(frame.images)
-            out["lidar2img"] = frame.lidar2img[None]
+            images, lidar2img = self._present_cameras(frame)
+            out["mlvl_feats"], padded = self.encode_images(images)
+            out["lidar2img"] = lidar2img[None]
             unpadded = tuple(float(v) for v in frame.image_size.tolist())
             out["image_size"] = unpadded if self.config.image_size_mode == "unpadded" else tuple(map(float, padded))
         if "lidar" in modalities:
             out["bev"] = self.encode_lidar(frame.points)
         return out
+
+    def _present_cameras(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
+        """The frame's images and lidar2img with its missing cameras (`camera_valid`) blanked."""
+        valid = getattr(frame, "camera_valid", None)
+        if valid is None:
+            return frame.images, frame.lidar2img
+        cams = self.config.num_cameras
+        if not isinstance(valid, torch.Tensor) or valid.dtype != torch.bool or tuple(valid.shape) != (cams,):
+            raise ValueError(f"camera_valid must be a ({cams},) bool tensor (False: the camera is missing), got "
+                             f"{getattr(valid, 'dtype', type(valid).__name__)} of shape {tuple(getattr(valid, 'shape', ()))}")
+        if bool(valid.all()):
+            return frame.images, frame.lidar2img
+        if frame.images.dim() != 4 or frame.images.shape[0] != cams:
+            raise ValueError(f"images must be ({cams}, 3, H, W), got shape {tuple(frame.images.shape)}")
+        missing = ~valid.to(frame.images.device)
+        images = frame.images.masked_fill(missing[:, None, None, None], 0.0)
+        sees_nothing = torch.zeros(4, 4, dtype=frame.lidar2img.dtype, device=frame.lidar2img.device)
+        sees_nothing[2, 3] = -1.0  # depth -1 < eps for every point: invalid in the projection mask
+        lidar2img = torch.where(missing.to(frame.lidar2img.device)[:, None, None], sees_nothing, frame.lidar2img)
+        return images, lidar2img
 
     # -------------------------------------------------------------------------------- frames
     def forward_frame(self, frame, state, next_pose: torch.Tensor | None, use_ground_truth: bool,
