@@ -5,7 +5,9 @@
 #
 #   tools/gpu_check.sh              build, tests, benchmarks (eager, then the differentiable ops as
 #                                   CUDA-graph replays: their GPU time without the host's overhead)
-#   tools/gpu_check.sh --sanitize   also the CUDA tests under compute-sanitizer (memcheck, racecheck)
+#   tools/gpu_check.sh --sanitize   also the CUDA tests under compute-sanitizer (memcheck, racecheck):
+#                                   every kernel on small shapes (SANITIZE_K, a pytest -k pattern,
+#                                   picks them; SANITIZE_TIMEOUT caps each tool, default 400 s)
 #   tools/gpu_check.sh --no-bench   skip the benchmarks
 #   tools/gpu_check.sh --quick      only the CUDA tests, and the quick benchmarks
 #   tools/gpu_check.sh --tests PAT  only the tests matching the pytest -k pattern PAT
@@ -85,10 +87,14 @@ if [ "$model" = 1 ]; then
 fi
 
 if [ "$sanitize" = 1 ]; then
+  # The paper-shaped, sweep, multi-device, model and repeat tests run the same kernels as the small
+  # ones, 10-100 times slower under the sanitizer.
+  sanitize_k=${SANITIZE_K:-"not paper_shape and not random_sweep and not test_multi_device and not model and not repeatable and not graph"}
   for tool in memcheck racecheck; do
     step "compute-sanitizer $tool"
-    compute-sanitizer --tool "$tool" --error-exitcode 99 --target-processes all \
-      python -m pytest tests -q -x -p no:cacheprovider -m "cuda and not slow" > "$out/sanitizer-$tool.log" 2>&1
+    timeout "${SANITIZE_TIMEOUT:-400}" compute-sanitizer --tool "$tool" --error-exitcode 99 --target-processes all \
+      python -m pytest tests -q -p no:cacheprovider -m "cuda and not slow" -k "$sanitize_k" \
+      > "$out/sanitizer-$tool.log" 2>&1
     rc=$?
     tail -5 "$out/sanitizer-$tool.log"
     [ "$rc" = 0 ] || { echo "compute-sanitizer $tool: exit $rc"; status=1; }
