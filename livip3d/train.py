@@ -40,7 +40,6 @@ from typing import Sequence
 
 import torch
 
-from .data.scenes import clip, make_scene
 from .models import LiViP3D, build_model, clip_loss
 from .training import distributed
 from .training.checkpoint import model_from_checkpoint, read_checkpoint, save_checkpoint, set_rng_state
@@ -103,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="key frames per training clip, the first ones of each scene (default 3, SPEC's clip, or the "
                         "checkpoint's); evaluation always reads 3-frame clips")
     p.add_argument("--prefetch", type=int, default=2,
-                   help="synthetic scenes generated ahead in a background thread (0: generate inline)")
+                   help="synthetic scenes generated ahead of the training loop (0: generate inline; where: --prefetch-in)")
     p.add_argument("--prefetch-in", choices=("process", "thread"), default="process",
                    help="where --prefetch generates scenes: one spawned worker process, or a thread (which shares "
                         "the GIL with the training loop: a tiny step ran 2.4x slower beside a thread generating scenes non-stop); the scenes, "
@@ -246,7 +245,7 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
         def make(seed: int):
             if seed in cache:
                 return cache[seed]
-            frames = clip(make_scene(scenes, seed=seed), 0, min(settings["clip_length"], scenes.num_frames)).frames
+            frames = first_frames(scenes, settings["clip_length"], seed)
             if pool:
                 cache[seed] = frames
             return frames

@@ -98,13 +98,13 @@ def test_progress_and_summary_on_stderr(tmp_path, capsys):
 
 def test_clip_length_is_saved_and_resumed(tmp_path, monkeypatch):
     lengths = []
-    real = train_cli.clip
+    real = train_cli.first_frames
 
-    def spy(scene, start, length):
+    def spy(scenes, length, seed):
         lengths.append(length)
-        return real(scene, start, length)
+        return real(scenes, length, seed)
 
-    monkeypatch.setattr(train_cli, "clip", spy)
+    monkeypatch.setattr(train_cli, "first_frames", spy)
     first = train_cli.train(FAST + ["--steps", "1", "--clip-length", "2", "--out", str(tmp_path), "--prefetch", "0"])
     assert first.step == 1 and lengths == [2]
     assert _state(tmp_path / "last.pt")["args"]["clip_length"] == 2

@@ -165,11 +165,14 @@ class LiViP3D(nn.Module):
         dtype = self.bev_neck.blocks[0][0].weight.dtype
         return self.bev_neck(self.bev_backbone(self.pillars(points.to(dtype))))
 
-    def encode_images(self, images: torch.Tensor) -> tuple[list[torch.Tensor], tuple[int, int]]:
-        """(Ncam, 3, H, W) images in [0, 1] -> L levels (1, Ncam, E, H_l, W_l) and the padded (H, W)."""
+    def _check_images(self, images: torch.Tensor) -> None:
         if images.dim() != 4 or images.shape[0] != self.config.num_cameras or images.shape[1] != 3:
             raise ValueError(f"images must be ({self.config.num_cameras}, 3, H, W), got shape {tuple(images.shape)}; "
                              "for a missing camera keep its slot (any content) and set Frame.camera_valid")
+
+    def encode_images(self, images: torch.Tensor) -> tuple[list[torch.Tensor], tuple[int, int]]:
+        """(Ncam, 3, H, W) images in [0, 1] -> L levels (1, Ncam, E, H_l, W_l) and the padded (H, W)."""
+        self._check_images(images)
         dtype = self.decoder.reg_branches[0][0].weight.dtype
         return self.image_encoder(images[None].to(dtype))
 
@@ -209,8 +212,7 @@ class LiViP3D(nn.Module):
                              f"{getattr(valid, 'dtype', type(valid).__name__)} of shape {tuple(getattr(valid, 'shape', ()))}")
         if bool(valid.all()):
             return frame.images, frame.lidar2img
-        if frame.images.dim() != 4 or frame.images.shape[0] != cams:
-            raise ValueError(f"images must be ({cams}, 3, H, W), got shape {tuple(frame.images.shape)}")
+        self._check_images(frame.images)  # before the mask is broadcast over it
         missing = ~valid.to(frame.images.device)
         images = frame.images.masked_fill(missing[:, None, None, None], 0.0)
         sees_nothing = torch.zeros(4, 4, dtype=frame.lidar2img.dtype, device=frame.lidar2img.device)

@@ -84,7 +84,7 @@ def prefetched(make: Callable[[int], T], keys: Iterable[int], depth: int = 2, pr
 
 
 def _in_process(make: Callable[[int], T], keys: list, depth: int) -> Iterator[T]:
-    """`prefetched` in one spawned worker process: `depth` keys submitted ahead, results in order."""
+    """`prefetched` in one worker process: `depth` keys submitted ahead, results in order."""
     if not keys:
         return
     # fork where there is one, as torch's DataLoader workers do on Linux (the worker runs numpy
