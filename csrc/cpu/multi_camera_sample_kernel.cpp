@@ -465,6 +465,17 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
         }
         const acc_t alpha = kGather ? acc_t(1) : table.weights[bq * E + e];
         acc_t g_alpha = acc_t(0), g_x = acc_t(0), g_y = acc_t(0);
+        // Channel c's contributions to the three sums from its corner values; returns the scale
+        // alpha * g of its feature-gradient scatter.
+        auto accumulate = [&](const acc_t v[4], int64_t c) {
+          acc_t dx, dy;
+          if (!kGather) g_alpha += g[c] * camera::interpolate(bil, v);
+          camera::interpolate_pixel_grad(bil, v, &dx, &dy);
+          const acc_t gs = alpha * g[c];
+          g_x += gs * dx;
+          g_y += gs * dy;
+          return gs;
+        };
         if (bil.inside[0] && bil.inside[3]) {  // all four corners inside: no per-channel branches
           const int64_t top = bil.offset[0], bottom = bil.offset[2];
           int64_t c = 0;
@@ -481,12 +492,7 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
             const scalar_t* pl = base + c * plane;
             const acc_t v[4] = {static_cast<acc_t>(pl[top]), static_cast<acc_t>(pl[top + 1]),
                                 static_cast<acc_t>(pl[bottom]), static_cast<acc_t>(pl[bottom + 1])};
-            acc_t dx, dy;
-            if (!kGather) g_alpha += g[c] * camera::interpolate(bil, v);
-            camera::interpolate_pixel_grad(bil, v, &dx, &dy);
-            const acc_t gs = alpha * g[c];
-            g_x += gs * dx;
-            g_y += gs * dy;
+            const acc_t gs = accumulate(v, c);
             acc_t* gp = gbase + c * plane;
             gp[top] += bil.weight[0] * gs;
             gp[top + 1] += bil.weight[1] * gs;
@@ -495,13 +501,9 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
           }
         } else {
           for (int64_t c = 0; c < nc; ++c) {
-            acc_t v[4], dx, dy;
+            acc_t v[4];
             camera::corner_values(bil, base + c * plane, v);
-            if (!kGather) g_alpha += g[c] * camera::interpolate(bil, v);
-            camera::interpolate_pixel_grad(bil, v, &dx, &dy);
-            const acc_t gs = alpha * g[c];
-            g_x += gs * dx;
-            g_y += gs * dy;
+            const acc_t gs = accumulate(v, c);
             acc_t* gp = gbase + c * plane;
             for (int j = 0; j < 4; ++j) {
               if (bil.inside[j]) gp[bil.offset[j]] += bil.weight[j] * gs;
