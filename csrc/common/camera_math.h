@@ -189,24 +189,31 @@ enum class WeightMode : int { kSoftmax = 0, kSigmoid = 1 };
 template <typename acc_t>
 C10_HOST_DEVICE inline void entry_weights(acc_t* w, const bool* valid_cam, int64_t cams, int64_t levels,
                                           WeightMode mode) {
+  // Loops over (camera, level) rather than e with cam = e / levels: no division per entry.
   const int64_t n = cams * levels;
   if (mode == WeightMode::kSigmoid) {
-    for (int64_t e = 0; e < n; ++e) {
-      w[e] = valid_cam[e / levels] ? acc_t(1) / (acc_t(1) + ::exp(-w[e])) : acc_t(0);
+    for (int64_t cam = 0, e = 0; cam < cams; ++cam) {
+      for (int64_t l = 0; l < levels; ++l, ++e) {
+        w[e] = valid_cam[cam] ? acc_t(1) / (acc_t(1) + ::exp(-w[e])) : acc_t(0);
+      }
     }
     return;
   }
   bool any = false;
   acc_t top = acc_t(0);
-  for (int64_t e = 0; e < n; ++e) {
-    if (!valid_cam[e / levels]) continue;
-    top = (!any || w[e] > top) ? w[e] : top;
-    any = true;
+  for (int64_t cam = 0, e = 0; cam < cams; ++cam) {
+    for (int64_t l = 0; l < levels; ++l, ++e) {
+      if (!valid_cam[cam]) continue;
+      top = (!any || w[e] > top) ? w[e] : top;
+      any = true;
+    }
   }
   acc_t total = acc_t(0);
-  for (int64_t e = 0; e < n; ++e) {
-    w[e] = valid_cam[e / levels] ? ::exp(w[e] - top) : acc_t(0);
-    total += w[e];
+  for (int64_t cam = 0, e = 0; cam < cams; ++cam) {
+    for (int64_t l = 0; l < levels; ++l, ++e) {
+      w[e] = valid_cam[cam] ? ::exp(w[e] - top) : acc_t(0);
+      total += w[e];
+    }
   }
   for (int64_t e = 0; e < n; ++e) w[e] = any ? w[e] / total : acc_t(0);
 }
@@ -215,19 +222,24 @@ C10_HOST_DEVICE inline void entry_weights(acc_t* w, const bool* valid_cam, int64
 template <typename acc_t>
 C10_HOST_DEVICE inline void entry_weights_backward(acc_t* grad_w, const acc_t* w, const bool* valid_cam,
                                                    int64_t cams, int64_t levels, WeightMode mode) {
-  const int64_t n = cams * levels;
   if (mode == WeightMode::kSigmoid) {
-    for (int64_t e = 0; e < n; ++e) {
-      grad_w[e] = valid_cam[e / levels] ? grad_w[e] * w[e] * (acc_t(1) - w[e]) : acc_t(0);
+    for (int64_t cam = 0, e = 0; cam < cams; ++cam) {
+      for (int64_t l = 0; l < levels; ++l, ++e) {
+        grad_w[e] = valid_cam[cam] ? grad_w[e] * w[e] * (acc_t(1) - w[e]) : acc_t(0);
+      }
     }
     return;
   }
   acc_t dot = acc_t(0);
-  for (int64_t e = 0; e < n; ++e) {
-    if (valid_cam[e / levels]) dot += w[e] * grad_w[e];
+  for (int64_t cam = 0, e = 0; cam < cams; ++cam) {
+    for (int64_t l = 0; l < levels; ++l, ++e) {
+      if (valid_cam[cam]) dot += w[e] * grad_w[e];
+    }
   }
-  for (int64_t e = 0; e < n; ++e) {
-    grad_w[e] = valid_cam[e / levels] ? w[e] * (grad_w[e] - dot) : acc_t(0);
+  for (int64_t cam = 0, e = 0; cam < cams; ++cam) {
+    for (int64_t l = 0; l < levels; ++l, ++e) {
+      grad_w[e] = valid_cam[cam] ? w[e] * (grad_w[e] - dot) : acc_t(0);
+    }
   }
 }
 

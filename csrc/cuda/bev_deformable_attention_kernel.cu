@@ -17,6 +17,7 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
+#include <cstdlib>
 #include <map>
 #include <mutex>
 #include <tuple>
@@ -141,16 +142,21 @@ struct Locations {
   bev::Bilinear<acc_t> centre;
 };
 
-template <typename scalar_t, typename acc_t>
-__device__ __forceinline__ Locations<acc_t> centre_of(const BevShape<acc_t>& s, const scalar_t* __restrict__ ref,
-                                                      int64_t bq) {
+template <typename acc_t>
+__device__ __forceinline__ Locations<acc_t> centre_at(const BevShape<acc_t>& s, acc_t ref_x, acc_t ref_y) {
   const acc_t limit = bev::grid_clamp_limit<acc_t>();
   Locations<acc_t> loc;
-  loc.cx = acc_t(2) * static_cast<acc_t>(ref[bq * 2]) - acc_t(1);
-  loc.cy = acc_t(2) * static_cast<acc_t>(ref[bq * 2 + 1]) - acc_t(1);
+  loc.cx = acc_t(2) * ref_x - acc_t(1);
+  loc.cy = acc_t(2) * ref_y - acc_t(1);
   loc.centre = bev::bilinear_border(bev::clamp(loc.cx, -limit, limit), bev::clamp(loc.cy, -limit, limit), s.height,
                                     s.width, s.map.row, s.map.col);
   return loc;
+}
+
+template <typename scalar_t, typename acc_t>
+__device__ __forceinline__ Locations<acc_t> centre_of(const BevShape<acc_t>& s, const scalar_t* __restrict__ ref,
+                                                      int64_t bq) {
+  return centre_at(s, static_cast<acc_t>(ref[bq * 2]), static_cast<acc_t>(ref[bq * 2 + 1]));
 }
 
 // Offset point p of a task: its bilinear sample (clamped grid), its delta and tanh values and
@@ -163,18 +169,25 @@ struct Point {
 };
 
 template <typename scalar_t, typename acc_t>
-__device__ __forceinline__ Point<scalar_t, acc_t> point_of(const BevShape<acc_t>& s, const Locations<acc_t>& loc,
-                                                           const scalar_t* __restrict__ off_task, int64_t p) {
+__device__ __forceinline__ Point<scalar_t, acc_t> point_at(const BevShape<acc_t>& s, const Locations<acc_t>& loc,
+                                                           acc_t raw_x, acc_t raw_y) {
   const acc_t limit = bev::grid_clamp_limit<acc_t>();
   Point<scalar_t, acc_t> pt;
-  pt.dx = bev::bounded_offset(static_cast<acc_t>(off_task[2 * p]), s.offset_scale, s.per_axis_x, &pt.tx);
-  pt.dy = bev::bounded_offset(static_cast<acc_t>(off_task[2 * p + 1]), s.offset_scale, s.per_axis_y, &pt.ty);
+  pt.dx = bev::bounded_offset(raw_x, s.offset_scale, s.per_axis_x, &pt.tx);
+  pt.dy = bev::bounded_offset(raw_y, s.offset_scale, s.per_axis_y, &pt.ty);
   const acc_t gx = loc.cx + pt.dx, gy = loc.cy + pt.dy;
   pt.pass_x = bev::clamp_passes(gx, -limit, limit);
   pt.pass_y = bev::clamp_passes(gy, -limit, limit);
   pt.bil = bev::bilinear_border(bev::clamp(gx, -limit, limit), bev::clamp(gy, -limit, limit), s.height, s.width,
                                 s.map.row, s.map.col);
   return pt;
+}
+
+template <typename scalar_t, typename acc_t>
+__device__ __forceinline__ Point<scalar_t, acc_t> point_of(const BevShape<acc_t>& s, const Locations<acc_t>& loc,
+                                                           const scalar_t* __restrict__ off_task, int64_t p) {
+  return point_at<scalar_t, acc_t>(s, loc, static_cast<acc_t>(off_task[2 * p]),
+                                   static_cast<acc_t>(off_task[2 * p + 1]));
 }
 
 // The forward of one task up to the softmax weights, into the warp scratch: S, Q, DX, DY and L
@@ -449,6 +462,65 @@ inline bool fast_path(int64_t head_dim, int64_t hidden, int64_t points, bool flo
 
 __host__ __device__ inline int64_t round4(int64_t n) { return (n + 3) / 4 * 4; }
 
+// Stages the MLP weights for the fast kernels (blocks of kWarps warps): w1 transposed with row
+// stride hidden + 1, optionally w1 itself, b1, w2. Warp w copies rows j = w, w + kWarps, ... of w1,
+// its lanes over the 2D + 2 columns: no index division, and every load of a thread is in flight at
+// once (the generic stage_mlp's loop waits for one L2 round trip per element it copies).
+template <typename scalar_t, int kWarps>
+__device__ __forceinline__ void stage_fast(const scalar_t* __restrict__ w1, const scalar_t* __restrict__ b1,
+                                           const scalar_t* __restrict__ w2, int hid, float* w1t, float* w1s,
+                                           float* b1s, float* w2s) {
+  constexpr int width1 = 2 * kFastD + 2;
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32, ld = hid + 1;
+#pragma unroll
+  for (int r = 0; r < (32 + kWarps - 1) / kWarps; ++r) {
+    const int j = warp + r * kWarps;
+#pragma unroll
+    for (int k0 = 0; k0 < width1; k0 += 32) {
+      const int k = k0 + lane;
+      if (j < hid && k < width1) {
+        const float v = static_cast<float>(w1[j * width1 + k]);
+        w1t[k * ld + j] = v;
+        if (w1s != nullptr) w1s[j * width1 + k] = v;
+      }
+    }
+  }
+  if (threadIdx.x < hid) {
+    b1s[threadIdx.x] = static_cast<float>(b1[threadIdx.x]);
+    w2s[threadIdx.x] = static_cast<float>(w2[threadIdx.x]);
+  }
+}
+
+// The global inputs of one fast task, one coalesced load each: the reference point (every lane),
+// the raw offsets (lane i < 2P holds component i: x, y of point i / 2) and the lane's query channel.
+// Loaded a task ahead by the persistent forward, so their latency hides behind the current task.
+struct FastInputs {
+  float ref_x, ref_y, offset, query;
+};
+
+template <typename scalar_t>
+__device__ __forceinline__ FastInputs load_fast_inputs(const BevShape<float>& s, const scalar_t* __restrict__ ref,
+                                                       const scalar_t* __restrict__ offsets,
+                                                       const scalar_t* __restrict__ query, int64_t task, int lane) {
+  const int64_t h = task % s.num_heads, bq = task / s.num_heads;
+  const int p2 = 2 * static_cast<int>(s.num_points);
+  FastInputs in;
+  in.ref_x = static_cast<float>(ref[bq * 2]);
+  in.ref_y = static_cast<float>(ref[bq * 2 + 1]);
+  in.offset = lane < p2 ? static_cast<float>(offsets[task * p2 + lane]) : 0.f;
+  in.query = static_cast<float>(query[bq * s.channels + h * kFastD + lane]);
+  return in;
+}
+
+// Point p of a fast task, its raw offsets taken from the lanes that loaded them.
+template <typename scalar_t>
+__device__ __forceinline__ Point<scalar_t, float> fast_point(const BevShape<float>& s, const Locations<float>& loc,
+                                                             const FastInputs& in, int p) {
+  const float raw_x = __shfl_sync(0xffffffffu, in.offset, 2 * p);
+  const float raw_y = __shfl_sync(0xffffffffu, in.offset, 2 * p + 1);
+  return point_at<scalar_t, float>(s, loc, raw_x, raw_y);
+}
+
 // Per warp: samples S (P x 32), query Q (32); the backward adds GP and GPS (32 each) and the warp's
 // share of the w1 gradient, GWS (sample part) and GWQ (query part), (D, 32) each: lane j owns column j.
 constexpr int kFastWarpFloats = kFastMaxPoints * kFastD + kFastD;
@@ -503,14 +575,14 @@ struct FastTask {
 template <typename scalar_t>
 __device__ __forceinline__ void fast_forward(const BevShape<float>& s, const FastColumn& c, float b2,
                                              const Locations<float>& loc, const scalar_t* __restrict__ vh,
-                                             const scalar_t* __restrict__ qh, const scalar_t* __restrict__ off_task,
-                                             float* S, float* Q, int lane, FastTask<scalar_t>& t) {
+                                             const FastInputs& in, float* S, float* Q, int lane,
+                                             FastTask<scalar_t>& t) {
   const int p_n = static_cast<int>(s.num_points);
-  t.query = static_cast<float>(qh[lane]);
+  t.query = in.query;
 #pragma unroll
   for (int p = 0; p < kFastMaxPoints; ++p) {
     if (p < p_n) {
-      const Point<scalar_t, float> pt = point_of(s, loc, off_task, p);
+      const Point<scalar_t, float> pt = fast_point<scalar_t>(s, loc, in, p);
       t.dx[p] = pt.dx;
       t.dy[p] = pt.dy;
       t.sp[p] = bev::sample_channel(pt.bil, vh + lane * s.map.channel);
@@ -562,42 +634,55 @@ __device__ __forceinline__ void fast_forward(const BevShape<float>& s, const Fas
   }
 }
 
-template <typename scalar_t>
-__global__ void __launch_bounds__(kMaxWarpsPerBlock * 32, 3) bev_attention_forward_fast(BevShape<float> s, const scalar_t* __restrict__ value,
-                                           const scalar_t* __restrict__ ref, const scalar_t* __restrict__ offsets,
-                                           const scalar_t* __restrict__ query, const scalar_t* __restrict__ w1,
-                                           const scalar_t* __restrict__ b1, const scalar_t* __restrict__ w2,
-                                           const scalar_t* __restrict__ b2, scalar_t* __restrict__ centre,
-                                           scalar_t* __restrict__ context) {
+// kPersistent: the grid holds as many blocks as run at once (2 an SM) and each warp loops over
+// tasks, so the MLP weights are staged once per resident block and the next task's inputs are
+// loaded while the current one computes: a task then waits on one memory round trip (its samples)
+// instead of two. Otherwise a warp per task, 3 blocks an SM (the loop's state costs registers).
+// Either way the first task's inputs are in flight while the block stages the weights.
+template <typename scalar_t, bool kPersistent>
+__global__ void __launch_bounds__(kMaxWarpsPerBlock * 32, kPersistent ? 2 : 3)
+    bev_attention_forward_fast(BevShape<float> s, const scalar_t* __restrict__ value, const scalar_t* __restrict__ ref,
+                               const scalar_t* __restrict__ offsets, const scalar_t* __restrict__ query,
+                               const scalar_t* __restrict__ w1, const scalar_t* __restrict__ b1,
+                               const scalar_t* __restrict__ w2, const scalar_t* __restrict__ b2,
+                               scalar_t* __restrict__ centre, scalar_t* __restrict__ context) {
   extern __shared__ __align__(16) unsigned char shared_bytes[];
   float* smem = reinterpret_cast<float*>(shared_bytes);
   const int hid = static_cast<int>(s.hidden);
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
+  const int64_t stride = static_cast<int64_t>(gridDim.x) * kMaxWarpsPerBlock;
+  int64_t task = static_cast<int64_t>(blockIdx.x) * kMaxWarpsPerBlock + warp;
+  FastInputs next = task < s.tasks ? load_fast_inputs(s, ref, offsets, query, task, lane) : FastInputs{};
   float* w1t = smem;
   float* b1s = w1t + (2 * kFastD + 2) * (hid + 1);
   float* w2s = b1s + hid;
-  stage_mlp<scalar_t, float>(s, w1, b1, w2, w1t, nullptr, b1s, w2s);
+  stage_fast<scalar_t, kMaxWarpsPerBlock>(w1, b1, w2, hid, w1t, nullptr, b1s, w2s);
   __syncthreads();
-  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
-  const int64_t task = static_cast<int64_t>(blockIdx.x) * (blockDim.x / 32) + warp;
   if (task >= s.tasks) return;
   float* S = smem + round4((2 * kFastD + 2) * (hid + 1) + 2 * hid) + warp * kFastWarpFloats;
   float* Q = S + kFastMaxPoints * kFastD;
   FastColumn c;
   load_column(c, w1t, b1s, w2s, hid, lane);
-  const int64_t h = task % s.num_heads, bq = task / s.num_heads, b = bq / s.num_query;
-  const scalar_t* vh = value + b * s.map.batch + h * kFastD * s.map.channel;
-  const Locations<float> loc = centre_of(s, ref, bq);
-  const int64_t row = bq * s.channels + h * kFastD;
-  centre[row + lane] = static_cast<scalar_t>(bev::sample_channel(loc.centre, vh + lane * s.map.channel));
-  FastTask<scalar_t> t;
-  fast_forward<scalar_t>(s, c, static_cast<float>(b2[0]), loc, vh, query + row, offsets + task * s.num_points * 2,
-                         S, Q, lane, t);
-  float sum = 0.f;
+  const float b2v = static_cast<float>(b2[0]);
+  for (; task < s.tasks; task += stride) {
+    const FastInputs in = next;
+    const int64_t h = task % s.num_heads, bq = task / s.num_heads, b = bq / s.num_query;
+    const scalar_t* vh = value + b * s.map.batch + h * kFastD * s.map.channel;
+    const Locations<float> loc = centre_at(s, in.ref_x, in.ref_y);
+    const float centre_value = bev::sample_channel(loc.centre, vh + lane * s.map.channel);
+    if (kPersistent && task + stride < s.tasks) next = load_fast_inputs(s, ref, offsets, query, task + stride, lane);
+    FastTask<scalar_t> t;
+    fast_forward<scalar_t>(s, c, b2v, loc, vh, in, S, Q, lane, t);
+    float sum = 0.f;
 #pragma unroll
-  for (int p = 0; p < kFastMaxPoints; ++p) {
-    if (p < s.num_points) sum += t.w[p] * t.sp[p];
+    for (int p = 0; p < kFastMaxPoints; ++p) {
+      if (p < s.num_points) sum += t.w[p] * t.sp[p];
+    }
+    const int64_t row = bq * s.channels + h * kFastD;
+    centre[row + lane] = static_cast<scalar_t>(centre_value);
+    context[row + lane] = static_cast<scalar_t>(sum);
+    if constexpr (!kPersistent) break;  // the grid covers every task
   }
-  context[row + lane] = static_cast<scalar_t>(sum);
 }
 
 template <typename scalar_t>
@@ -617,7 +702,7 @@ __global__ void __launch_bounds__(kFastBackwardWarps * 32, 3) bev_attention_back
   float* w2s = b1s + hid;
   float* acc = w2s + hid;  // the block's MLP gradient, mlp_floats entries
   const int64_t mlp_n = mlp_floats(s);
-  stage_mlp<scalar_t, float>(s, w1, b1, w2, w1t, w1s, b1s, w2s);
+  stage_fast<scalar_t, kFastBackwardWarps>(w1, b1, w2, hid, w1t, w1s, b1s, w2s);
   for (int64_t i = threadIdx.x; i < mlp_n; i += blockDim.x) acc[i] = 0.f;
   __syncthreads();
   const int warps = blockDim.x / 32, warp = threadIdx.x / 32, lane = threadIdx.x % 32;
@@ -647,12 +732,12 @@ __global__ void __launch_bounds__(kFastBackwardWarps * 32, 3) bev_attention_back
     const int64_t row = bq * s.channels + h * kFastD;
     const scalar_t* vh = value + b * s.map.batch + h * kFastD * s.map.channel;
     float* gvh = grad_value + b * s.map.batch + h * kFastD * s.map.channel;
-    const scalar_t* off_task = offsets + task * p_n * 2;
     const float gctx = static_cast<float>(grad_context[row + lane]);
     const float gcen = static_cast<float>(grad_centre[row + lane]);
-    const Locations<float> loc = centre_of(s, ref, bq);
+    const FastInputs in = load_fast_inputs(s, ref, offsets, query, task, lane);
+    const Locations<float> loc = centre_at(s, in.ref_x, in.ref_y);
     FastTask<scalar_t> t;
-    fast_forward<scalar_t>(s, c, b2v, loc, vh, query + row, off_task, S, Q, lane, t);
+    fast_forward<scalar_t>(s, c, b2v, loc, vh, in, S, Q, lane, t);
     // Softmax of logit / T: d/d(logit_p) = w_p (g_p - sum_q w_q g_q) / T with g_p = gctx . sample_p.
     // The per-point values go to shared memory so that the point loop below need not be unrolled
     // (unrolled, its registers spill).
@@ -700,7 +785,7 @@ __global__ void __launch_bounds__(kFastBackwardWarps * 32, 3) bev_attention_back
       // d/d(sample_p[d]) for d = lane: weight * gctx + sum_j gp_j w1[j, d].
       float gs = weight * gctx;
       for (int j = 0; j < hid; ++j) gs += GP[j] * w1s[j * width1 + lane];
-      const Point<scalar_t, float> pt = point_of(s, loc, off_task, p);
+      const Point<scalar_t, float> pt = fast_point<scalar_t>(s, loc, in, p);
       float ggx, ggy;
       sample_backward<scalar_t, float>(s, pt.bil, vh, gvh, [&](int64_t) { return gs; }, lane, &ggx, &ggy);
       if (!pt.pass_x) ggx = 0.f;
@@ -836,9 +921,14 @@ bool try_forward_fast(const BevShape<acc_t>& s, const at::Tensor& value, const a
     const int warps = kMaxWarpsPerBlock;
     const int64_t bytes =
         (round4((2 * kFastD + 2) * w1t_stride(s.hidden) + 2 * s.hidden) + warps * kFastWarpFloats) * 4;
-    const int64_t blocks = (s.tasks + warps - 1) / warps;
-    TORCH_CHECK_VALUE(blocks < (int64_t(1) << 31), "bev_deformable_attention: too many queries for one launch");
-    bev_attention_forward_fast<scalar_t><<<static_cast<unsigned int>(blocks), warps * 32, bytes, stream>>>(
+    // EXPERIMENT: LIVIP3D_BEV_FWD=1 a warp per task, else persistent.
+    static const int variant = [] { const char* v = std::getenv("LIVIP3D_BEV_FWD"); return v ? std::atoi(v) : 0; }();
+    const bool persistent = variant != 1;
+    auto kernel = persistent ? bev_attention_forward_fast<scalar_t, true> : bev_attention_forward_fast<scalar_t, false>;
+    const int64_t wanted = (s.tasks + warps - 1) / warps;
+    TORCH_CHECK_VALUE(wanted < (int64_t(1) << 31), "bev_deformable_attention: too many queries for one launch");
+    const int64_t blocks = persistent ? resident_blocks(kernel, warps * 32, bytes, wanted) : wanted;
+    kernel<<<static_cast<unsigned int>(blocks), warps * 32, bytes, stream>>>(
         s, value.const_data_ptr<scalar_t>(), ref.const_data_ptr<scalar_t>(), offsets.const_data_ptr<scalar_t>(),
         query.const_data_ptr<scalar_t>(), w1.const_data_ptr<scalar_t>(), b1.const_data_ptr<scalar_t>(),
         w2.const_data_ptr<scalar_t>(), b2.const_data_ptr<scalar_t>(), centre.mutable_data_ptr<scalar_t>(),

@@ -93,9 +93,10 @@ Outputs write_voxels(const at::Tensor& points, const VoxelizeProblem& problem, c
 }
 
 // voxels, coors, num_points and num_voxels. fixed_size: in the capacity's rows, padded, no host
-// synchronization. Otherwise in the voxel count's rows: the count is read back once every kernel is
-// queued (so the GPU never waits for the host) and the outputs are cut to it, copied into compact
-// tensors when they would keep more than twice the memory they need.
+// synchronization. Otherwise in the voxel count's rows: the count's copy to the host is queued as
+// soon as it is known, the host waits for it once every kernel is queued (the GPU never waits for
+// the host, and the host's round trip overlaps the sort and the gather), and the outputs are cut to
+// it, copied into compact tensors when they would keep more than twice the memory they need.
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> voxelize(
     const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes, at::ArrayRef<double> voxel_size,
     at::ArrayRef<double> point_cloud_range, int64_t max_points, int64_t max_voxels, bool fixed_size) {
@@ -104,10 +105,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> voxelize(
       check_hard_voxelize(points_in, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels);
   const c10::cuda::CUDAGuard guard(points_in.device());
   const at::Tensor points = points_in.contiguous();
-  const VoxelOrder order = order_voxels(points, problem);
+  RowCountReadback count;
+  const VoxelOrder order = order_voxels(points, problem, nullptr, fixed_size ? nullptr : &count);
   Outputs out = write_voxels(points, problem, order, fixed_size);
   if (!fixed_size) {
-    const int64_t rows = order.sample_rows[problem.num_samples()].item<int32_t>();
+    const int64_t rows = count.wait();
     const bool compact = 2 * rows < problem.capacity();
     for (at::Tensor* t : {&out.voxels, &out.coors, &out.num_points}) {
       *t = t->narrow(0, 0, rows);

@@ -30,6 +30,7 @@ using camera::Projection;
 // Levels are passed by value in the kernel arguments; FPNs have 4 to 6.
 constexpr int kMaxLevels = 8;
 constexpr int kMaxThreads = 256;
+constexpr int kLevelGroup = 4;  // levels whose reads the forward issues together (an FPN has 4)
 
 // The levels are read through their strides (the gradients have the same strides): a contiguous
 // (B, Ncam, C, H, W) level puts every channel of a tap in its own cache line, a channels-last one
@@ -100,11 +101,13 @@ __device__ void setup_query(const Inputs<acc_t>& in, const Levels<scalar_t>& lv,
     s.proj[cam] = camera::project(point, *finite, in.lidar2img + (b * in.cams + cam) * 16, in.eps, hw[0], hw[1]);
     s.valid[cam] = s.proj[cam].valid;
   }
-  __syncthreads();
-  if (threadIdx.x == 0 && in.logits != nullptr) {
-    for (int64_t e = 0; e < E; ++e) s.weights[e] = in.logits[bq * E + e];
-    camera::entry_weights(s.weights, s.valid, in.cams, in.levels, in.mode);
+  // The logits in one coalesced load, alongside the projections (thread 0 alone would wait on
+  // one load after another).
+  if (in.logits != nullptr) {
+    for (int64_t e = threadIdx.x; e < E; e += blockDim.x) s.weights[e] = in.logits[bq * E + e];
   }
+  __syncthreads();
+  if (threadIdx.x == 0 && in.logits != nullptr) camera::entry_weights(s.weights, s.valid, in.cams, in.levels, in.mode);
   for (int64_t e = threadIdx.x; e < E; e += blockDim.x) {
     const int64_t cam = e / in.levels, l = e % in.levels;
     if (s.valid[cam]) {
@@ -130,11 +133,25 @@ __global__ void __launch_bounds__(kMaxThreads)
     acc_t acc = acc_t(0);
     for (int64_t cam = 0; cam < in.cams; ++cam) {
       if (!s.valid[cam]) continue;
-      for (int64_t l = 0; l < in.levels; ++l) {
-        const int64_t e = cam * in.levels + l;
-        acc_t v[4];
-        camera::corner_values(s.bil[e], lv.data[l] + lv.plane(l, b, cam, c), v);
-        acc += s.weights[e] * camera::interpolate(s.bil[e], v);
+      // Levels unrolled in groups of kLevelGroup: a group's corner reads are in flight together (a
+      // loop over a run-time level count waits on each level's reads in turn). Summed level-minor.
+      for (int l0 = 0; l0 < in.levels; l0 += kLevelGroup) {
+        acc_t v[kLevelGroup][4];
+#pragma unroll
+        for (int k = 0; k < kLevelGroup; ++k) {
+          const int l = l0 + k;
+          if (l < in.levels) {
+            camera::corner_values(s.bil[cam * in.levels + l], lv.data[l] + lv.plane(l, b, cam, c), v[k]);
+          }
+        }
+#pragma unroll
+        for (int k = 0; k < kLevelGroup; ++k) {
+          const int l = l0 + k;
+          if (l < in.levels) {
+            const int64_t e = cam * in.levels + l;
+            acc += s.weights[e] * camera::interpolate(s.bil[e], v[k]);
+          }
+        }
       }
     }
     out[bq * C + c] = static_cast<scalar_t>(acc);

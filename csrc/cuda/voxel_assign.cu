@@ -157,7 +157,8 @@ T* typed(at::Tensor& t) {
 
 }  // namespace
 
-VoxelOrder order_voxels(const at::Tensor& points, const VoxelizeProblem& problem, at::Tensor* cell_rows) {
+VoxelOrder order_voxels(const at::Tensor& points, const VoxelizeProblem& problem, at::Tensor* cell_rows,
+                        RowCountReadback* readback) {
   const int64_t n = points.size(0);
   const int64_t num_samples = problem.num_samples();
   const uint32_t num_cells = static_cast<uint32_t>(problem.grid.num_cells());
@@ -213,6 +214,13 @@ VoxelOrder order_voxels(const at::Tensor& points, const VoxelizeProblem& problem
                                         order.sample_rows.mutable_data_ptr<int32_t>(),
                                         order.num_voxels.mutable_data_ptr<int32_t>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  if (readback != nullptr) {
+    readback->host = at::empty({1}, at::TensorOptions().dtype(at::kInt).pinned_memory(true));
+    C10_CUDA_CHECK(cudaMemcpyAsync(readback->host.mutable_data_ptr<int32_t>(),
+                                   order.sample_rows.const_data_ptr<int32_t>() + num_samples, sizeof(int32_t),
+                                   cudaMemcpyDeviceToHost, stream));
+    readback->ready.record(at::cuda::getCurrentCUDAStream());
   }
   if (n == 0) return order;
   assign_rows<<<blocks_for(n), kThreads, 0, stream>>>(

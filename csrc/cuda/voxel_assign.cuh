@@ -13,6 +13,7 @@
 #pragma once
 
 #include <ATen/ATen.h>
+#include <ATen/cuda/CUDAEvent.h>
 
 #include "../hard_voxelize.h"
 
@@ -29,10 +30,23 @@ struct VoxelOrder {
   uint32_t dropped_row;     // sorted_rows value of dropped points: the capacity
 };
 
+// The number of output rows (sample_rows[B]) on its way to the host: order_voxels queues the copy
+// as soon as the count is known, ahead of the sort, so that a caller who needs it (hard_voxelize's
+// outputs are cut to it) waits for that copy only, not for every kernel queued behind it.
+struct RowCountReadback {
+  at::Tensor host;  // (1,) int32, pinned
+  at::cuda::CUDAEvent ready;
+  int64_t wait() {
+    ready.synchronize();
+    return host.const_data_ptr<int32_t>()[0];
+  }
+};
+
 // Steps 1-4 without a host synchronization. Entries of row_start and row_key past sample_rows[B]
 // are left unset. When cell_rows is given ((B * cells,) int32 filled with -1), each kept voxel's
-// cell is set to its row.
-VoxelOrder order_voxels(const at::Tensor& points, const VoxelizeProblem& problem, at::Tensor* cell_rows = nullptr);
+// cell is set to its row. When readback is given, the row count is copied into it.
+VoxelOrder order_voxels(const at::Tensor& points, const VoxelizeProblem& problem, at::Tensor* cell_rows = nullptr,
+                        RowCountReadback* readback = nullptr);
 
 // The number of slots of the row whose sorted run starts at `start`: the run length capped at
 // max_points. For a whole warp (every lane calls it, every lane gets the count): lanes compare 32
