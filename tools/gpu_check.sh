@@ -11,6 +11,7 @@
 #   tools/gpu_check.sh --no-bench   skip the benchmarks
 #   tools/gpu_check.sh --quick      only the CUDA tests, and the quick benchmarks
 #   tools/gpu_check.sh --tests PAT  only the tests matching the pytest -k pattern PAT
+#   tools/gpu_check.sh --model      also the paper model's per-frame latency (benchmarks --ops model)
 #
 # With the benchmarks, tools/profile_ops.py writes the per-kernel GPU times to profile.txt.
 #
@@ -35,7 +36,12 @@ done
 export FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-$(nproc)}
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 status=0
-step() { echo "== $(date -u +%H:%M:%S) $*"; }
+# With PACK=FILE.tgz, $OUT is packed into FILE at every step, so that a run stopped at its time limit
+# still returns what the finished steps wrote (the device tool returns at most 8 files).
+step() {
+  echo "== $(date -u +%H:%M:%S) $*"
+  if [ -n "${PACK:-}" ]; then tar czf "$PACK" -C "$out" .; fi
+}
 
 {
   date -u; nvidia-smi; nvcc --version | tail -1
