@@ -17,7 +17,6 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
-#include <cstdlib>
 #include <map>
 #include <mutex>
 #include <tuple>
@@ -493,7 +492,6 @@ __device__ __forceinline__ void stage_fast(const scalar_t* __restrict__ w1, cons
 
 // The global inputs of one fast task, one coalesced load each: the reference point (every lane),
 // the raw offsets (lane i < 2P holds component i: x, y of point i / 2) and the lane's query channel.
-// Loaded a task ahead by the persistent forward, so their latency hides behind the current task.
 struct FastInputs {
   float ref_x, ref_y, offset, query;
 };
@@ -634,13 +632,12 @@ __device__ __forceinline__ void fast_forward(const BevShape<float>& s, const Fas
   }
 }
 
-// kPersistent: the grid holds as many blocks as run at once (2 an SM) and each warp loops over
-// tasks, so the MLP weights are staged once per resident block and the next task's inputs are
-// loaded while the current one computes: a task then waits on one memory round trip (its samples)
-// instead of two. Otherwise a warp per task, 3 blocks an SM (the loop's state costs registers).
-// Either way the first task's inputs are in flight while the block stages the weights.
-template <typename scalar_t, bool kPersistent>
-__global__ void __launch_bounds__(kMaxWarpsPerBlock * 32, kPersistent ? 2 : 3)
+// A warp per task, 3 blocks an SM. The task's inputs are in flight while the block stages the MLP
+// weights. (A persistent variant that loops over tasks and loads the next task's inputs a task
+// ahead ran slower on an H100: 19.2 us against 17.4 us at the paper shape, 2026-12-12; its loop
+// state cost registers, 2 blocks an SM instead of 3.)
+template <typename scalar_t>
+__global__ void __launch_bounds__(kMaxWarpsPerBlock * 32, 3)
     bev_attention_forward_fast(BevShape<float> s, const scalar_t* __restrict__ value, const scalar_t* __restrict__ ref,
                                const scalar_t* __restrict__ offsets, const scalar_t* __restrict__ query,
                                const scalar_t* __restrict__ w1, const scalar_t* __restrict__ b1,
@@ -650,9 +647,8 @@ __global__ void __launch_bounds__(kMaxWarpsPerBlock * 32, kPersistent ? 2 : 3)
   float* smem = reinterpret_cast<float*>(shared_bytes);
   const int hid = static_cast<int>(s.hidden);
   const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
-  const int64_t stride = static_cast<int64_t>(gridDim.x) * kMaxWarpsPerBlock;
-  int64_t task = static_cast<int64_t>(blockIdx.x) * kMaxWarpsPerBlock + warp;
-  FastInputs next = task < s.tasks ? load_fast_inputs(s, ref, offsets, query, task, lane) : FastInputs{};
+  const int64_t task = static_cast<int64_t>(blockIdx.x) * kMaxWarpsPerBlock + warp;
+  const FastInputs in = task < s.tasks ? load_fast_inputs(s, ref, offsets, query, task, lane) : FastInputs{};
   float* w1t = smem;
   float* b1s = w1t + (2 * kFastD + 2) * (hid + 1);
   float* w2s = b1s + hid;
@@ -664,25 +660,20 @@ __global__ void __launch_bounds__(kMaxWarpsPerBlock * 32, kPersistent ? 2 : 3)
   FastColumn c;
   load_column(c, w1t, b1s, w2s, hid, lane);
   const float b2v = static_cast<float>(b2[0]);
-  for (; task < s.tasks; task += stride) {
-    const FastInputs in = next;
-    const int64_t h = task % s.num_heads, bq = task / s.num_heads, b = bq / s.num_query;
-    const scalar_t* vh = value + b * s.map.batch + h * kFastD * s.map.channel;
-    const Locations<float> loc = centre_at(s, in.ref_x, in.ref_y);
-    const float centre_value = bev::sample_channel(loc.centre, vh + lane * s.map.channel);
-    if (kPersistent && task + stride < s.tasks) next = load_fast_inputs(s, ref, offsets, query, task + stride, lane);
-    FastTask<scalar_t> t;
-    fast_forward<scalar_t>(s, c, b2v, loc, vh, in, S, Q, lane, t);
-    float sum = 0.f;
+  const int64_t h = task % s.num_heads, bq = task / s.num_heads, b = bq / s.num_query;
+  const scalar_t* vh = value + b * s.map.batch + h * kFastD * s.map.channel;
+  const Locations<float> loc = centre_at(s, in.ref_x, in.ref_y);
+  const float centre_value = bev::sample_channel(loc.centre, vh + lane * s.map.channel);
+  FastTask<scalar_t> t;
+  fast_forward<scalar_t>(s, c, b2v, loc, vh, in, S, Q, lane, t);
+  float sum = 0.f;
 #pragma unroll
-    for (int p = 0; p < kFastMaxPoints; ++p) {
-      if (p < s.num_points) sum += t.w[p] * t.sp[p];
-    }
-    const int64_t row = bq * s.channels + h * kFastD;
-    centre[row + lane] = static_cast<scalar_t>(centre_value);
-    context[row + lane] = static_cast<scalar_t>(sum);
-    if constexpr (!kPersistent) break;  // the grid covers every task
+  for (int p = 0; p < kFastMaxPoints; ++p) {
+    if (p < s.num_points) sum += t.w[p] * t.sp[p];
   }
+  const int64_t row = bq * s.channels + h * kFastD;
+  centre[row + lane] = static_cast<scalar_t>(centre_value);
+  context[row + lane] = static_cast<scalar_t>(sum);
 }
 
 template <typename scalar_t>
@@ -889,7 +880,7 @@ void allow_shared(Kernel kernel, int64_t bytes) {
   allowed = bytes;
 }
 
-// As many blocks as the device runs at once (for persistent kernels), at most `wanted`.
+// As many blocks as the device runs at once (for the persistent backward), at most `wanted`.
 template <typename Kernel>
 int64_t resident_blocks(Kernel kernel, int threads, int64_t bytes, int64_t wanted) {
   LaunchCache& cache = launch_cache();
@@ -921,13 +912,9 @@ bool try_forward_fast(const BevShape<acc_t>& s, const at::Tensor& value, const a
     const int warps = kMaxWarpsPerBlock;
     const int64_t bytes =
         (round4((2 * kFastD + 2) * w1t_stride(s.hidden) + 2 * s.hidden) + warps * kFastWarpFloats) * 4;
-    // EXPERIMENT: LIVIP3D_BEV_FWD=1 a warp per task, else persistent.
-    static const int variant = [] { const char* v = std::getenv("LIVIP3D_BEV_FWD"); return v ? std::atoi(v) : 0; }();
-    const bool persistent = variant != 1;
-    auto kernel = persistent ? bev_attention_forward_fast<scalar_t, true> : bev_attention_forward_fast<scalar_t, false>;
-    const int64_t wanted = (s.tasks + warps - 1) / warps;
-    TORCH_CHECK_VALUE(wanted < (int64_t(1) << 31), "bev_deformable_attention: too many queries for one launch");
-    const int64_t blocks = persistent ? resident_blocks(kernel, warps * 32, bytes, wanted) : wanted;
+    auto kernel = bev_attention_forward_fast<scalar_t>;
+    const int64_t blocks = (s.tasks + warps - 1) / warps;
+    TORCH_CHECK_VALUE(blocks < (int64_t(1) << 31), "bev_deformable_attention: too many queries for one launch");
     kernel<<<static_cast<unsigned int>(blocks), warps * 32, bytes, stream>>>(
         s, value.const_data_ptr<scalar_t>(), ref.const_data_ptr<scalar_t>(), offsets.const_data_ptr<scalar_t>(),
         query.const_data_ptr<scalar_t>(), w1.const_data_ptr<scalar_t>(), b1.const_data_ptr<scalar_t>(),
