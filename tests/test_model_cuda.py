@@ -91,3 +91,22 @@ def test_paper_shape_forward_on_cuda():
     with torch.no_grad():
         outputs = model(on_cuda(clip(scene).frames[:1]))
     assert outputs[0]["boxes"].shape[0] >= 300 and torch.isfinite(outputs[0]["boxes"]).all()
+
+
+def test_decoder_makes_no_host_sync(frames):
+    """Issue 5: no host sync inside the decoder (torch.cuda.set_sync_debug_mode("error") raises
+    on any), on the fused backend, tracks carried or not."""
+    torch.manual_seed(0)
+    model = build_model("tiny").cuda().eval()
+    frame = on_cuda(frames[:1])[0]
+    with torch.no_grad():
+        sensors = model.sensors(frame, ("camera", "lidar"))
+        query, query_pos, reference = model.tracker.queries(model.tracker.empty_state(torch.device("cuda")))
+        model.decoder(query, query_pos, reference, sensors)  # warm-up: lazy initialization may sync
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode("error")
+        try:
+            out = model.decoder(query, query_pos, reference, sensors)
+        finally:
+            torch.cuda.set_sync_debug_mode(0)
+    assert out["box_code"].is_cuda and torch.isfinite(out["box_code"]).all()

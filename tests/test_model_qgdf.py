@@ -126,3 +126,44 @@ def test_fused_and_reference_backends_agree_float64():
     torch.testing.assert_close(gates_fused, gates_ref, rtol=1e-9, atol=1e-9)
     for a, b in zip(grads_fused, grads_ref):
         torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+def test_fused_value_projection_is_conv_then_group_norm(dtype, layout):
+    """The fused backend's matmul + group statistics + multiply-add is Conv2d(1x1) + GroupNorm:
+    same values and gradients (to the map and every parameter), a channels-last result."""
+    module = make().to(dtype)
+    randomize_weights(module, 0.2)
+    gen = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        norm = module.value_proj[1]
+        norm.weight.copy_(torch.rand(norm.weight.shape, generator=gen, dtype=dtype) + 0.5)
+        norm.bias.copy_(torch.randn(norm.bias.shape, generator=gen, dtype=dtype))
+    bev = torch.randn(2, 32, 10, 12, generator=gen, dtype=dtype) * 3 + 1
+    if layout == "channels_last":
+        bev = bev.contiguous(memory_format=torch.channels_last)
+    bev.requires_grad_()
+    upstream = torch.randn(2, 32, 10, 12, generator=gen, dtype=dtype)
+    leaves = [bev, *module.value_proj.parameters()]
+    want = module.value_proj(bev)
+    want_grads = torch.autograd.grad((want * upstream).sum(), leaves)
+    assert module.backend == "fused"
+    got = module.project_value(bev)
+    got_grads = torch.autograd.grad((got * upstream).sum(), leaves)
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    tol = dict(rtol=1e-10, atol=1e-10) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got, want, **tol)
+    for a, b in zip(got_grads, want_grads):
+        torch.testing.assert_close(a, b, **tol)
+    module.backend = "reference"
+    assert torch.equal(module.project_value(bev), want)
+
+
+def test_gate_schedule_tensors_follow_the_step():
+    schedule = GateSchedule(switch_step=5)
+    for step, expected in ((0, (4.0, 0.1)), (4, (4.0, 0.1)), (5, (1.0, 0.0)), (9, (1.0, 0.0))):
+        schedule.set_step(step)
+        temperature, floor = schedule.current_tensors(torch.float32)
+        assert temperature.dtype == floor.dtype == torch.float32 and temperature.dim() == 0
+        assert (float(temperature), float(floor)) == pytest.approx(expected)

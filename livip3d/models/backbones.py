@@ -261,7 +261,9 @@ class ImageEncoder(nn.Module):
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), persistent=False)
 
-    def forward(self, images: torch.Tensor) -> tuple[list[torch.Tensor], tuple[int, int]]:
+    def forward(self, images: torch.Tensor, channels_last: bool = False) -> tuple[list[torch.Tensor], tuple[int, int]]:
+        """channels_last: run the backbone and FPN on ``torch.channels_last`` maps (the levels are
+        then views of (B * Ncam, C, H_l, W_l) channels-last tensors)."""
         if images.dim() != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be (B, Ncam, 3, H, W), got shape {tuple(images.shape)}")
         batch, cams, _, height, width = images.shape
@@ -270,5 +272,7 @@ class ImageEncoder(nn.Module):
         pad_w = -width % self.pad_divisor
         if pad_h or pad_w:
             x = F.pad(x, (0, pad_w, 0, pad_h))
+        if channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         levels = self.neck(self.backbone(x))
         return [lvl.reshape(batch, cams, *lvl.shape[1:]) for lvl in levels], (height + pad_h, width + pad_w)

@@ -14,18 +14,35 @@ from torch import nn
 
 from .qgdf import QGDF, inverse_sigmoid
 
-__all__ = ["DecoderLayer", "Decoder", "decode_boxes", "encode_boxes", "BOX_CODE_SIZE"]
+__all__ = ["DecoderLayer", "Decoder", "decode_boxes", "encode_boxes", "centre_code", "size_code", "BOX_CODE_SIZE"]
 
 BOX_CODE_SIZE = 10
+
+
+def centre_code(code: torch.Tensor) -> torch.Tensor:
+    """(..., 3) the normalized centre (cx, cy, cz) of a (..., 10) box code. Slices, not a list
+    index: a list index is copied to the GPU first, a host sync."""
+    return torch.cat([code[..., 0:2], code[..., 4:5]], dim=-1)
+
+
+def size_code(code: torch.Tensor) -> torch.Tensor:
+    """(..., 3) the log sizes (w, l, h) of a (..., 10) box code."""
+    return torch.cat([code[..., 2:4], code[..., 5:6]], dim=-1)
+
+
+def scale_axes(x: torch.Tensor, scale: Sequence[float], shift: Sequence[float]) -> torch.Tensor:
+    """x[..., i] * scale[i] + shift[i] for the 3 axes, with Python-number scales (a tensor made
+    from them would be a host-to-device copy, a host sync)."""
+    return torch.stack([x[..., i] * scale[i] + shift[i] for i in range(3)], dim=-1)
 
 
 def decode_boxes(code: torch.Tensor, pc_range: Sequence[float]) -> torch.Tensor:
     """(..., 10) box code -> (..., 9) boxes x, y, z, w, l, h, yaw, vx, vy (m, rad, m/s), the layout of
     `livip3d.data.Frame.boxes`."""
-    low = code.new_tensor(pc_range[:3])
-    extent = code.new_tensor(pc_range[3:]) - low
-    centre = code[..., [0, 1, 4]] * extent + low
-    size = code[..., [2, 3, 5]].clamp(max=6).exp()
+    low = [float(v) for v in pc_range[:3]]
+    extent = [float(pc_range[i + 3]) - low[i] for i in range(3)]
+    centre = scale_axes(centre_code(code), extent, low)
+    size = size_code(code).clamp(max=6).exp()
     yaw = torch.atan2(code[..., 6], code[..., 7])
     return torch.cat([centre, size, yaw[..., None], code[..., 8:10]], dim=-1)
 
@@ -116,7 +133,7 @@ class Decoder(nn.Module):
             out = query.transpose(0, 1)  # (B, Nq, E)
             code = reg_branch(out)
             logit_ref = inverse_sigmoid(reference)
-            centre = torch.sigmoid(code[..., [0, 1, 4]] + logit_ref)
+            centre = torch.sigmoid(centre_code(code) + logit_ref)
             code = torch.cat([centre[..., 0:2], code[..., 2:4], centre[..., 2:3], code[..., 5:]], dim=-1)
             reference = centre.detach()
             hidden.append(out)

@@ -33,7 +33,10 @@ class ModelConfig:
     The BEV neck's output width (sum of ``neck_channels``) and the FPN width must equal
     ``embed_dims``: both are sampled by QGDF as E-channel maps. ``image_size_mode`` is the size
     projected pixels are normalized by (SPEC §4): "unpadded" (the image, as DETR3D and the public
-    code do) or "padded" (the padded input the features come from).
+    code do) or "padded" (the padded input the features come from). ``channels_last``: on CUDA,
+    the image and BEV backbones run on ``torch.channels_last`` (NHWC) maps, the layout cuDNN's
+    tensor-core convolutions and the fused sampling ops read fastest; the outputs are the same
+    values (ignored on the CPU, where the fused ops read contiguous maps).
     """
 
     embed_dims: int = 256
@@ -75,6 +78,7 @@ class ModelConfig:
     num_modes: int = 6
     num_steps: int = 12
     frame_interval: float = 0.5
+    channels_last: bool = True
 
 
 PAPER = ModelConfig()
@@ -163,7 +167,13 @@ class LiViP3D(nn.Module):
         if points.dim() != 2 or points.shape[1] != self.config.point_channels:
             raise ValueError(f"points must be (N, {self.config.point_channels}), got shape {tuple(points.shape)}")
         dtype = self.bev_neck.blocks[0][0].weight.dtype
-        return self.bev_neck(self.bev_backbone(self.pillars(points.to(dtype))))
+        canvas = self.pillars(points.to(dtype))
+        if self._channels_last(canvas):
+            canvas = canvas.contiguous(memory_format=torch.channels_last)
+        return self.bev_neck(self.bev_backbone(canvas))
+
+    def _channels_last(self, x: torch.Tensor) -> bool:
+        return self.config.channels_last and x.is_cuda
 
     def _check_images(self, images: torch.Tensor) -> None:
         if images.dim() != 4 or images.shape[0] != self.config.num_cameras or images.shape[1] != 3:
@@ -174,7 +184,7 @@ class LiViP3D(nn.Module):
         """(Ncam, 3, H, W) images in [0, 1] -> L levels (1, Ncam, E, H_l, W_l) and the padded (H, W)."""
         self._check_images(images)
         dtype = self.decoder.reg_branches[0][0].weight.dtype
-        return self.image_encoder(images[None].to(dtype))
+        return self.image_encoder(images[None].to(dtype), channels_last=self._channels_last(images))
 
     def sensors(self, frame, modalities: Sequence[str]) -> dict:
         """The QGDF sensor inputs of one frame (None for a dropped modality).

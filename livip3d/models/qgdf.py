@@ -57,8 +57,9 @@ class GateSchedule(nn.Module):
     def current_tensors(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
         """(temperature, floor) at the current step as 0-d tensors of `dtype` on the buffers'
         device, chosen without leaving the device (no host sync inside the decoder)."""
-        late = (self.step >= self.switch_step).long()
-        return self.temperatures[late].to(dtype), self.floors[late].to(dtype)
+        late = self.step >= self.switch_step  # a 0-d bool tensor; indexing with it would sync
+        return (torch.where(late, self.temperatures[1], self.temperatures[0]).to(dtype),
+                torch.where(late, self.floors[1], self.floors[0]).to(dtype))
 
 
 class QGDF(nn.Module):
@@ -171,7 +172,7 @@ class QGDF(nn.Module):
         if bev.dim() != 4 or bev.shape[1] != self.embed_dims or bev.shape[0] != q.shape[0]:
             raise ValueError(f"bev must be (B, E, H, W) with B = {q.shape[0]}, E = {self.embed_dims}, got "
                              f"{tuple(bev.shape)}")
-        value = self.value_proj(bev)
+        value = self.project_value(bev)
         batch, num_query, _ = q.shape
         offsets = self.offsets(q).view(batch, num_query, self.num_heads, self.num_points, 2)
         centre, context = ops_for(self.backend).bev_deformable_attention(
@@ -184,6 +185,33 @@ class QGDF(nn.Module):
         logits = logits + torch.stack([self.centre_bias, torch.zeros_like(self.centre_bias)])
         weights = torch.softmax(logits / self.centre_temperature, dim=-1)
         return self.lidar_out(weights[..., :1] * centre + weights[..., 1:] * context)
+
+    def project_value(self, bev: torch.Tensor) -> torch.Tensor:
+        """``value_proj(bev)``: Conv2d(E, E, 1, bias=False) then GroupNorm, (B, E, H, W) -> (B, E, H, W).
+
+        The reference backend runs the two modules. The fused backend computes the same function
+        as one matmul over the pixels, the group statistics, and one per-channel multiply-add, and
+        returns a channels-last map (what the fused sampling reads fastest): PyTorch's GroupNorm
+        reduces each of the B * 32 groups in one thread block, which at B = 1 and a 256 x 256 map
+        leaves most of a GPU idle. The parameters are the modules', so checkpoints do not change.
+        Under autocast the matmul runs in the autocast dtype and the normalization in float32,
+        as autocast runs GroupNorm.
+        """
+        if self.backend == "reference":
+            return self.value_proj(bev)
+        conv, norm = self.value_proj
+        batch, channels, height, width = bev.shape
+        pixels = bev.permute(0, 2, 3, 1).reshape(batch, height * width, channels)  # a view if channels-last
+        projected = pixels @ conv.weight.reshape(channels, channels).t()  # (B, HW, E)
+        if projected.dtype in (torch.float16, torch.bfloat16):
+            projected = projected.float()
+        groups = norm.num_groups
+        var, mean = torch.var_mean(projected.view(batch, height * width, groups, channels // groups), dim=(1, 3),
+                                   unbiased=False)  # (B, G)
+        scale = norm.weight.to(projected.dtype).view(groups, -1) * torch.rsqrt(var + norm.eps)[..., None]
+        shift = norm.bias.to(projected.dtype).view(groups, -1) - mean[..., None] * scale  # (B, G, E / G)
+        out = torch.addcmul(shift.view(batch, 1, channels), projected, scale.view(batch, 1, channels))
+        return out.view(batch, height, width, channels).permute(0, 3, 1, 2)
 
     def gate(self, img: torch.Tensor, lidar: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """(B, Nq, 2) modality weights (camera, LiDAR), each in [floor, 1 - floor], summing to 1."""

@@ -12,6 +12,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from .decoder import scale_axes
+
 __all__ = ["TrackState", "TemporalMemoryAttention", "Tracker", "propagate_reference_points", "suppress_births"]
 
 
@@ -71,13 +73,14 @@ def propagate_reference_points(reference_points: torch.Tensor, velocity: torch.T
         pose_from, pose_to: (4, 4) LiDAR-to-global poses of the two frames.
     Returns: (T, 3) in [0, 1] (clamped), same dtype.
     """
-    low = reference_points.new_tensor(pc_range[:3])
-    extent = reference_points.new_tensor(pc_range[3:]) - low
-    xyz = reference_points * extent + low
+    # Python-number range and inv_ex (no error check): no host-to-device copy, no host sync.
+    low = [float(v) for v in pc_range[:3]]
+    extent = [float(pc_range[i + 3]) - low[i] for i in range(3)]
+    xyz = scale_axes(reference_points, extent, low)
     xyz = torch.cat([xyz[:, :2] + velocity * dt, xyz[:, 2:]], dim=-1)
-    transform = (torch.linalg.inv(pose_to.double()) @ pose_from.double()).to(xyz.dtype)
+    transform = (torch.linalg.inv_ex(pose_to.double()).inverse @ pose_from.double()).to(xyz.dtype)
     moved = xyz @ transform[:3, :3].T + transform[:3, 3]
-    return ((moved - low) / extent).clamp(0, 1)
+    return torch.stack([(moved[:, i] - low[i]) / extent[i] for i in range(3)], dim=-1).clamp(0, 1)
 
 
 def suppress_births(candidates: torch.Tensor, is_track: torch.Tensor, kept_tracks: torch.Tensor,
