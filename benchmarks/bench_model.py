@@ -12,7 +12,10 @@ Nq = N_TRACKS + 300 queries and the memory attention runs over the tracks' histo
 Variants, timed interleaved: the fused backend and the reference backend (``set_backend``) in
 fp32 with TF32 enabled for matmuls and cuDNN convolutions (``torch.backends.cuda.matmul.allow_tf32``
 and ``torch.backends.cudnn.allow_tf32`` True: stated in the rows), and the fused backend under
-``torch.autocast("cuda", torch.bfloat16)``. The latency is the CUDA-event time from before the
+``torch.autocast("cuda", torch.bfloat16)``; on CUDA also the fused backend with the decoder
+replayed from CUDA graphs (``LiViP3D.use_cuda_graphs``), in fp32/TF32 and with bf16 backbones, and
+with NCHW instead of channels-last backbones (``ModelConfig.channels_last = False``), the baseline
+of that layout in the same run. cuDNN autotuning (``torch.backends.cudnn.benchmark``) is on. The latency is the CUDA-event time from before the
 first kernel of the frame to after its last one: it includes the host syncs the model makes
 (voxel count, track birth / death) and any GPU idle time while the host catches up, i.e. it is
 the per-frame latency, not the GPU busy time. Also: the decoder alone and one QGDF call (layer 0's
@@ -28,6 +31,7 @@ labelled "tiny, CPU"; its times say nothing about the paper targets.
 from __future__ import annotations
 
 import contextlib
+from dataclasses import replace
 import os
 import statistics
 import sys
@@ -40,6 +44,7 @@ import torch
 
 from livip3d.data import make_scene, paper_config, tiny_config
 from livip3d.models import build_model
+from livip3d.models.cuda_graphs import DecoderGraphs
 
 from .timing import OpBench, tensor_bytes
 
@@ -52,6 +57,8 @@ TARGET_MS = {((900, 1600), "fp32"): 30.0, ((900, 1600), "bf16"): 15.0, ((544, 90
 TARGET_SPEEDUP = 1.3
 FP32, BF16 = "fp32/TF32", "bf16 autocast"
 BF16_BACKBONES = "bf16 autocast, backbones only"  # image backbone + FPN and BEV backbone + neck; decoder fp32
+GRAPHS = "decoder as CUDA graphs"  # LiViP3D.use_cuda_graphs
+NCHW = "NCHW backbones"  # ModelConfig.channels_last = False: what channels-last buys, in the same run
 STAGES = {  # stage -> attribute paths of the model's modules / methods timed as that stage
     "image backbone + FPN": ["image_encoder"],
     "pillars + BEV backbone/neck": ["pillars", "bev_backbone", "bev_neck"],
@@ -122,6 +129,17 @@ def _tf32(enabled: bool):
         torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = old
 
 
+@contextlib.contextmanager
+def _cudnn_benchmark():
+    """cuDNN picks the fastest convolution algorithm per shape (the frame sizes are fixed)."""
+    old = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = True
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.benchmark = old
+
+
 # --- inputs ----------------------------------------------------------------------------------
 
 class _Case:
@@ -134,6 +152,7 @@ class _Case:
         self.frames = [f.to(device) for f in scene.frames]
         torch.manual_seed(0)
         self.model = build_model(name, backend="fused").to(device).eval()
+        self.graphs = DecoderGraphs(self.model.decoder)  # kept across calls: captured once per case
         self.name, self.image_size, self.device = name, image_size, device
         self.state = self._carried_state(N_TRACKS[name])
         frame = self.frames[1]
@@ -154,11 +173,14 @@ class _Case:
         keep = out["scores"][:len(state)].topk(min(tracks, len(state))).indices.sort().values
         return state.select(keep)
 
-    def frame_fn(self, backend: str, precision: str) -> Callable[[], dict]:
+    def frame_fn(self, backend: str, precision: str, graphs: bool = False,
+                 channels_last: bool = True) -> Callable[[], dict]:
         model, frame, state, device = self.model, self.frames[1], self.state, self.device
+        config = replace(model.config, channels_last=channels_last)
 
         def step() -> dict:
             model.set_backend(backend)
+            model.config, model.decoder_graphs = config, (self.graphs if graphs else None)
             mixed = _backbones_in_bf16(model, device) if precision == BF16_BACKBONES else contextlib.nullcontext()
             with torch.no_grad(), _autocast(device, precision), mixed:
                 return model.forward_frame(frame, state, frame.ego_pose, False)[0]
@@ -359,6 +381,17 @@ def _bench_frame(case: _Case, quick: bool) -> list[dict[str, Any]]:
                 _, err = _agree_outputs(out, expected, 0)
                 return None, f"{precision} vs fp32 reference: max abs diff {err:.2e} (differs by design)"
         _safe_add(bench, name, case.frame_fn("fused", precision), check)
+    if cuda:
+        def check_graphs(out):
+            with _tf32(False):
+                ok, err = _agree_outputs(case.frame_fn("fused", FP32, graphs=True)(), expected, 1e-3)
+            return ok, f"max abs diff to the reference (strict fp32) {err:.2e}"
+
+        _safe_add(bench, f"fused, {FP32}, {GRAPHS}", case.frame_fn("fused", FP32, graphs=True), check_graphs)
+        _safe_add(bench, f"fused, {BF16_BACKBONES}, {GRAPHS}", case.frame_fn("fused", BF16_BACKBONES, graphs=True),
+                  lambda out: (None, None))
+        _safe_add(bench, f"fused, {FP32}, {NCHW}", case.frame_fn("fused", FP32, channels_last=False),
+                  lambda out: (None, None))
     if not cuda:
         bench.skip("fused, bf16 autocast", "CUDA only (the target is on an H100)")
     rows = bench.finish()
@@ -398,6 +431,19 @@ def _bench_decoder_and_qgdf(case: _Case, quick: bool) -> list[dict[str, Any]]:
         _safe_add(bench, "fused" + (f", {FP32}" if device.type == "cuda" else ", fp32"), fn("fused"), check)
         if device.type == "cuda":
             _safe_add(bench, f"fused, {BF16}", fn("fused", BF16), lambda out: (None, None))
+            if op.startswith("decoder"):
+                def graphed():
+                    model.set_backend("fused")
+                    with torch.no_grad():
+                        return case.graphs(query, query_pos, reference, sensors)["box_code"]
+
+                def check_graphs(out):
+                    with _tf32(False):
+                        graphed()  # a new signature (TF32 off): eager, then captured
+                        ok, err = _close(graphed(), expected, 1e-3)
+                    return ok, None
+
+                _safe_add(bench, f"fused, {FP32}, {GRAPHS}", graphed, check_graphs)
         rows += bench.finish()
     for row in rows:
         if "median_ms" in row:
@@ -440,8 +486,8 @@ def _targets(rows: list[dict[str, Any]], case: _Case) -> None:
     # the bf16 target goes on full-model autocast; while that fails, on the backbones-only variant
     bf16 = BF16 if f"fused, {BF16}" in names else BF16_BACKBONES
     for row in frame_rows:
-        for precision, key in ((FP32, "fp32"), (bf16, "bf16")):
-            if row["variant"] == f"fused, {precision}" and (case.image_size, key) in TARGET_MS:
+        for precision, key in ((FP32, "fp32"), (bf16, "bf16"), (BF16_BACKBONES, "bf16")):
+            if row["variant"] in (f"fused, {precision}", f"fused, {precision}, {GRAPHS}") and (case.image_size, key) in TARGET_MS:
                 limit = TARGET_MS[(case.image_size, key)]
                 row["target"] = f"<= {limit:g} ms per frame on H100{on}"
                 row["target_met"] = row["median_ms"] <= limit
@@ -460,7 +506,9 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     if cuda:
         rows.append(dict(info=f"model: 'reference' and 'fused, fp32/TF32' rows run fp32 with TF32 on (torch.backends.cuda.matmul.allow_tf32 = "
-                              f"torch.backends.cudnn.allow_tf32 = True); agreement checked in strict fp32 (TF32 off)"))
+                              f"torch.backends.cudnn.allow_tf32 = True); agreement checked in strict fp32 (TF32 off); "
+                              f"torch.backends.cudnn.benchmark = True (fixed frame sizes); channels-last backbones "
+                              f"(ModelConfig.channels_last) unless a row says NCHW; '{GRAPHS}': LiViP3D.use_cuda_graphs"))
     else:
         rows.append(dict(info="model: CPU smoke run of the tiny model on tiny scenes (fp32); not the paper "
                               "model, its times say nothing about the H100 targets"))
@@ -470,7 +518,7 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
                               f"{len(case.state)} tracks carried from frame t-1 (+{case.model.config.num_queries} "
                               f"learned queries), eval + no_grad"))
         case_rows: list[dict[str, Any]] = []
-        with _tf32(True) if cuda else contextlib.nullcontext():
+        with (_tf32(True) if cuda else contextlib.nullcontext()), (_cudnn_benchmark() if cuda else contextlib.nullcontext()):
             case_rows += _bench_frame(case, quick)
             case_rows += _bench_decoder_and_qgdf(case, quick)
             for precision in ([FP32, BF16, BF16_BACKBONES] if cuda else [FP32]):

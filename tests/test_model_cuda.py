@@ -110,3 +110,35 @@ def test_decoder_makes_no_host_sync(frames):
         finally:
             torch.cuda.set_sync_debug_mode(0)
     assert out["box_code"].is_cuda and torch.isfinite(out["box_code"]).all()
+
+
+def test_decoder_cuda_graphs_match_eager(frames):
+    """use_cuda_graphs: eager on a signature's first call, captured on its second, replayed after;
+    every call equals the eager decoder on the same inputs, new inputs included."""
+    torch.manual_seed(0)
+    model = build_model("tiny").cuda().eval()
+    cuda_frames = on_cuda(frames[:2])
+    model.use_cuda_graphs(max_graphs=2)
+    with torch.no_grad():
+        sensors = [model.sensors(f, ("camera", "lidar")) for f in cuda_frames]
+        query, query_pos, reference = model.tracker.queries(model.tracker.empty_state(torch.device("cuda")))
+        for step in range(4):
+            s = sensors[step % 2]
+            got = model.decoder_graphs(query, query_pos, reference, s)
+            want = model.decoder(query, query_pos, reference, s)
+            for key in ("hidden", "cls_logits", "box_code", "reference_points", "gates"):
+                torch.testing.assert_close(got[key], want[key], rtol=1e-5, atol=1e-6, msg=f"call {step}: {key}")
+        assert len(model.decoder_graphs.graphs) == 1
+        # a new query count is a new signature: eager first, then its own graph (LRU of 2)
+        for _ in range(2):
+            got = model.decoder_graphs(query[:-3], query_pos[:-3], reference[:, :-3], sensors[0])
+        want = model.decoder(query[:-3], query_pos[:-3], reference[:, :-3], sensors[0])
+        torch.testing.assert_close(got["box_code"], want["box_code"], rtol=1e-5, atol=1e-6)
+        assert len(model.decoder_graphs.graphs) == 2
+        outputs = model(cuda_frames, use_ground_truth=False)  # the whole model through the graphs
+    model.use_cuda_graphs(False)
+    with torch.no_grad():
+        eager = model(cuda_frames, use_ground_truth=False)
+    for a, b in zip(outputs, eager):
+        torch.testing.assert_close(a["boxes"], b["boxes"], rtol=1e-5, atol=1e-5)
+    assert model.decoder_graphs is None

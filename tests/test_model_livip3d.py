@@ -199,3 +199,18 @@ def test_training_on_degenerate_frames(frames):
     losses = clip_loss(outputs, short, model.pc_range)
     losses["total"].backward()
     assert torch.isfinite(losses["total"])
+
+
+def test_cuda_graphs_pass_through_off_cuda(frames):
+    """use_cuda_graphs on a CPU model: every call runs the decoder eagerly, same outputs."""
+    torch.manual_seed(0)
+    model = build_model("tiny").eval()
+    with torch.no_grad():
+        want = model(frames[:2], use_ground_truth=False)
+        model.use_cuda_graphs()
+        got = model(frames[:2], use_ground_truth=False)
+    assert model.decoder_graphs is not None and not model.decoder_graphs.graphs
+    for a, b in zip(got, want):
+        assert torch.equal(a["boxes"], b["boxes"])
+    with pytest.raises(ValueError, match="max_graphs"):
+        model.use_cuda_graphs(max_graphs=0)

@@ -16,6 +16,7 @@ from torch import nn
 
 from .backbones import BEVBackbone, BEVNeck, ImageEncoder
 from .backend import check_backend
+from .cuda_graphs import DecoderGraphs
 from .decoder import Decoder, decode_boxes
 from .losses import assign_queries
 from .pillar_encoder import PillarEncoder
@@ -142,6 +143,7 @@ class LiViP3D(nn.Module):
                     c.offset_scale, camera_weight_mode=c.camera_weight_mode, use_gating=c.use_gating,
                     use_offsets=c.use_offsets, dropout=c.dropout, gate_schedule=self.gate_schedule, backend=backend)
         self.decoder = Decoder(qgdf, c.num_layers, c.num_heads, c.ffn_dims, c.dropout, c.num_classes)
+        self.decoder_graphs: DecoderGraphs | None = None  # see use_cuda_graphs
         for layer in self.decoder.layers:  # one shared schedule (deepcopy made copies)
             layer.cross_attn.gate_schedule = self.gate_schedule
         self.tracker = Tracker(c.embed_dims, c.num_queries, c.memory_length, c.num_heads, c.ffn_dims, c.dropout,
@@ -156,6 +158,15 @@ class LiViP3D(nn.Module):
         self.pillars.backend = backend
         for layer in self.decoder.layers:
             layer.cross_attn.backend = backend
+
+    def use_cuda_graphs(self, enabled: bool = True, max_graphs: int = 4) -> None:
+        """Replays the decoder from CUDA graphs in inference on CUDA (eval, no grad, fused
+        backend), where eagerly the host's kernel launches set its time; same outputs. See
+        `livip3d.models.cuda_graphs.DecoderGraphs` (a graph per query count, captured on its second
+        use, at most `max_graphs` kept). ``enabled=False`` drops the graphs."""
+        if self.decoder_graphs is not None:
+            self.decoder_graphs.clear()
+        self.decoder_graphs = DecoderGraphs(self.decoder, max_graphs) if enabled else None
 
     def set_training_step(self, step: int) -> None:
         """Sets the step the modality gate's temperature / floor schedule reads (saved in state_dict)."""
@@ -236,7 +247,7 @@ class LiViP3D(nn.Module):
         """One frame: (output dict, see the class docstring; the next `TrackState`)."""
         sensors = self.sensors(frame, modalities)
         query, query_pos, reference = self.tracker.queries(state)
-        decoded = self.decoder(query, query_pos, reference, sensors)
+        decoded = (self.decoder_graphs or self.decoder)(query, query_pos, reference, sensors)
         hidden = decoded["hidden"][-1, 0]  # (Nq, E)
         memory, memory_valid = self.tracker.memory_of_queries(state, hidden.shape[0])
         embedding = self.tracker.memory_attention(hidden, memory, memory_valid)
