@@ -223,7 +223,9 @@ def _sync_sites(fn: Callable[[], Any], device: torch.device) -> list[str] | None
     sites: list[str] = []
 
     def show(message, category, filename, lineno, file=None, line=None):
-        if "synchroniz" not in str(message):
+        # the sync warnings, not set_sync_debug_mode's own "Synchronization debug mode is a
+        # prototype feature" notice (it named warnings.py as a sync site in one run)
+        if "synchroniz" not in str(message) or "prototype feature" in str(message):
             return
         stack = traceback.extract_stack()[:-1]
         ours = [f for f in stack if os.path.abspath(f.filename).startswith(os.path.join(root, "livip3d"))]
