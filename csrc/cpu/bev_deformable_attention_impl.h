@@ -280,12 +280,18 @@ inline void mlp_bases(const MlpPacked<acc_t>& m, const scalar_t* query, int64_t 
   }
 }
 
+// A tick hook that does nothing (the backward's recomputation of the MLP).
+struct NoTick {
+  inline void operator()() {}
+};
+
 // The MLP of NP points of a head at once (each w1 column load serves the NP points): pre[p][j] =
 // base[j] + sum_d w1[j, d] * sample[p][d] + w1[j, 2D] * dx[p] + w1[j, 2D + 1] * dy[p] and
-// logit[p] = b2 + sum_j w2[j] * relu(pre[p][j]).
-template <typename acc_t, int NP, int JV>
+// logit[p] = b2 + sum_j w2[j] * relu(pre[p][j]). tick() runs once per channel step (the forward
+// issues one prefetch there, see LinePrefetch).
+template <typename acc_t, int NP, int JV, typename Tick>
 inline void mlp_points_pass(const MlpPacked<acc_t>& m, const acc_t* base, const acc_t* samples, int64_t dp,
-                            const acc_t* dx, const acc_t* dy, int64_t d_n, acc_t* pre, acc_t* logit) {
+                            const acc_t* dx, const acc_t* dy, int64_t d_n, acc_t* pre, acc_t* logit, Tick& tick) {
   using V = Vecs<acc_t>;
   using Vec = typename V::Vec;
   constexpr int64_t W = V::kWidth;
@@ -299,6 +305,7 @@ inline void mlp_points_pass(const MlpPacked<acc_t>& m, const acc_t* base, const 
       for (int p = 0; p < NP; ++p) a[p][r] = b;
     }
     for (int64_t d = 0; d < d_n; ++d) {
+      tick();
       const acc_t* row = m.ws_t.data() + d * hp + j0;
       Vec w[JV];
       for (int r = 0; r < JV; ++r) w[r] = V::load(row + r * W);
@@ -328,13 +335,15 @@ inline void mlp_points_pass(const MlpPacked<acc_t>& m, const acc_t* base, const 
 
 // The MLP of the P points of one head: pre (P x hp) and the logits (P), from base (hp) and the
 // samples (P x dp).
-template <typename acc_t, int JV>
+template <typename acc_t, int JV, typename Tick>
 inline void mlp_points_all(const MlpPacked<acc_t>& m, const acc_t* base, const acc_t* samples, const acc_t* dx,
-                           const acc_t* dy, int64_t p_n, int64_t d_n, int64_t dp, acc_t* pre, acc_t* logits) {
+                           const acc_t* dy, int64_t p_n, int64_t d_n, int64_t dp, acc_t* pre, acc_t* logits,
+                           Tick& tick) {
   int64_t p = 0;
   auto run = [&](auto np) {
     constexpr int NP = decltype(np)::value;
-    mlp_points_pass<acc_t, NP, JV>(m, base, samples + p * dp, dp, dx + p, dy + p, d_n, pre + p * m.hp, logits + p);
+    mlp_points_pass<acc_t, NP, JV>(m, base, samples + p * dp, dp, dx + p, dy + p, d_n, pre + p * m.hp, logits + p,
+                                   tick);
     p += NP;
   };
   while (p_n - p >= 4) run(std::integral_constant<int, 4>{});
@@ -377,6 +386,40 @@ inline void prefetch_sample_write(const bev::Bilinear<acc_t>& bil, T* gh, int64_
     }
   }
 }
+
+// The value lines of one task's samples (channels-last map), issued one per tick() during the MLP
+// of an earlier task instead of all at once: a burst of ~40 prefetches fills the core's line fill
+// buffers and the pipeline then stalls on the prefetches behind them (profiled: the time sat on the
+// sample loads, and ahead 0 and ahead 8 measured the same), while one per MLP step lets the compute
+// run between them. Prefetching into L2 (t1 / t2) measured no better.
+struct LinePrefetch {
+  static constexpr int kMax = 256;
+  const char* line[kMax];
+  int n = 0, i = 0;
+  inline void operator()() {
+    if (i < n) __builtin_prefetch(line[i++]);
+  }
+  // Issues whatever is still pending.
+  inline void drain() {
+    while (i < n) __builtin_prefetch(line[i++]);
+  }
+  // Queues the lines of a sample of d_n contiguous elements at each valid neighbour (the caller
+  // drained the previous list), skipping a line equal to the one queued just before.
+  template <typename T, typename acc_t>
+  inline void add(const bev::Bilinear<acc_t>& bil, const T* vh, int64_t d_n) {
+    for (int c = 0; c < 4; ++c) {
+      if (!bil.valid[c]) continue;
+      const char* first = reinterpret_cast<const char*>(vh + bil.offset[c]);
+      const char* last = reinterpret_cast<const char*>(vh + bil.offset[c] + d_n - 1);
+      for (uintptr_t a = reinterpret_cast<uintptr_t>(first) & ~uintptr_t(63); a <= reinterpret_cast<uintptr_t>(last);
+           a += 64) {
+        if (n == kMax) return;  // a prefetch is only a hint
+        if (n > 0 && reinterpret_cast<uintptr_t>(line[n - 1]) == a) continue;
+        line[n++] = reinterpret_cast<const char*>(a);
+      }
+    }
+  }
+};
 
 // tanh of n values in the precision of acc_t (the float build's tanh_floats, else tanh_acc), for
 // the raw offsets of many tasks at once: tanh_floats is a polynomial whose latency, one task's 2P
@@ -438,15 +481,16 @@ inline void head_locate(const Sizes<acc_t>& s, const scalar_t* value, const scal
 
 // The MLP of one head's P points and the softmax: k.pre (P x hp) and k.weights, from base (hp), the
 // samples (P x dp) and k.dx, k.dy.
-template <typename acc_t>
+template <typename acc_t, typename Tick = NoTick>
 inline void head_mlp(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const acc_t* base, const acc_t* samples,
-                     Scratch<acc_t>& k) {
+                     Scratch<acc_t>& k, Tick&& tick = Tick()) {
   const int64_t d_n = s.head_dim, p_n = s.num_points, dp = m.dp;
   const acc_t *dx = k.dx.data(), *dy = k.dy.data();
+  acc_t *pre = k.pre.data(), *w = k.weights.data();
   switch (pass_vectors<acc_t>(m.hp)) {
-    case 4: mlp_points_all<acc_t, 4>(m, base, samples, dx, dy, p_n, d_n, dp, k.pre.data(), k.weights.data()); break;
-    case 2: mlp_points_all<acc_t, 2>(m, base, samples, dx, dy, p_n, d_n, dp, k.pre.data(), k.weights.data()); break;
-    default: mlp_points_all<acc_t, 1>(m, base, samples, dx, dy, p_n, d_n, dp, k.pre.data(), k.weights.data()); break;
+    case 4: mlp_points_all<acc_t, 4>(m, base, samples, dx, dy, p_n, d_n, dp, pre, w, tick); break;
+    case 2: mlp_points_all<acc_t, 2>(m, base, samples, dx, dy, p_n, d_n, dp, pre, w, tick); break;
+    default: mlp_points_all<acc_t, 1>(m, base, samples, dx, dy, p_n, d_n, dp, pre, w, tick); break;
   }
   softmax_t(k.weights.data(), p_n, s.temperature);
 }
@@ -510,6 +554,7 @@ struct ForwardScratch {
   std::vector<acc_t> raw, th, base, qtmp, centre, samples, dx, dy;
   std::vector<PlaneTaps<acc_t>> taps;
   std::vector<int32_t> order, by_col, start;
+  LinePrefetch lp;  // forward_range's queued prefetches
   ForwardScratch(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, int64_t ring_size, int64_t max_tasks,
                  bool planar)
       : raw(max_tasks * 2 * s.num_points), th(max_tasks * 2 * s.num_points), base(max_tasks * m.hp),
@@ -549,19 +594,30 @@ void forward_range(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const scala
   }
   tanh_range(raw, fs.th.data(), n * 2 * p_n);
   mlp_bases(m, pq + first * d_n, d_n, n, d_n, fs.qtmp.data(), fs.base.data());
-  auto locate = [&](int64_t t) {
-    const int64_t bq = t / s.num_heads;
-    head_locate(s, pv, pr, po, bq / s.num_query, bq % s.num_query, t % s.num_heads, fs.ring[(t - first) % (kAhead + 1)],
-                static_cast<acc_t*>(nullptr), fs.th.data() + (t - first) * 2 * p_n);
+  // The first kAhead tasks prefetch their lines at once; every later one queues them in lp, issued
+  // during the MLP kAhead tasks earlier.
+  LinePrefetch& lp = fs.lp;
+  auto locate = [&](int64_t t, bool queue) {
+    const int64_t bq = t / s.num_heads, b = bq / s.num_query, h = t % s.num_heads;
+    Scratch<acc_t>& k = fs.ring[(t - first) % (kAhead + 1)];
+    head_locate(s, pv, pr, po, b, bq % s.num_query, h, k, static_cast<acc_t*>(nullptr),
+                fs.th.data() + (t - first) * 2 * p_n, !queue);
+    if (queue) {
+      const scalar_t* vh = pv + b * s.map.batch + h * d_n * s.map.channel;
+      lp.n = lp.i = 0;
+      lp.add(k.centre, vh, d_n);
+      for (int64_t p = 0; p < p_n; ++p) lp.add(k.points[p], vh, d_n);
+    }
   };
-  for (int64_t t = first; t < last && t < first + kAhead; ++t) locate(t);
+  for (int64_t t = first; t < last && t < first + kAhead; ++t) locate(t, false);
   for (int64_t t = first; t < last; ++t) {
-    if (t + kAhead < last) locate(t + kAhead);
+    if (t + kAhead < last) locate(t + kAhead, kAhead > 0);
     Scratch<acc_t>& k = fs.ring[(t - first) % (kAhead + 1)];
     const int64_t bq = t / s.num_heads, b = bq / s.num_query, h = t % s.num_heads;
     const scalar_t* vh = pv + b * s.map.batch + h * d_n * s.map.channel;
     for (int64_t p = 0; p < p_n; ++p) sample_head(k.points[p], vh, s.map.channel, d_n, k.samples.data() + p * dp);
-    head_mlp(s, m, fs.base.data() + (t - first) * hp, k.samples.data(), k);
+    head_mlp(s, m, fs.base.data() + (t - first) * hp, k.samples.data(), k, lp);
+    lp.drain();
     scalar_t* oc = out_centre + bq * s.channels + h * d_n;
     scalar_t* ox = out_context + bq * s.channels + h * d_n;
     if constexpr (std::is_same_v<scalar_t, acc_t>) {

@@ -142,8 +142,8 @@ struct ForwardPlan {
 };
 
 // How many tasks ahead the value lines are prefetched: LIVIP3D_BEV_AHEAD in the environment, else
-// fallback (the forward's tasks are shorter than the backward's, so it looks further ahead: 8 against
-// 2 measured best on a 2-core Sapphire Rapids VM, 2026-12-12).
+// fallback (the backward: 2 measured best on a 2-core Sapphire Rapids VM, 2026-12-12; the forward,
+// whose prefetches are spread over the MLP (LinePrefetch): 4, against 1, 2 and 8).
 int64_t bev_ahead(int64_t fallback = 2) {
   static const char* env = std::getenv("LIVIP3D_BEV_AHEAD");
   return env != nullptr ? std::max(0, std::atoi(env)) : fallback;
@@ -221,7 +221,7 @@ std::tuple<at::Tensor, at::Tensor> bev_deformable_attention_cpu(
     const int64_t total_tasks = s.batch * s.num_query * s.num_heads;
     plan.chunks = plan.planar ? s.batch * s.num_heads * plan.query_chunks : (total_tasks + kChunkTasks - 1) / kChunkTasks;
     plan.max_tasks = plan.planar ? std::min(s.num_query, kPlanarQueries) : std::min(total_tasks, kChunkTasks);
-    plan.ahead = bev_ahead(8);
+    plan.ahead = bev_ahead(4);
     std::atomic<int64_t> next_chunk{0};
     const int64_t workers = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), plan.chunks));
     at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
