@@ -6,6 +6,7 @@ NVCC_FLAGS adds nvcc flags; DEBUG=1 compiles without optimisation and with debug
 """
 import glob
 import os
+import sys
 
 import torch
 from setuptools import find_packages, setup
@@ -36,6 +37,13 @@ def extensions():
     opt = ["-O0", "-g"] if debug else ["-O3"]
     sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp"))
     cxx = list(opt)  # torch.utils.cpp_extension adds the C++ standard its headers need
+    link = []
+    if sys.platform.startswith("linux") and torch.backends.openmp.is_available():
+        # at::parallel_for is inline (ATen/ParallelOpenMP.h): without -fopenmp its `omp parallel`
+        # is ignored and every op here ran on one thread (CPU time == wall time at 2 threads).
+        # The torch wheel's libgomp.so.1, loaded first, serves the extension too.
+        cxx.append("-fopenmp")
+        link.append("-fopenmp")
     define_macros = []
     if with_cuda:
         sources += sorted(glob.glob("csrc/cuda/*.cu"))
@@ -43,9 +51,9 @@ def extensions():
         nvcc = opt + ["--expt-relaxed-constexpr", "-lineinfo"]
         nvcc += os.environ.get("NVCC_FLAGS", "").split()
         return [CUDAExtension("livip3d._C", sources, define_macros=define_macros,
-                              extra_compile_args={"cxx": cxx, "nvcc": nvcc})]
+                              extra_compile_args={"cxx": cxx, "nvcc": nvcc}, extra_link_args=link)]
     return [CppExtension("livip3d._C", sources, define_macros=define_macros,
-                         extra_compile_args={"cxx": cxx})]
+                         extra_compile_args={"cxx": cxx}, extra_link_args=link)]
 
 
 setup(
