@@ -355,36 +355,36 @@ inline void mlp_points_all(const MlpPacked<acc_t>& m, const acc_t* base, const a
   }
 }
 
-// Asks the cache for the value lines a bilinear sample of the head's D channels will read (and, in
-// the backward, for the value-gradient lines it will update).
-template <typename T, typename acc_t>
-inline void prefetch_sample(const bev::Bilinear<acc_t>& bil, const T* vh, int64_t channel_stride, int64_t d_n) {
-  constexpr int64_t kLine = 64 / sizeof(T);
+// Calls fn(line) for the value lines a bilinear sample of the head's D channels touches: every
+// 64-byte line of the d_n contiguous channels (channels-last) or one address per channel plane,
+// at each valid neighbour (a line two neighbours share comes twice).
+template <typename T, typename acc_t, typename Fn>
+inline void for_each_sample_line(const bev::Bilinear<acc_t>& bil, const T* vh, int64_t channel_stride, int64_t d_n,
+                                 Fn&& fn) {
   for (int c = 0; c < 4; ++c) {
     if (!bil.valid[c]) continue;
     const T* src = vh + bil.offset[c];
     if (channel_stride == 1) {
-      for (int64_t d = 0; d < d_n; d += kLine) __builtin_prefetch(src + d);
-      __builtin_prefetch(src + d_n - 1);
+      const uintptr_t last = reinterpret_cast<uintptr_t>(src + d_n - 1);
+      for (uintptr_t a = reinterpret_cast<uintptr_t>(src) & ~uintptr_t(63); a <= last; a += 64) {
+        fn(reinterpret_cast<const char*>(a));
+      }
     } else {
-      for (int64_t d = 0; d < d_n; ++d) __builtin_prefetch(src + d * channel_stride);
+      for (int64_t d = 0; d < d_n; ++d) fn(reinterpret_cast<const char*>(src + d * channel_stride));
     }
   }
 }
 
+// Asks the cache for the value lines a bilinear sample will read (and, in the backward, with
+// write intent for the value-gradient lines it will update).
+template <typename T, typename acc_t>
+inline void prefetch_sample(const bev::Bilinear<acc_t>& bil, const T* vh, int64_t channel_stride, int64_t d_n) {
+  for_each_sample_line(bil, vh, channel_stride, d_n, [](const char* line) { __builtin_prefetch(line); });
+}
+
 template <typename T, typename acc_t>
 inline void prefetch_sample_write(const bev::Bilinear<acc_t>& bil, T* gh, int64_t channel_stride, int64_t d_n) {
-  constexpr int64_t kLine = 64 / sizeof(T);
-  for (int c = 0; c < 4; ++c) {
-    if (!bil.valid[c]) continue;
-    T* dst = gh + bil.offset[c];
-    if (channel_stride == 1) {
-      for (int64_t d = 0; d < d_n; d += kLine) __builtin_prefetch(dst + d, 1);
-      __builtin_prefetch(dst + d_n - 1, 1);
-    } else {
-      for (int64_t d = 0; d < d_n; ++d) __builtin_prefetch(dst + d * channel_stride, 1);
-    }
-  }
+  for_each_sample_line(bil, gh, channel_stride, d_n, [](const char* line) { __builtin_prefetch(line, 1); });
 }
 
 // The value lines of one task's samples (channels-last map), issued one per tick() during the MLP
@@ -407,17 +407,11 @@ struct LinePrefetch {
   // drained the previous list), skipping a line equal to the one queued just before.
   template <typename T, typename acc_t>
   inline void add(const bev::Bilinear<acc_t>& bil, const T* vh, int64_t d_n) {
-    for (int c = 0; c < 4; ++c) {
-      if (!bil.valid[c]) continue;
-      const char* first = reinterpret_cast<const char*>(vh + bil.offset[c]);
-      const char* last = reinterpret_cast<const char*>(vh + bil.offset[c] + d_n - 1);
-      for (uintptr_t a = reinterpret_cast<uintptr_t>(first) & ~uintptr_t(63); a <= reinterpret_cast<uintptr_t>(last);
-           a += 64) {
-        if (n == kMax) return;  // a prefetch is only a hint
-        if (n > 0 && reinterpret_cast<uintptr_t>(line[n - 1]) == a) continue;
-        line[n++] = reinterpret_cast<const char*>(a);
-      }
-    }
+    for_each_sample_line(bil, vh, 1, d_n, [&](const char* a) {
+      if (n == kMax) return;  // a prefetch is only a hint
+      if (n > 0 && line[n - 1] == a) return;
+      line[n++] = a;
+    });
   }
 };
 
