@@ -484,11 +484,9 @@ def _targets(rows: list[dict[str, Any]], case: _Case) -> None:
     on = "" if "H100" in card else f" [measured on {card}, not an H100]"
     frame_rows = [r for r in rows if r.get("op", "").startswith("model frame") and "median_ms" in r]
     reference = next((r for r in frame_rows if r["variant"] == "reference"), None)
-    names = {r["variant"] for r in frame_rows}
-    # the bf16 target goes on full-model autocast; while that fails, on the backbones-only variant
-    bf16 = BF16 if f"fused, {BF16}" in names else BF16_BACKBONES
     for row in frame_rows:
-        for precision, key in ((FP32, "fp32"), (bf16, "bf16"), (BF16_BACKBONES, "bf16")):
+        # the bf16 target goes on both bf16 variants: full-model autocast and bf16 backbones
+        for precision, key in ((FP32, "fp32"), (BF16, "bf16"), (BF16_BACKBONES, "bf16")):
             if row["variant"] in (f"fused, {precision}", f"fused, {precision}, {GRAPHS}") and (case.image_size, key) in TARGET_MS:
                 limit = TARGET_MS[(case.image_size, key)]
                 row["target"] = f"<= {limit:g} ms per frame on H100{on}"
