@@ -1,22 +1,35 @@
 """Backend switch, BEV backbone + neck, image backbone + FPN."""
+import copy
+import pickle
+
 import pytest
 import torch
 
 from livip3d import ops, reference
 from livip3d.models.backbones import BEVBackbone, BEVNeck, FPN, ImageEncoder
-from livip3d.models.backend import ops_for
+from livip3d.models.backend import OpSet, as_opset
 
 
-def test_ops_for_picks_implementations():
-    fused, ref = ops_for("fused"), ops_for("reference")
-    assert fused.bev_deformable_attention is ops.bev_deformable_attention
-    assert ref.bev_deformable_attention is reference.bev_deformable_attention
-    assert ref.multi_camera_sample is reference.multi_camera_sample
-    expected = ops.multi_camera_sample if hasattr(ops, "multi_camera_sample") else reference.multi_camera_sample
-    assert fused.multi_camera_sample is expected
-    assert fused.fused_multi_camera == hasattr(ops, "multi_camera_sample")
+def test_opset_picks_implementations():
+    fused, ref = OpSet("fused"), OpSet("reference")
+    names = ("hard_voxelize", "pillar_features", "pillar_scatter", "pillar_encode", "multi_camera_sample",
+             "bev_deformable_attention")
+    for name in names:
+        assert getattr(fused, name) is getattr(ops, name) and getattr(ref, name) is getattr(reference, name)
+    assert fused.fused and not ref.fused and (fused.name, ref.name) == ("fused", "reference")
     with pytest.raises(ValueError, match="backend"):
-        ops_for("cuda")
+        OpSet("cuda")
+
+
+def test_opset_switches_in_place_and_copies_by_name():
+    chosen = OpSet("reference")
+    chosen.select("fused")
+    assert chosen.name == "fused" and chosen.bev_deformable_attention is ops.bev_deformable_attention
+    with pytest.raises(ValueError, match="backend"):
+        chosen.select("cuda")
+    clone = pickle.loads(pickle.dumps(chosen))
+    assert clone is not chosen and clone.name == "fused" and clone.pillar_scatter is ops.pillar_scatter
+    assert copy.deepcopy(chosen).name == "fused" and as_opset(chosen) is chosen and as_opset("reference").name == "reference"
 
 
 def test_bev_backbone_neck_shapes_and_channels_last():
@@ -58,13 +71,3 @@ def test_resnet50_backbone_when_torchvision():
     encoder = ImageEncoder("resnet50", out_channels=32)
     levels, _ = encoder(torch.rand(1, 1, 3, 64, 64))
     assert [tuple(lvl.shape[-2:]) for lvl in levels] == [(8, 8), (4, 4), (2, 2), (1, 1)]
-
-
-def test_ops_for_takes_fused_multi_camera_once_merged(monkeypatch):
-    def fused_stand_in(*args, **kwargs):
-        return reference.multi_camera_sample(*args, **kwargs)
-
-    monkeypatch.setattr(ops, "multi_camera_sample", fused_stand_in, raising=False)
-    chosen = ops_for("fused")
-    assert chosen.multi_camera_sample is fused_stand_in and chosen.fused_multi_camera
-    assert ops_for("reference").multi_camera_sample is reference.multi_camera_sample

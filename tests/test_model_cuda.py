@@ -78,23 +78,18 @@ def test_tiny_float32_training_step_on_cuda(frames):
 
 @pytest.mark.slow
 def test_paper_shape_forward_on_cuda():
-    """The paper configuration (E = 256, 6 layers, 300 queries, 512 x 512 pillars) on one clip;
-    the small CNN stands in for ResNet-50 when torchvision is absent."""
+    """The paper configuration (E = 256, 6 layers, 300 queries, 512 x 512 pillars, ResNet-50: the
+    built-in copy when torchvision is absent) on one clip."""
     scene = make_scene(tiny_config(), seed=0)
     torch.manual_seed(0)
-    try:
-        import torchvision  # noqa: F401
-        model = build_model("paper")
-    except ImportError:
-        model = build_model("paper", image_backbone="small", image_backbone_kwargs=dict(widths=(64, 128, 256)))
-    model = model.cuda().eval()
+    model = build_model("paper").cuda().eval()
     with torch.no_grad():
         outputs = model(on_cuda(clip(scene).frames[:1]))
     assert outputs[0]["boxes"].shape[0] >= 300 and torch.isfinite(outputs[0]["boxes"]).all()
 
 
 def test_decoder_makes_no_host_sync(frames):
-    """Issue 5: no host sync inside the decoder (torch.cuda.set_sync_debug_mode("error") raises
+    """No host sync inside the decoder (docs/design.md §12.4; torch.cuda.set_sync_debug_mode("error") raises
     on any), on the fused backend, tracks carried or not."""
     torch.manual_seed(0)
     model = build_model("tiny").cuda().eval()

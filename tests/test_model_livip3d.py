@@ -1,4 +1,5 @@
 """The tiny Li-ViP3D++ end to end on a synthetic clip (CPU): forward, backward, backends, training."""
+import copy
 import dataclasses
 
 import pytest
@@ -159,6 +160,27 @@ def test_backends_agree_on_gradients_in_training(frames):
     assert grads["fused"].keys() == grads["reference"].keys()
     for name, grad in grads["reference"].items():
         torch.testing.assert_close(grads["fused"][name], grad, rtol=1e-6, atol=1e-8, msg=name)
+
+
+def test_one_opset_and_one_gate_schedule_shared_by_construction():
+    """Every module that calls an op holds the model's one `OpSet`, every decoder layer the
+    model's `GateSchedule` (in every layer's state_dict keys, as old checkpoints have them);
+    `set_backend` switches them all, and a deep copy of the model shares its own ones."""
+    torch.manual_seed(0)
+    model = build_model("tiny")
+    holders = [model.pillars] + [layer.cross_attn for layer in model.decoder.layers]
+    for candidate in (model, copy.deepcopy(model)):
+        assert all(m.ops is candidate.ops for m in [candidate.pillars] + [l.cross_attn for l in candidate.decoder.layers])
+        assert all(l.cross_attn.gate_schedule is candidate.gate_schedule for l in candidate.decoder.layers)
+    copied = copy.deepcopy(model)
+    assert copied.ops is not model.ops and copied.gate_schedule is not model.gate_schedule
+    keys = model.state_dict().keys()
+    assert all(f"decoder.layers.{i}.cross_attn.gate_schedule.step" in keys for i in range(len(model.decoder.layers)))
+    model.set_backend("reference")
+    assert model.backend == "reference" and all(not m.ops.fused for m in holders) and copied.backend == "fused"
+    with pytest.raises(ValueError, match="backend"):
+        model.set_backend("cuda")
+    assert model.backend == "reference"
 
 
 def test_paper_model_builds():

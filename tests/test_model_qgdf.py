@@ -119,7 +119,7 @@ def test_fused_and_reference_backends_agree_float64():
     randomize_weights(module, 0.2)
     out_ref, gates_ref = module(**args)
     grads_ref = torch.autograd.grad(out_ref.sum(), list(module.parameters()))
-    module.backend = "fused"
+    module.ops.select("fused")
     out_fused, gates_fused = module(**args)
     grads_fused = torch.autograd.grad(out_fused.sum(), list(module.parameters()))
     torch.testing.assert_close(out_fused, out_ref, rtol=1e-9, atol=1e-9)
@@ -148,7 +148,7 @@ def test_fused_value_projection_is_conv_then_group_norm(dtype, layout):
     leaves = [bev, *module.value_proj.parameters()]
     want = module.value_proj(bev)
     want_grads = torch.autograd.grad((want * upstream).sum(), leaves)
-    assert module.backend == "fused"
+    assert module.ops.fused
     got = module.project_value(bev)
     got_grads = torch.autograd.grad((got * upstream).sum(), leaves)
     assert got.is_contiguous(memory_format=torch.channels_last)
@@ -156,7 +156,7 @@ def test_fused_value_projection_is_conv_then_group_norm(dtype, layout):
     torch.testing.assert_close(got, want, **tol)
     for a, b in zip(got_grads, want_grads):
         torch.testing.assert_close(a, b, **tol)
-    module.backend = "reference"
+    module.ops.select("reference")
     assert torch.equal(module.project_value(bev), want)
 
 

@@ -1,4 +1,4 @@
-"""The decoder replayed as CUDA graphs in inference (issue 5: per-frame latency).
+"""The decoder replayed as CUDA graphs in inference (docs/design.md §12.4; latency targets: §14).
 
 Six decoder layers launch about a thousand small kernels per frame; eagerly, the host's launch
 overhead, not the GPU, sets the decoder's time. A CUDA graph launches them all at once. The
@@ -93,7 +93,7 @@ class DecoderGraphs:
 
     def eligible(self, query: torch.Tensor, attn_mask) -> bool:
         return (query.is_cuda and attn_mask is None and not self.decoder.training and not torch.is_grad_enabled()
-                and all(layer.cross_attn.backend == "fused" for layer in self.decoder.layers))
+                and all(layer.cross_attn.ops.fused for layer in self.decoder.layers))
 
     def __call__(self, query, query_pos, reference_points, sensors: dict, attn_mask=None) -> dict:
         if not self.eligible(query, attn_mask):

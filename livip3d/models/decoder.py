@@ -1,4 +1,4 @@
-"""The detection decoder (SPEC §6): post-norm layers of self-attention -> norm -> QGDF -> norm -> FFN
+"""The detection decoder (docs/design.md §12.4): post-norm layers of self-attention -> norm -> QGDF -> norm -> FFN
 -> norm, iterative refinement of the reference points, classification and box heads per layer.
 
 Box code (DETR3D): 10 numbers per query, (cx, cy, w, l, cz, h, sin, cos, vx, vy) with cx, cy, cz in
@@ -6,7 +6,6 @@ Box code (DETR3D): 10 numbers per query, (cx, cy, w, l, cz, h, sin, cos, vx, vy)
 """
 from __future__ import annotations
 
-import copy
 from typing import Sequence
 
 import torch
@@ -96,7 +95,9 @@ class Decoder(nn.Module):
     layer's reference point (DETR3D ``with_box_refine``).
 
     Args:
-        qgdf: the cross-attention block of the first layer; the others are deep copies.
+        qgdf: the cross-attention block of the first layer; the others are its replicas
+            (`QGDF.replicate`: the same initial parameters, copied, and the same gate schedule
+            and `OpSet`, shared).
         num_layers, num_heads, ffn_dims, dropout: of the layers; num_classes: classification outputs
             (sigmoid, no background class).
 
@@ -112,7 +113,7 @@ class Decoder(nn.Module):
                  dropout: float = 0.1, num_classes: int = 7) -> None:
         super().__init__()
         e = qgdf.embed_dims
-        self.layers = nn.ModuleList(DecoderLayer(qgdf if i == 0 else copy.deepcopy(qgdf), num_heads, ffn_dims, dropout)
+        self.layers = nn.ModuleList(DecoderLayer(qgdf if i == 0 else qgdf.replicate(), num_heads, ffn_dims, dropout)
                                     for i in range(num_layers))
         self.cls_branches = nn.ModuleList(
             nn.Sequential(nn.Linear(e, e), nn.LayerNorm(e), nn.ReLU(inplace=True), nn.Linear(e, e), nn.LayerNorm(e),

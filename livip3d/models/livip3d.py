@@ -1,4 +1,4 @@
-"""Li-ViP3D++: end-to-end camera + LiDAR detection, tracking and trajectory prediction (SPEC §6).
+"""Li-ViP3D++: end-to-end camera + LiDAR detection, tracking and trajectory prediction (docs/design.md §12).
 
 Per frame of a clip: LiDAR points -> `PillarEncoder` -> `BEVBackbone` + `BEVNeck` -> BEV map
 (1, E, H, W); 6 images -> `ImageEncoder` -> L levels (1, 6, E, H_l, W_l); track queries + learned
@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from .backbones import BEVBackbone, BEVNeck, ImageEncoder
-from .backend import check_backend
+from .backend import OpSet
 from .cuda_graphs import DecoderGraphs
 from .decoder import Decoder, decode_boxes
 from .losses import assign_queries
@@ -33,7 +33,7 @@ class ModelConfig:
 
     The BEV neck's output width (sum of ``neck_channels``) and the FPN width must equal
     ``embed_dims``: both are sampled by QGDF as E-channel maps. ``image_size_mode`` is the size
-    projected pixels are normalized by (SPEC §4): "unpadded" (the image, as DETR3D and the public
+    projected pixels are normalized by (docs/design.md §2): "unpadded" (the image, as DETR3D and the public
     code do) or "padded" (the padded input the features come from). ``channels_last``: on CUDA,
     the image and BEV backbones run on ``torch.channels_last`` (NHWC) maps, the layout cuDNN's
     tensor-core convolutions and the fused sampling ops read fastest; the outputs are the same
@@ -96,7 +96,8 @@ class LiViP3D(nn.Module):
     Args:
         config: a `ModelConfig`.
         backend: "fused" (livip3d.ops) or "reference" (pure-torch references) for every op;
-            change it later with `set_backend`.
+            change it later with `set_backend`. The model holds one `OpSet` (``self.ops``), the
+            object every module that calls an op was given.
 
     ``forward(frames, use_ground_truth=None, modalities=("camera", "lidar"))`` runs a clip (a
     `livip3d.data.Clip` or a list of `Frame`) and returns one dict per frame; Nq = active tracks
@@ -130,10 +131,10 @@ class LiViP3D(nn.Module):
         if sum(c.neck_channels) != c.embed_dims:
             raise ValueError(f"the BEV neck gives {sum(c.neck_channels)} channels but embed_dims = {c.embed_dims}")
         self.config = c
-        self.backend = check_backend(backend)
+        self.ops = OpSet(backend)  # shared by the pillar encoder and every QGDF
         self.pc_range = tuple(float(v) for v in c.point_cloud_range)
         self.pillars = PillarEncoder(c.point_channels, c.pillar_channels, c.voxel_size, c.point_cloud_range,
-                                     c.max_points, c.max_voxels, backend)
+                                     c.max_points, c.max_voxels, self.ops)
         self.bev_backbone = BEVBackbone(c.pillar_channels, c.bev_channels, c.bev_blocks, c.bev_strides)
         self.bev_neck = BEVNeck(c.bev_channels, c.neck_channels, c.neck_strides)
         self.image_encoder = ImageEncoder(c.image_backbone, c.embed_dims, c.num_levels, c.pad_divisor,
@@ -141,23 +142,23 @@ class LiViP3D(nn.Module):
         self.gate_schedule = GateSchedule(switch_step=c.gate_switch_step)
         qgdf = QGDF(c.embed_dims, c.num_cameras, c.num_levels, c.point_cloud_range, c.num_heads, c.num_points,
                     c.offset_scale, camera_weight_mode=c.camera_weight_mode, use_gating=c.use_gating,
-                    use_offsets=c.use_offsets, dropout=c.dropout, gate_schedule=self.gate_schedule, backend=backend)
+                    use_offsets=c.use_offsets, dropout=c.dropout, gate_schedule=self.gate_schedule, backend=self.ops)
         self.decoder = Decoder(qgdf, c.num_layers, c.num_heads, c.ffn_dims, c.dropout, c.num_classes)
         self.decoder_graphs: DecoderGraphs | None = None  # see use_cuda_graphs
-        for layer in self.decoder.layers:  # one shared schedule (deepcopy made copies)
-            layer.cross_attn.gate_schedule = self.gate_schedule
         self.tracker = Tracker(c.embed_dims, c.num_queries, c.memory_length, c.num_heads, c.ffn_dims, c.dropout,
                                c.birth_score, c.death_score, c.max_misses, c.birth_nms_radius,
                                c.birth_nms_class_aware)
         self.interaction = MapFreeInteraction(c.embed_dims, c.num_heads, c.ffn_dims, c.dropout, c.memory_length)
         self.trajectory = TrajectoryDecoder(c.embed_dims, c.num_modes, c.num_steps)
 
+    @property
+    def backend(self) -> str:
+        """The backend every op of the model runs on: "fused" or "reference"."""
+        return self.ops.name
+
     def set_backend(self, backend: str) -> None:
-        """Switches every op of the model to "fused" or "reference"."""
-        self.backend = check_backend(backend)
-        self.pillars.backend = backend
-        for layer in self.decoder.layers:
-            layer.cross_attn.backend = backend
+        """Switches every op of the model to "fused" or "reference" (the shared `OpSet`)."""
+        self.ops.select(backend)
 
     def use_cuda_graphs(self, enabled: bool = True, max_graphs: int = 4) -> None:
         """Replays the decoder from CUDA graphs in inference on CUDA (eval, no grad, fused
@@ -324,7 +325,7 @@ def mean_lidar_weight(outputs: Sequence[dict], tracks_only: bool = True) -> floa
 
 def build_model(name: str = "tiny", backend: str = "fused", **overrides) -> LiViP3D:
     """A `LiViP3D` by name: "tiny" (CPU: E = 64, 2 layers, 100 queries, 0.8 m pillars, small CNN) or
-    "paper" (SPEC §2: E = 256, 6 layers, 300 queries, 0.2 m pillars, ResNet-50 + FPN: torchvision's
+    "paper" (docs/design.md §1: E = 256, 6 layers, 300 queries, 0.2 m pillars, ResNet-50 + FPN: torchvision's
     when installed, else the built-in copy). `overrides` replace `ModelConfig` fields."""
     configs = {"tiny": TINY, "paper": PAPER}
     if name not in configs:

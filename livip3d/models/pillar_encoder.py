@@ -7,8 +7,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .. import ops, reference
 from ..ops._common import Clouds, float_list, grid_dims
+from .backend import OpSet, as_opset
 
 PAPER_VOXEL_SIZE = (0.2, 0.2, 8.0)
 PAPER_POINT_CLOUD_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
@@ -29,7 +29,8 @@ class PillarEncoder(nn.Module):
         out_channels: F, the canvas channels.
         voxel_size, point_cloud_range: a pillar grid (one z cell), in metres.
         max_points, max_voxels: as for `livip3d.ops.hard_voxelize` (max_voxels per cloud).
-        backend: "fused" (livip3d.ops) or "reference" (the pure-torch references).
+        backend: "fused" (livip3d.ops), "reference" (the pure-torch references) or an `OpSet`
+            to share (the model's), kept as ``self.ops``.
 
     Input: an (N, C) point tensor or a list of B clouds. Output: (B, F, ny, nx) canvas.
     """
@@ -42,11 +43,10 @@ class PillarEncoder(nn.Module):
         point_cloud_range: Sequence[float] = PAPER_POINT_CLOUD_RANGE,
         max_points: int = 32,
         max_voxels: int = 20000,
-        backend: str = "fused",
+        backend: str | OpSet = "fused",
     ) -> None:
         super().__init__()
-        if backend not in ("fused", "reference"):
-            raise ValueError(f"backend must be 'fused' or 'reference', got {backend!r}")
+        self.ops = as_opset(backend)
         self.voxel_size = float_list(voxel_size, "voxel_size", 3)
         self.point_cloud_range = float_list(point_cloud_range, "point_cloud_range", 6)
         nx, ny, nz = grid_dims(self.voxel_size, self.point_cloud_range)
@@ -56,7 +56,6 @@ class PillarEncoder(nn.Module):
         self.in_channels = in_channels
         self.max_points = max_points
         self.max_voxels = max_voxels
-        self.backend = backend
         self.linear = nn.Linear(in_channels + 5, out_channels, bias=False)
         self.norm = nn.BatchNorm1d(out_channels, eps=1e-3, momentum=0.01)
 
@@ -71,12 +70,12 @@ class PillarEncoder(nn.Module):
         if channels != self.in_channels:
             raise ValueError(f"points must have {self.in_channels} channels, got shape "
                              f"{tuple(clouds[0].shape) if clouds else '(no clouds)'}")
-        impl = ops if self.backend == "fused" else reference
-        if not self.training and self.backend == "fused":
+        impl = self.ops
+        if not self.training and impl.fused:
             with torch.no_grad():
                 weight, bias = self.folded_pfn()
-            return ops.pillar_encode(points, weight.to(clouds[0].dtype), bias.to(clouds[0].dtype),
-                                     self.voxel_size, self.point_cloud_range, self.max_points, self.max_voxels)
+            return impl.pillar_encode(points, weight.to(clouds[0].dtype), bias.to(clouds[0].dtype),
+                                      self.voxel_size, self.point_cloud_range, self.max_points, self.max_voxels)
         voxels, coors, num_points = impl.hard_voxelize(points, self.voxel_size, self.point_cloud_range,
                                                        self.max_points, self.max_voxels)
         features = impl.pillar_features(voxels, num_points, coors, self.voxel_size, self.point_cloud_range)

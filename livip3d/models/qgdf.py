@@ -1,4 +1,4 @@
-"""QGDF: query-gated deformable camera-LiDAR fusion (SPEC §6), one cross-attention block of the decoder.
+"""QGDF: query-gated deformable camera-LiDAR fusion (docs/design.md §12.3), one cross-attention block of the decoder.
 
 Per query: an image feature from op B (`multi_camera_sample`), a LiDAR feature from op C
 (`bev_deformable_attention`) mixed by a centre/context gate, a per-query modality gate over the
@@ -6,13 +6,14 @@ two, a fuse MLP, a position encoding of the reference point and a residual.
 """
 from __future__ import annotations
 
+import copy
 from typing import Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .backend import check_backend, ops_for
+from .backend import OpSet, as_opset
 
 __all__ = ["QGDF", "GateSchedule", "inverse_sigmoid"]
 
@@ -28,7 +29,7 @@ class GateSchedule(nn.Module):
 
     The public code keeps the step in a plain Python counter (lost on reload); here the step and
     the schedule are buffers, so they are in every ``state_dict``. Before ``switch_step`` the gate
-    uses (``early_temperature``, ``early_floor``) = (4, 0.1), from then on (1, 0) (SPEC §6).
+    uses (``early_temperature``, ``early_floor``) = (4, 0.1), from then on (1, 0) (docs/design.md §12.3).
     The training loop sets the step (``set_step``); nothing advances it implicitly.
     """
 
@@ -63,7 +64,7 @@ class GateSchedule(nn.Module):
 
 
 class QGDF(nn.Module):
-    """Query-gated deformable fusion (SPEC §6).
+    """Query-gated deformable fusion (docs/design.md §12.3).
 
     Args:
         embed_dims: E.
@@ -75,12 +76,15 @@ class QGDF(nn.Module):
             the centre logit of the centre/context gate. That gate is
             ``Linear(3E -> E/4), ReLU, Linear(E/4 -> 2)`` on [centre, context, q], softmax over
             (centre, context) at the centre temperature; the BEV map first goes through
-            ``Conv2d(E, E, 1, bias=False) + GroupNorm(32, E)`` (SPEC §5, per layer).
-        camera_weight_mode: op B's "softmax" (SPEC §4 default) or "sigmoid" (DETR3D).
+            ``Conv2d(E, E, 1, bias=False) + GroupNorm(32, E)`` (docs/design.md §12.3, per layer).
+        camera_weight_mode: op B's "softmax" (docs/design.md §7 default) or "sigmoid" (DETR3D).
         use_gating: False is the "no gating" ablation: both modalities weighted 0.5.
         use_offsets: False is the "no offsets" ablation: the LiDAR feature is the centre sample only.
         dropout: on the fused feature before the residual.
-        backend: "fused" or "reference" (see `livip3d.models.backend`); may be changed later.
+        gate_schedule: the modality gate's `GateSchedule` (default: a new one); `LiViP3D` passes
+            the model's, which every decoder layer shares (`replicate`).
+        backend: "fused", "reference" or an `OpSet` (`livip3d.models.backend`) to share, kept as
+            ``self.ops``; ``self.ops.select`` switches it later.
 
     Forward:
         query, query_pos: (Nq, B, E).
@@ -100,7 +104,7 @@ class QGDF(nn.Module):
                  num_points: int = 4, offset_scale: float = 1.5, attention_temperature: float = 1.5,
                  centre_temperature: float = 1.5, centre_bias: float = 0.25, attention_hidden: int = 32,
                  camera_weight_mode: str = "softmax", use_gating: bool = True, use_offsets: bool = True,
-                 dropout: float = 0.1, gate_schedule: GateSchedule | None = None, backend: str = "fused") -> None:
+                 dropout: float = 0.1, gate_schedule: GateSchedule | None = None, backend: str | OpSet = "fused") -> None:
         super().__init__()
         if embed_dims % num_heads:
             raise ValueError(f"embed_dims = {embed_dims} is not divisible by num_heads = {num_heads}")
@@ -115,7 +119,7 @@ class QGDF(nn.Module):
         self.centre_temperature = centre_temperature
         self.camera_weight_mode = camera_weight_mode
         self.use_gating, self.use_offsets = use_gating, use_offsets
-        self.backend = check_backend(backend)
+        self.ops = as_opset(backend)
         # image branch
         self.camera_logits = nn.Linear(e, num_cameras * num_levels)
         self.camera_out = nn.Sequential(nn.Linear(e, e), nn.LayerNorm(e))
@@ -138,7 +142,7 @@ class QGDF(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """Small offsets at start (points near the centre); modality gate bias [0, 0.2] (SPEC §6)."""
+        """Small offsets at start (points near the centre); modality gate bias [0, 0.2] (docs/design.md §12.3)."""
         nn.init.zeros_(self.offsets.weight)
         with torch.no_grad():
             angles = torch.arange(self.num_heads * self.num_points, dtype=torch.float32) * (2 * torch.pi /
@@ -147,6 +151,13 @@ class QGDF(nn.Module):
             self.modality_gate[-1].bias.copy_(torch.tensor([0.0, 0.2]))
         nn.init.zeros_(self.camera_logits.weight)
         nn.init.zeros_(self.camera_logits.bias)
+
+    def replicate(self) -> "QGDF":
+        """A QGDF of the same configuration holding a copy of this one's parameters and sharing
+        its `gate_schedule` and `ops` (one schedule, one backend for all of a decoder's layers).
+        A deep copy: no random numbers are drawn."""
+        shared = {id(self.gate_schedule): self.gate_schedule, id(self.ops): self.ops}
+        return copy.deepcopy(self, shared)
 
     # -------------------------------------------------------------------------------- branches
     def image_feature(self, q: torch.Tensor, reference_points: torch.Tensor, mlvl_feats, lidar2img,
@@ -160,7 +171,7 @@ class QGDF(nn.Module):
         if lidar2img is None or tuple(lidar2img.shape) != (q.shape[0], self.num_cameras, 4, 4):
             raise ValueError(f"lidar2img must be (B, Ncam, 4, 4) = ({q.shape[0]}, {self.num_cameras}, 4, 4), got "
                              f"{None if lidar2img is None else tuple(lidar2img.shape)}")
-        sampled, _ = ops_for(self.backend).multi_camera_sample(
+        sampled, _ = self.ops.multi_camera_sample(
             mlvl_feats, reference_points, lidar2img.to(q.dtype), self.camera_logits(q), self.pc_range, image_size,
             self.camera_weight_mode)
         return self.camera_out(sampled)
@@ -175,7 +186,7 @@ class QGDF(nn.Module):
         value = self.project_value(bev)
         batch, num_query, _ = q.shape
         offsets = self.offsets(q).view(batch, num_query, self.num_heads, self.num_points, 2)
-        centre, context = ops_for(self.backend).bev_deformable_attention(
+        centre, context = self.ops.bev_deformable_attention(
             value, reference_points[..., :2].contiguous(), offsets, q.contiguous(),
             self.attention_fc1.weight, self.attention_fc1.bias, self.attention_fc2.weight, self.attention_fc2.bias,
             self.num_heads, self.offset_scale, self.attention_temperature)
@@ -197,7 +208,7 @@ class QGDF(nn.Module):
         Under autocast the matmul runs in the autocast dtype and the normalization in float32,
         as autocast runs GroupNorm.
         """
-        if self.backend == "reference":
+        if not self.ops.fused:
             return self.value_proj(bev)
         conv, norm = self.value_proj
         batch, channels, height, width = bev.shape
