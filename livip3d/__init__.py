@@ -3,10 +3,6 @@
 `livip3d.ops` holds the operators (CPU and CUDA kernels behind torch.ops.livip3d), and
 `livip3d.reference` their pure-torch references.
 """
-from ._extension import load as _load
-
-_load()
-
 from . import ops, reference  # noqa: E402
 
 __version__ = "0.1.0"

@@ -28,5 +28,32 @@ def cuda_available() -> bool:
 
 
 def cuda_compiled() -> bool:
-    """True when this build of livip3d was compiled with its CUDA kernels."""
-    return torch._C._dispatch_has_kernel_for_dispatch_key("livip3d::hard_voxelize", "CUDA")
+    """True when this build of livip3d was compiled with its CUDA kernels (False when the
+    compiled library is not loaded)."""
+    return try_load() and torch._C._dispatch_has_kernel_for_dispatch_key("livip3d::hard_voxelize", "CUDA")
+
+
+# Loaded lazily, as torchvision's `extension._assert_has_ops` does: `import livip3d` (and the
+# pure-torch `livip3d.reference`) works without the compiled library; an op raises on first use.
+_load_error = None  # the ImportError of a failed load
+_loaded = False
+
+
+def try_load() -> bool:
+    """Loads the compiled operators (`load`) the first time it is called; True when they are
+    loaded, False when they cannot be (the ImportError is kept for `assert_has_ops`)."""
+    global _load_error, _loaded
+    if not _loaded and _load_error is None:
+        try:
+            load()
+            _loaded = True
+        except ImportError as error:
+            _load_error = error
+    return _loaded
+
+
+def assert_has_ops() -> None:
+    """Raises the ImportError that says why the compiled operators are not loaded (no-op when
+    they are); every `livip3d.ops` op calls it when the library is missing."""
+    if not try_load():
+        raise ImportError(str(_load_error)) from _load_error
