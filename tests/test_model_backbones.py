@@ -29,7 +29,8 @@ def test_opset_switches_in_place_and_copies_by_name():
         chosen.select("cuda")
     clone = pickle.loads(pickle.dumps(chosen))
     assert clone is not chosen and clone.name == "fused" and clone.pillar_scatter is ops.pillar_scatter
-    assert copy.deepcopy(chosen).name == "fused" and as_opset(chosen) is chosen and as_opset("reference").name == "reference"
+    assert copy.deepcopy(chosen).name == "fused"
+    assert as_opset(chosen) is chosen and as_opset("reference").name == "reference"
 
 
 def test_bev_backbone_neck_shapes_and_channels_last():

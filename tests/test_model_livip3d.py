@@ -168,16 +168,18 @@ def test_one_opset_and_one_gate_schedule_shared_by_construction():
     `set_backend` switches them all, and a deep copy of the model shares its own ones."""
     torch.manual_seed(0)
     model = build_model("tiny")
-    holders = [model.pillars] + [layer.cross_attn for layer in model.decoder.layers]
+    def holders(m):
+        return [m.pillars] + [layer.cross_attn for layer in m.decoder.layers]
+
     for candidate in (model, copy.deepcopy(model)):
-        assert all(m.ops is candidate.ops for m in [candidate.pillars] + [l.cross_attn for l in candidate.decoder.layers])
-        assert all(l.cross_attn.gate_schedule is candidate.gate_schedule for l in candidate.decoder.layers)
+        assert all(h.ops is candidate.ops for h in holders(candidate))
+        assert all(layer.cross_attn.gate_schedule is candidate.gate_schedule for layer in candidate.decoder.layers)
     copied = copy.deepcopy(model)
     assert copied.ops is not model.ops and copied.gate_schedule is not model.gate_schedule
     keys = model.state_dict().keys()
     assert all(f"decoder.layers.{i}.cross_attn.gate_schedule.step" in keys for i in range(len(model.decoder.layers)))
     model.set_backend("reference")
-    assert model.backend == "reference" and all(not m.ops.fused for m in holders) and copied.backend == "fused"
+    assert model.backend == "reference" and all(not h.ops.fused for h in holders(model)) and copied.backend == "fused"
     with pytest.raises(ValueError, match="backend"):
         model.set_backend("cuda")
     assert model.backend == "reference"

@@ -104,7 +104,8 @@ class QGDF(nn.Module):
                  num_points: int = 4, offset_scale: float = 1.5, attention_temperature: float = 1.5,
                  centre_temperature: float = 1.5, centre_bias: float = 0.25, attention_hidden: int = 32,
                  camera_weight_mode: str = "softmax", use_gating: bool = True, use_offsets: bool = True,
-                 dropout: float = 0.1, gate_schedule: GateSchedule | None = None, backend: str | OpSet = "fused") -> None:
+                 dropout: float = 0.1, gate_schedule: GateSchedule | None = None,
+                 backend: str | OpSet = "fused") -> None:
         super().__init__()
         if embed_dims % num_heads:
             raise ValueError(f"embed_dims = {embed_dims} is not divisible by num_heads = {num_heads}")

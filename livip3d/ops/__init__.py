@@ -36,7 +36,7 @@ else:
             assert_has_ops()
 
         op.__name__ = op.__qualname__ = name
-        op.__doc__ = f"livip3d.ops.{name}: the compiled library is not loaded; a call raises the ImportError saying why."
+        op.__doc__ = f"livip3d.ops.{name}: the compiled library is not loaded; a call raises its ImportError."
         return op
 
     bev_deformable_attention = _missing("bev_deformable_attention")
