@@ -1,6 +1,7 @@
-"""DistributedDataParallel training of the tiny model on the CPU: 2 processes, gloo (issue 6).
+"""DistributedDataParallel training of the tiny model on the CPU: 2 processes, gloo
+(docs/contributing.md §4).
 
-`livip3d.distributed.spawn_worker` runs in two spawned processes on localhost; each rank trains on
+`livip3d.training.distributed.spawn_worker` runs in two spawned processes on localhost; each rank trains on
 its own synthetic clips. The ranks' parameters must stay identical bit for bit (DDP averages the
 gradients; all_gather compare), the losses finite, and the ranks must really have seen different
 data (their losses differ) while the parameters moved.
@@ -15,7 +16,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from livip3d import distributed
+from livip3d.training import distributed
 
 pytestmark = [
     pytest.mark.slow,

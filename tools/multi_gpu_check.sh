@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Issue 6 on a machine with 2 or more GPUs and no package index (torch with CUDA, nvcc, ninja,
-# pytest already there): builds livip3d for sm_90, runs every op on a non-current GPU
-# (tests/test_multi_device.py), then DDP training of the tiny model with torchrun over NCCL on
-# 2 GPUs and the same on 1 GPU (the scaling baseline), and last the CPU gloo DDP test. Logs, JSON, the loss
-# curves (CSV) and a Markdown table for benchmarks/RESULTS.md go to $OUT (default ./multi-gpu-out);
+# The multi-GPU checks (docs/contributing.md §4) on a machine with 2 or more GPUs and no package
+# index (torch with CUDA, nvcc, ninja, pytest already there): builds livip3d for sm_90, runs every
+# op on a non-current GPU (tests/test_multi_device.py), then DDP training of the tiny model with
+# torchrun over NCCL on 2 GPUs and the same on 1 GPU (the scaling baseline), and last the CPU gloo
+# DDP test. Logs, JSON, the loss curves (CSV) and a Markdown table for benchmarks/RESULTS.md go to $OUT (default ./multi-gpu-out);
 # summary.txt holds one line per check: CHECK <name>: PASS|FAIL|SKIP (...).
 #
 #   tools/multi_gpu_check.sh                 everything (300 DDP steps; about 5-8 min on 2 H100s)
@@ -72,7 +72,7 @@ if [ "$multi" = 1 ] && [ "$build" = 1 ]; then
     tail -40 "$out/build.log"; record FAIL build "see build.log"; exit 1
   fi
   record PASS build "sm ${TORCH_CUDA_ARCH_LIST} in $((SECONDS - start)) s"
-elif ! python -c 'import livip3d' > /dev/null 2>&1; then
+elif ! python -c 'import livip3d; livip3d._extension.assert_has_ops()' > /dev/null 2>&1; then
   step "build (CPU only: $([ "$multi" = 1 ] && echo "--no-build but nothing built" || echo "no GPUs"))"
   if ! python setup.py build_ext --inplace -j "$MAX_JOBS" > "$out/build.log" 2>&1; then
     tail -40 "$out/build.log"; record FAIL build "see build.log"; exit 1
@@ -110,7 +110,7 @@ ddp_run() {  # ddp_run nprocs tag extra-args...: torchrun of the training entry 
   step "torchrun --nproc_per_node=$n: $tag, $steps steps"
   # The same CPU threads per process in both runs (torchrun sets 1 only for several processes).
   OMP_NUM_THREADS=${DDP_THREADS:-4} timeout "${DDP_TIMEOUT:-240}" python -m torch.distributed.run --standalone --nproc_per_node="$n" \
-    -m livip3d.distributed --steps "$steps" --frames "$frames" --clips-per-rank "$clips" \
+    -m livip3d.training.distributed --steps "$steps" --frames "$frames" --clips-per-rank "$clips" \
     --json "$out/$tag.json" --tag "$tag" "$@" > "$out/$tag.log" 2>&1
   local rc=$?
   grep -E '^(CHECK|INFO) ' "$out/$tag.log" | tee -a "$summary"

@@ -4,7 +4,8 @@ concern per module:
 * `seeds`: which synthetic scene a training step or an evaluation index reads (disjoint sets).
 * `schedule`: the learning-rate schedule (linear warm-up, cosine annealing).
 * `checkpoint`: saving / loading checkpoints (model, optimizer, step, config, RNG state).
-* `distributed`: `torch.distributed` set-up when launched by ``torchrun``.
+* `distributed`: `torch.distributed` set-up when launched by ``torchrun``, cross-rank checks, and
+  the DDP training check (``python -m livip3d.training.distributed``).
 * `progress`: a dependency-free text progress bar.
 * `prefetch`: synthetic scenes generated ahead, in a worker process (default) or a thread.
 * `png` / `raster`: a dependency-free PNG writer and a tiny RGB canvas to draw on.
