@@ -112,6 +112,81 @@ def test_linear_sum_assignment_known_and_inputs():
         linear_sum_assignment(np.zeros(3))
 
 
+# The hand-written Kuhn-Munkres that livip3d.metrics.assignment used before it called scipy, kept
+# here verbatim (rows <= columns) to show that scipy's assignments are the same ones.
+def _previous_assign_rows_to_columns(cost: np.ndarray) -> np.ndarray:
+    """For rows ≤ columns: the column of each row in a minimum-cost assignment, shape (rows,).
+
+    Works 1-based with a virtual column 0 (the row being inserted) as in the textbook version.
+    """
+    rows, cols = cost.shape
+    padded = np.zeros((rows + 1, cols + 1))
+    padded[1:, 1:] = cost
+    u = np.zeros(rows + 1)
+    v = np.zeros(cols + 1)
+    owner = np.zeros(cols + 1, dtype=np.int64)  # owner[j]: the row (1-based) holding column j, 0 = free
+    way = np.zeros(cols + 1, dtype=np.int64)  # previous column on the shortest path to column j
+    for row in range(1, rows + 1):
+        owner[0] = row
+        j0 = 0
+        min_reduced = np.full(cols + 1, np.inf)
+        used = np.zeros(cols + 1, dtype=bool)
+        while True:
+            used[j0] = True
+            i0 = owner[j0]
+            free = ~used
+            free[0] = False
+            reduced = padded[i0] - u[i0] - v
+            better = free & (reduced < min_reduced)
+            min_reduced[better] = reduced[better]
+            way[better] = j0
+            candidates = np.where(free, min_reduced, np.inf)
+            j1 = int(np.argmin(candidates))  # ties: the lowest column index
+            delta = candidates[j1]
+            u[owner[used]] += delta
+            v[used] -= delta
+            min_reduced[free] -= delta
+            j0 = j1
+            if owner[j0] == 0:
+                break
+        while j0 != 0:  # flip the augmenting path
+            j1 = way[j0]
+            owner[j0] = owner[j1]
+            j0 = j1
+    column_of_row = np.empty(rows, dtype=np.int64)
+    taken = np.flatnonzero(owner[1:])
+    column_of_row[owner[1:][taken] - 1] = taken
+    return column_of_row
+
+
+def _previous_linear_sum_assignment(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rows, cols = cost.shape
+    if rows <= cols:
+        return np.arange(rows, dtype=np.int64), _previous_assign_rows_to_columns(cost)
+    row_of_col = _previous_assign_rows_to_columns(cost.T)
+    order = np.argsort(row_of_col)
+    return row_of_col[order], order.astype(np.int64)
+
+
+def test_linear_sum_assignment_agrees_with_the_previous_implementation(np_rng):
+    for trial in range(400):
+        n, m = (int(v) for v in np_rng.integers(1, 40, size=2))
+        ties = trial % 4 == 3
+        # continuous costs: a unique optimum, so both must return the very same pairs; integer
+        # costs (many optima): the same least total, the pairs may differ
+        cost = np_rng.integers(0, 5, size=(n, m)).astype(float) if ties else np_rng.normal(size=(n, m)) * 7 - 2
+        rows, cols = linear_sum_assignment(cost)
+        old_rows, old_cols = _previous_linear_sum_assignment(cost)
+        assert rows.dtype == cols.dtype == np.int64 and len(rows) == len(old_rows) == min(n, m)
+        if ties:
+            assert cost[rows, cols].sum() == cost[old_rows, old_cols].sum(), cost
+        else:
+            assert np.array_equal(rows, old_rows) and np.array_equal(cols, old_cols), cost
+    # the training losses' matching: queries x ground truths of one frame
+    cost = np_rng.uniform(0, 60, size=(300, 40))
+    assert all(np.array_equal(a, b) for a, b in zip(linear_sum_assignment(cost), _previous_linear_sum_assignment(cost)))
+
+
 def _brute_force_bounded(cost: np.ndarray, max_cost: float) -> tuple[int, float]:
     """(largest number of allowed pairs, least total cost among those) over all partial matchings."""
     n, m = cost.shape
@@ -166,6 +241,65 @@ def test_average_precision_hand_computed():
     assert ap == pytest.approx((89 * 0.9 + 17 / 30) / 81, abs=1e-12)
     assert average_precision(np.zeros(0), np.zeros(0, bool), 3) == 0.0
     assert math.isnan(average_precision(np.array([0.5]), np.array([False]), 0))
+
+
+def _devkit_ap(samples, class_name: str, threshold: float) -> float:
+    """nuscenes-devkit's own AP (``accumulate`` then ``calc_ap``, min recall = min precision = 0.1)
+    of `samples`: a list of (gt centres (M, 2), gt classes, pred centres (N, 2), pred classes, scores)."""
+    from nuscenes.eval.common.data_classes import EvalBoxes
+    from nuscenes.eval.common.utils import center_distance
+    from nuscenes.eval.detection.algo import accumulate, calc_ap
+    from nuscenes.eval.detection.data_classes import DetectionBox
+
+    def box(token, xy, name, score=-1.0):
+        return DetectionBox(sample_token=token, translation=(float(xy[0]), float(xy[1]), 0.0), size=(1.9, 4.5, 1.6),
+                            rotation=(1.0, 0.0, 0.0, 0.0), detection_name=name, detection_score=float(score),
+                            attribute_name="")
+    gt_boxes, pred_boxes = EvalBoxes(), EvalBoxes()
+    for index, (gt_xy, gt_names, xy, names, scores) in enumerate(samples):
+        token = f"sample{index}"
+        gt_boxes.add_boxes(token, [box(token, c, n) for c, n in zip(gt_xy, gt_names)])
+        pred_boxes.add_boxes(token, [box(token, c, n, s) for c, n, s in zip(xy, names, scores)])
+    return calc_ap(accumulate(gt_boxes, pred_boxes, class_name, center_distance, threshold), 0.1, 0.1)
+
+
+def test_average_precision_equals_nuscenes_devkit(np_rng):
+    pytest.importorskip("nuscenes.eval.detection.algo")
+    names = ("car", "pedestrian")
+    for trial in range(6):
+        samples, preds, gts = [], [], []
+        for _ in range(int(np_rng.integers(1, 12))):
+            m = int(np_rng.integers(0, 9))
+            gt_xy = np_rng.uniform(-40, 40, size=(m, 2))
+            gt_label = np_rng.integers(0, 2, size=m)
+            # detections near some ground truths (errors up to a few metres, so every threshold
+            # matters), duplicates, and false positives anywhere
+            near = gt_xy[np_rng.random(m) < 0.8] if m else np.zeros((0, 2))
+            near = np.concatenate([near, near[: int(np_rng.integers(0, len(near) + 1))]]) if len(near) else near
+            error = np_rng.normal(size=near.shape) * np_rng.choice([0.15, 0.6, 2.0], size=(len(near), 1))
+            xy = np.concatenate([near + error,
+                                 np_rng.uniform(-40, 40, size=(int(np_rng.integers(0, 4)), 2))])
+            label = np.where(np_rng.random(len(xy)) < 0.9, 0, 1) if trial % 2 else np_rng.integers(0, 2, size=len(xy))
+            scores = np_rng.random(len(xy))  # distinct: the devkit breaks score ties by list order
+            samples.append((gt_xy, np.array(names)[gt_label], xy, np.array(names)[label], scores))
+            gts.append(gt_sample(gt_xy, gt_label) if m else empty_gt())
+            preds.append(pred_sample(xy, label, scores))
+        result = end_to_end_metrics(preds, gts, max_distance=None, class_names=names)
+        for label, name in enumerate(names):
+            for t in (0.5, 1.0, 2.0, 4.0):
+                expected = _devkit_ap(samples, name, t)
+                got = result["per_class"][name]["AP"][t]
+                if any(name in s[1] for s in samples):
+                    assert got == pytest.approx(expected, abs=1e-12), (trial, name, t)
+                else:  # no ground truth of the class: livip3d says NaN, the devkit 0
+                    assert math.isnan(got) and expected == 0.0
+                # the same through the single-class functions
+                hits = [greedy_center_matches(s[2][s[3] == name], s[4][s[3] == name], s[0][s[1] == name], t)
+                        for s in samples]
+                scores = np.concatenate([s[4][s[3] == name] for s in samples])
+                num_gt = sum(int((s[1] == name).sum()) for s in samples)
+                if num_gt:
+                    assert average_precision(scores, np.concatenate(hits), num_gt) == pytest.approx(expected, abs=1e-12)
 
 
 def test_greedy_center_matches_by_score_then_nearest():

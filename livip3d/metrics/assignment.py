@@ -1,8 +1,8 @@
-"""Optimal assignment (Kuhn–Munkres with potentials, shortest augmenting paths) in numpy.
+"""Optimal assignment for the metrics and the training losses: `scipy.optimize.linear_sum_assignment`
+(a shortest-augmenting-path Hungarian method in C++) behind livip3d's input checks, and a bounded
+matching built on it.
 
-Written here so that neither the metrics nor the training losses need scipy. The algorithm is the
-classic O(n² m) Hungarian method with row/column potentials (one shortest augmenting path per
-row, Dijkstra-like over the columns with reduced costs), the inner loop over columns vectorized.
+scipy is imported on the first call, so importing `livip3d.metrics` does not load it.
 """
 from __future__ import annotations
 
@@ -18,51 +18,6 @@ def _check_cost(cost, name: str = "cost") -> np.ndarray:
     return array
 
 
-def _assign_rows_to_columns(cost: np.ndarray) -> np.ndarray:
-    """For rows ≤ columns: the column of each row in a minimum-cost assignment, shape (rows,).
-
-    Works 1-based with a virtual column 0 (the row being inserted) as in the textbook version.
-    """
-    rows, cols = cost.shape
-    padded = np.zeros((rows + 1, cols + 1))
-    padded[1:, 1:] = cost
-    u = np.zeros(rows + 1)
-    v = np.zeros(cols + 1)
-    owner = np.zeros(cols + 1, dtype=np.int64)  # owner[j]: the row (1-based) holding column j, 0 = free
-    way = np.zeros(cols + 1, dtype=np.int64)  # previous column on the shortest path to column j
-    for row in range(1, rows + 1):
-        owner[0] = row
-        j0 = 0
-        min_reduced = np.full(cols + 1, np.inf)
-        used = np.zeros(cols + 1, dtype=bool)
-        while True:
-            used[j0] = True
-            i0 = owner[j0]
-            free = ~used
-            free[0] = False
-            reduced = padded[i0] - u[i0] - v
-            better = free & (reduced < min_reduced)
-            min_reduced[better] = reduced[better]
-            way[better] = j0
-            candidates = np.where(free, min_reduced, np.inf)
-            j1 = int(np.argmin(candidates))  # ties: the lowest column index
-            delta = candidates[j1]
-            u[owner[used]] += delta
-            v[used] -= delta
-            min_reduced[free] -= delta
-            j0 = j1
-            if owner[j0] == 0:
-                break
-        while j0 != 0:  # flip the augmenting path
-            j1 = way[j0]
-            owner[j0] = owner[j1]
-            j0 = j1
-    column_of_row = np.empty(rows, dtype=np.int64)
-    taken = np.flatnonzero(owner[1:])
-    column_of_row[owner[1:][taken] - 1] = taken
-    return column_of_row
-
-
 def linear_sum_assignment(cost) -> tuple[np.ndarray, np.ndarray]:
     """Minimum-cost assignment of a rectangular cost matrix (same contract as scipy's).
 
@@ -72,7 +27,7 @@ def linear_sum_assignment(cost) -> tuple[np.ndarray, np.ndarray]:
         (row_ind, col_ind): int64 arrays of length min(n, m), row_ind increasing; every row (if
         n ≤ m) or every column (if n > m) is assigned once and the sum of cost[row_ind, col_ind]
         is minimal. Among optimal assignments the one found is deterministic for a given matrix
-        (argmin ties go to the lowest index) but may change if rows or columns are permuted.
+        (scipy's choice) but may change if rows or columns are permuted.
     Raises:
         ValueError: cost is not 2-D, or holds NaN or ±inf (forbid pairs with
             :func:`bounded_assignment` instead).
@@ -84,11 +39,10 @@ def linear_sum_assignment(cost) -> tuple[np.ndarray, np.ndarray]:
     if rows == 0 or cols == 0:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty.copy()
-    if rows <= cols:
-        return np.arange(rows, dtype=np.int64), _assign_rows_to_columns(array)
-    row_of_col = _assign_rows_to_columns(array.T)
-    order = np.argsort(row_of_col)
-    return row_of_col[order], order.astype(np.int64)
+    from scipy.optimize import linear_sum_assignment as scipy_assignment
+
+    row_ind, col_ind = scipy_assignment(array)
+    return row_ind.astype(np.int64), col_ind.astype(np.int64)
 
 
 def bounded_assignment(cost, max_cost: float) -> tuple[np.ndarray, np.ndarray]:

@@ -2,10 +2,10 @@
 concern per module:
 
 * `seeds`: which synthetic scene a training step or an evaluation index reads (disjoint sets).
-* `schedule`: the learning-rate schedule (linear warm-up, cosine annealing).
+* `schedule`: the learning-rate schedule (linear warm-up, cosine annealing: torch's SequentialLR).
 * `checkpoint`: saving / loading checkpoints (model, optimizer, step, config, RNG state).
 * `distributed`: `torch.distributed` set-up when launched by ``torchrun``.
-* `progress`: a dependency-free text progress bar.
-* `prefetch`: synthetic scenes generated ahead, in a worker process (default) or a thread.
+* `progress`: the training progress bar (tqdm).
+* `prefetch`: synthetic scenes generated ahead, in a DataLoader worker process (default) or a thread.
 * `png` / `raster`: a dependency-free PNG writer and a tiny RGB canvas to draw on.
 """

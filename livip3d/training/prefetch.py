@@ -1,11 +1,12 @@
-"""Synthetic scenes generated ahead of the training loop, in a background thread or process.
+"""Synthetic scenes generated ahead of the training loop, in a background thread or process (a
+`torch.utils.data.DataLoader` worker over an `IterableDataset` of the keys).
 
 Scene generation is numpy and Python work (about 0.1 s per tiny scene on this CPU). A thread
 makes the next scenes while the model trains on the current one, but it shares the GIL with the
 training loop: the tiny model's step is mostly short torch calls dispatched from Python, and a
 thread generating scenes without pause slowed a 2-frame tiny step from 0.18 s to 0.43 s on this
-2-core machine (a process beside it: 0.18 s). ``process=True`` generates in one worker process
-instead (forked where the platform can, like torch's DataLoader workers; one torch thread);
+2-core machine (a process beside it: 0.18 s). ``process=True`` generates in one DataLoader worker
+process instead (forked where the platform can; one torch thread);
 `make` must then be picklable (a module-level function or
 a `functools.partial` of one). The scenes depend only on their keys (seeds), so neither the
 thread nor the process ever changes what is trained on.
@@ -15,9 +16,10 @@ from __future__ import annotations
 import multiprocessing
 import queue
 import threading
-from collections import deque
-from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Iterable, Iterator, TypeVar
+
+import torch
+from torch.utils.data import DataLoader, IterableDataset
 
 __all__ = ["prefetched", "first_frames"]
 
@@ -25,16 +27,10 @@ T = TypeVar("T")
 _DONE = object()
 
 
-def _one_thread() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
 def prefetched(make: Callable[[int], T], keys: Iterable[int], depth: int = 2, process: bool = False) -> Iterator[T]:
     """``make(key)`` for every key in order, computed up to `depth` keys ahead in a daemon thread,
-    or in a worker process with ``process=True`` (``depth <= 0``: computed in the caller's
-    thread). An exception in `make` is re-raised in the consumer at the item where it happened."""
+    or in one DataLoader worker process with ``process=True`` (``depth <= 0``: computed in the
+    caller's thread). An exception in `make` is re-raised in the consumer at the item where it happened."""
     keys = list(keys)
     if depth <= 0:
         for key in keys:
@@ -83,32 +79,41 @@ def prefetched(make: Callable[[int], T], keys: Iterable[int], depth: int = 2, pr
         stop.set()
 
 
+class _Keyed(IterableDataset):
+    """``make(key)`` for every key, in order: what the DataLoader's one worker iterates."""
+
+    def __init__(self, make: Callable[[int], T], keys: list) -> None:
+        self.make, self.keys = make, keys
+
+    def __iter__(self) -> Iterator[T]:
+        for key in self.keys:
+            yield self.make(key)
+
+
+def _as_is(item):
+    return item
+
+
 def _in_process(make: Callable[[int], T], keys: list, depth: int) -> Iterator[T]:
-    """`prefetched` in one worker process: `depth` keys submitted ahead, results in order."""
+    """`prefetched` in one DataLoader worker process: `depth` items made ahead, results in order."""
     if not keys:
         return
-    # fork where there is one, as torch's DataLoader workers do on Linux (the worker runs numpy
-    # and builds tensors, with one torch thread); spawn elsewhere (then `make`'s module is imported)
+    # fork where there is one (DataLoader's default on Linux; the worker runs numpy and builds
+    # tensors, with one torch thread); spawn elsewhere (then `make`'s module is imported). The
+    # loader's own generator keeps DataLoader from drawing its worker seed from the global torch
+    # RNG, which the training loop's dropout reads: the training stays bitwise the same.
     methods = multiprocessing.get_all_start_methods()
-    context = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-    executor = ProcessPoolExecutor(max_workers=1, mp_context=context, initializer=_one_thread)
-    pending: deque = deque()
-    upcoming = iter(keys)
+    loader = DataLoader(_Keyed(make, keys), batch_size=None, num_workers=1, prefetch_factor=depth,
+                        collate_fn=_as_is, multiprocessing_context="fork" if "fork" in methods else "spawn",
+                        generator=torch.Generator())
+    iterator = iter(loader)
     try:
-        for key in upcoming:
-            pending.append(executor.submit(make, key))
-            if len(pending) >= depth:
-                break
-        while pending:
-            value = pending.popleft().result()  # re-raises the worker's exception here
-            for key in upcoming:
-                pending.append(executor.submit(make, key))
-                break
-            yield value
+        yield from iterator  # a worker's exception is re-raised here, at its item
     finally:
-        for future in pending:
-            future.cancel()
-        executor.shutdown(wait=True, cancel_futures=True)
+        shutdown = getattr(iterator, "_shutdown_workers", None)
+        if shutdown is not None:
+            shutdown()
+        del iterator
 
 
 def first_frames(scenes, length: int, seed: int) -> list:
