@@ -1,21 +1,25 @@
-"""A bird's-eye-view PNG of one held-out synthetic scene: ``python -m livip3d.visualize``.
+"""A bird's-eye-view picture of one held-out synthetic scene: ``python -m livip3d.visualize``.
 
 The model (a checkpoint of ``livip3d.train``, or an untrained one) runs in inference mode on the
 3-frame clip of held-out scene ``--seed``; one frame (default the last, when tracks have a
-history) is drawn in its LiDAR frame, x (forward) up, y (left) to the left, 1 pixel =
-2 * extent / size m. Colours (no legend is drawn in the picture):
+history) is drawn with matplotlib in its LiDAR frame, x (forward) up, y (left) to the left, axes
+in metres, with a legend, a 10 m scale bar and the ego's heading. ``--cameras`` adds the six
+camera images below, with the ground-truth and detected boxes projected into them. Colours:
 
-* LiDAR points: grey dots (brighter = higher); range rings every 10 m: dark blue-grey.
-* ego: a white box with a heading tick, at the centre.
-* ground truth: green box outlines, their future centres as dark-green dots.
+* LiDAR points: grey dots (brighter = higher); range rings every 10 m.
+* ego: a white box with its heading arrow, at the centre.
+* ground truth: green box outlines (a tick marks the heading), their future centres as dark-green
+  dots.
 * detections (the live tracks): box outlines coloured by the modality gate of the last decoder
-  layer, blue (camera-reliant, LiDAR weight 0) through violet to orange (LiDAR-reliant, weight 1).
+  layer, blue (camera-reliant, LiDAR weight 0) through violet to orange (LiDAR-reliant, weight 1),
+  with a colour bar.
 * predicted trajectories: all K modes of each detection as thin lines in its colour, dimmed; the
   most probable mode as a thick yellow line with a dot at its end.
 
 Examples::
 
     python -m livip3d.visualize --checkpoint runs/tiny/last.pt --out scene.png --seed 3
+    python -m livip3d.visualize --checkpoint runs/tiny/last.pt --out scene.png --cameras
     python -m livip3d.visualize --untrained --config tiny --out untrained.png
 """
 from __future__ import annotations
@@ -30,11 +34,9 @@ import torch
 from .data.scenes import Frame, SceneConfig, clip, make_scene
 from .models import build_model
 from .training.checkpoint import load_model
-from .training.png import write_png
-from .training.raster import Canvas
 from .training.seeds import eval_scene_seed, scene_config
 
-__all__ = ["build_parser", "gate_colour", "draw_frame", "visualize", "main", "COLOURS"]
+__all__ = ["build_parser", "gate_colour", "draw_frame", "frame_figure", "write_png", "visualize", "main", "COLOURS"]
 
 #: The picture's colours (r, g, b).
 COLOURS = dict(background=(18, 18, 24), rings=(40, 46, 64), ego=(255, 255, 255), truth=(60, 220, 90),
@@ -62,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=float, default=0.0, help="with --all-queries: the least score drawn")
     p.add_argument("--backend", choices=("fused", "reference"), default=None, help="ops backend (default: the checkpoint's)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--cameras", action="store_true", help="add the six camera images with the boxes projected into them")
     return p
 
 
@@ -72,45 +75,209 @@ def gate_colour(lidar_weight: float) -> tuple[int, int, int]:
     return tuple(int(round(v)) for v in a + (b - a) * w)
 
 
-def draw_frame(frame: Frame, output: dict | None, size: int = 800, extent: float = 51.2,
-               keep: torch.Tensor | None = None) -> np.ndarray:
-    """The BEV picture (size, size, 3) uint8 of one frame and the model's output for it (None:
-    ground truth only). `keep`: (Nq,) bool, the queries to draw (default: the live tracks)."""
-    canvas = Canvas(size, extent, COLOURS["background"])
+# Corners of a box in its own frame, in units of (l/2, w/2, h/2): x along the heading; the first
+# four on the bottom face, the last four above them.
+_CORNERS = np.array([[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1],
+                     [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]], dtype=np.float64)
+_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
+# The camera panels, as a driver sees them: front row left to right, back row as if looking back.
+_CAMERA_GRID = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT"))
+
+
+def _rgb(colour, scale: float = 1.0) -> tuple[float, float, float]:
+    return tuple(min(c * scale / 255.0, 1.0) for c in colour)
+
+
+def _footprint(box: np.ndarray) -> np.ndarray:
+    """(4, 2) xy corners of a (9,) box x, y, z, w, l, h, yaw, ... on the ground."""
+    c, s = np.cos(box[6]), np.sin(box[6])
+    local = _CORNERS[:4, :2] * np.array([box[4] / 2, box[3] / 2])
+    return local @ np.array([[c, s], [-s, c]]) + box[:2]
+
+
+def _corners_3d(box: np.ndarray) -> np.ndarray:
+    """(8, 3) corners of a (9,) box (centre x, y, z; w, l, h; yaw) in the LiDAR frame."""
+    c, s = np.cos(box[6]), np.sin(box[6])
+    local = _CORNERS * np.array([box[4] / 2, box[3] / 2, box[5] / 2])
+    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return local @ rotation.T + box[:3]
+
+
+def _project_edges(corners: np.ndarray, lidar2img: np.ndarray, near: float = 0.1) -> list[np.ndarray]:
+    """The box edges in pixels, each (2, 2) (u, v), clipped to the part at depth > `near`."""
+    homogeneous = np.concatenate([corners, np.ones((8, 1))], axis=1) @ lidar2img[:3].T  # (8, 3) u', v', d
+    segments = []
+    for a, b in _EDGES:
+        pa, pb = homogeneous[a], homogeneous[b]
+        if pa[2] <= near and pb[2] <= near:
+            continue
+        if pa[2] <= near or pb[2] <= near:  # clip at the near plane (projective coordinates are linear)
+            t = (near - pa[2]) / (pb[2] - pa[2])
+            cut = pa + t * (pb - pa)
+            pa, pb = (cut, pb) if pa[2] <= near else (pa, cut)
+        segments.append(np.stack([pa[:2] / pa[2], pb[:2] / pb[2]]))
+    return segments
+
+
+def _detections(output: dict | None, keep: torch.Tensor | None) -> dict:
+    if output is None:
+        return dict(boxes=np.zeros((0, 9)), trajectories=np.zeros((0, 0, 0, 2)), probs=np.zeros((0, 0)),
+                    lidar=np.zeros(0))
+    keep = output["track_ids"] >= 0 if keep is None else keep
+    return dict(boxes=output["boxes"][keep].detach().cpu().double().numpy(),
+                trajectories=output["trajectories"][keep].detach().cpu().double().numpy(),
+                probs=output["trajectory_probs"][keep].detach().cpu().numpy(),
+                lidar=output["gates"][-1, :, 1][keep].detach().cpu().numpy())
+
+
+def frame_figure(frame: Frame, output: dict | None, size: int = 800, extent: float = 51.2,
+                 keep: torch.Tensor | None = None, cameras: bool = False, title: str | None = None):
+    """The matplotlib Figure (no pyplot state) of one frame and the model's output for it (None:
+    ground truth only): the BEV panel, `size` pixels wide and high, and with `cameras` the six
+    camera images below it (two rows of three, projected boxes drawn in). `keep`: (Nq,) bool,
+    the queries to draw (default: the live tracks)."""
+    from matplotlib.colors import LinearSegmentedColormap
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle, FancyArrow, Polygon
+    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+
+    dpi = size / 8.0  # the figure is 8 inches wide at every --size: the same layout, scaled
+    # outlines at least 2.5 pixels wide, so that small pictures keep solid-coloured lines
+    box_lw = max(2.2, 2.5 * 72 / dpi)
+    image_hw = [int(v) for v in frame.image_size.tolist()] if cameras else [0, 0]
+    camera_height = 8.0 / 3 * image_hw[0] / max(image_hw[1], 1) * 2 + 0.5 if cameras else 0.0
+    figure = Figure(figsize=(8.0, 8.0 + camera_height), dpi=dpi, facecolor="white")
+    bev_bottom = camera_height / (8.0 + camera_height)
+    ax = figure.add_axes((0.085, bev_bottom + 0.06 * 8 / (8 + camera_height), 0.89, 0.88 * 8 / (8 + camera_height)))
+    ax.set_facecolor(_rgb(COLOURS["background"]))
+    ax.set_aspect("equal")
+    ax.set_xlim(extent, -extent)  # y (left) to the left
+    ax.set_ylim(-extent, extent)
+    ax.set_xlabel("y (left), m")
+    ax.set_ylabel("x (forward), m")
+    ax.tick_params(labelsize=9)
+    if title:
+        ax.set_title(title, fontsize=11)
     for radius in range(10, int(extent * 1.5) + 1, 10):
-        angles = np.linspace(0, 2 * np.pi, 16 * radius)
-        canvas.points(np.stack([radius * np.cos(angles), radius * np.sin(angles)], 1), COLOURS["rings"])
+        ax.add_patch(Circle((0, 0), radius, fill=False, ec=_rgb(COLOURS["rings"]), lw=0.8, zorder=1))
+
     points = frame.points.cpu().numpy()
     if len(points):
         points = points[(np.abs(points[:, 0]) < extent) & (np.abs(points[:, 1]) < extent)]
-        z = np.clip((points[:, 2] + 2.0) / 4.0, 0.0, 1.0)
-        for level in range(4):  # four grey levels by height
-            sel = (z >= level / 4) & (z < (level + 1) / 4 + (level == 3))
-            grey = int(70 + 40 * level)
-            canvas.points(points[sel, :2], (grey, grey, grey))
-    canvas.box(0.0, 0.0, 1.9, 4.6, 0.0, COLOURS["ego"], width=3)
+        height = np.clip((points[:, 2] + 2.0) / 4.0, 0.0, 1.0)
+        ax.scatter(points[:, 1], points[:, 0], s=(0.8 * 72 / dpi) ** 2, c=height, cmap="gray", vmin=-0.6, vmax=1.2,
+                   marker=".", linewidths=0, zorder=2, rasterized=True)
+
+    ego_box = np.array([0, 0, 0, 1.9, 4.6, 1.5, 0.0, 0, 0])
+    ax.add_patch(Polygon(_footprint(ego_box)[:, ::-1], closed=True, fill=False, ec=_rgb(COLOURS["ego"]), lw=2,
+                         zorder=6))
+    ax.add_patch(FancyArrow(0, 0, 0, 5.0, width=0.35, head_width=1.6, head_length=1.6, length_includes_head=True,
+                            color=_rgb(COLOURS["ego"]), zorder=6))
+
     future, valid = frame.future.cpu().numpy(), frame.future_valid.cpu().numpy()
-    for row, box in enumerate(frame.boxes.cpu().numpy()):
-        canvas.points(future[row][valid[row]], COLOURS["truth_future"], radius=1)
-        canvas.box(box[0], box[1], box[3], box[4], box[6], COLOURS["truth"], width=2)
-    if output is None:
-        return canvas.image
-    keep = output["track_ids"] >= 0 if keep is None else keep
-    boxes = output["boxes"][keep].detach().cpu().numpy()
-    trajectories = output["trajectories"][keep].detach().cpu().numpy()
-    probs = output["trajectory_probs"][keep].detach().cpu().numpy()
-    lidar = output["gates"][-1, :, 1][keep].detach().cpu().numpy()
-    for box, modes, prob, weight in zip(boxes, trajectories, probs, lidar):
-        colour = gate_colour(weight)
-        dim = tuple(int(c * 0.55) for c in colour)
+    truth = frame.boxes.cpu().double().numpy()
+    for row, box in enumerate(truth):
+        steps = future[row][valid[row]]
+        ax.scatter(steps[:, 1], steps[:, 0], s=9, color=_rgb(COLOURS["truth_future"]), linewidths=0, zorder=3)
+        ax.add_patch(Polygon(_footprint(box)[:, ::-1], closed=True, fill=False, ec=_rgb(COLOURS["truth"]), lw=box_lw,
+                             zorder=4))
+        front = box[:2] + 0.5 * box[4] * np.array([np.cos(box[6]), np.sin(box[6])])
+        ax.plot([box[1], front[1]], [box[0], front[0]], color=_rgb(COLOURS["truth"]), lw=box_lw, zorder=4)
+
+    detections = _detections(output, keep)
+    colours = [_rgb(gate_colour(w)) for w in detections["lidar"]]
+    for box, modes, prob, colour in zip(detections["boxes"], detections["trajectories"], detections["probs"], colours):
         start = box[None, :2]
         for mode in modes:
-            canvas.polyline(np.concatenate([start, mode]), dim, width=1)
-        best = modes[int(np.argmax(prob))]
-        canvas.polyline(np.concatenate([start, best]), COLOURS["best_mode"], width=3)
-        canvas.points(best[-1:], COLOURS["best_mode"], radius=2)
-        canvas.box(box[0], box[1], box[3], box[4], box[6], colour, width=2)
-    return canvas.image
+            path = np.concatenate([start, mode])
+            ax.plot(path[:, 1], path[:, 0], color=colour, alpha=0.45, lw=1.0, zorder=5)
+        best = np.concatenate([start, modes[int(np.argmax(prob))]])
+        ax.plot(best[:, 1], best[:, 0], color=_rgb(COLOURS["best_mode"]), lw=max(3.0, 3 * 72 / dpi), zorder=7, solid_capstyle="round")
+        ax.scatter(best[-1:, 1], best[-1:, 0], s=30, color=_rgb(COLOURS["best_mode"]), zorder=7)
+        ax.add_patch(Polygon(_footprint(box)[:, ::-1], closed=True, fill=False, ec=colour, lw=box_lw, zorder=8))
+        front = box[:2] + 0.5 * box[4] * np.array([np.cos(box[6]), np.sin(box[6])])
+        ax.plot([box[1], front[1]], [box[0], front[0]], color=colour, lw=box_lw, zorder=8)
+
+    ax.add_artist(AnchoredSizeBar(ax.transData, 10, "10 m", loc="lower right", color="white", frameon=False,
+                                  size_vertical=extent / 150, pad=0.6, fontproperties=dict(size=10)))
+    handles = [
+        Line2D([], [], ls="", marker="s", ms=5, mfc=_rgb((150, 150, 150)), mec="none", label="LiDAR points"),
+        Line2D([], [], color=_rgb(COLOURS["ego"]), lw=2, label="ego, heading arrow"),
+        Line2D([], [], color=_rgb(COLOURS["truth"]), lw=2.2, label="ground truth"),
+        Line2D([], [], ls="", marker="o", ms=4, color=_rgb(COLOURS["truth_future"]), label="true future centres"),
+        Line2D([], [], color=_rgb(gate_colour(0.0)), lw=2.2, label="detection, camera-reliant"),
+        Line2D([], [], color=_rgb(gate_colour(1.0)), lw=2.2, label="detection, LiDAR-reliant"),
+        Line2D([], [], color=_rgb(gate_colour(0.5)), alpha=0.45, lw=1.0, label="predicted modes"),
+        Line2D([], [], color=_rgb(COLOURS["best_mode"]), lw=3, marker="o", ms=5, label="most likely trajectory"),
+    ]
+    legend = ax.legend(handles=handles, loc="upper left", fontsize=8.5, framealpha=0.75, facecolor="black",
+                       edgecolor="none", labelcolor="white", borderaxespad=0.6)
+    legend.set_zorder(10)
+    gate_map = LinearSegmentedColormap.from_list("gate", [_rgb(gate_colour(w)) for w in np.linspace(0, 1, 9)])
+    bar_ax = ax.inset_axes((0.70, 0.955, 0.27, 0.022))
+    bar_ax.imshow(np.linspace(0, 1, 256)[None], cmap=gate_map, aspect="auto", extent=(0, 1, 0, 1))
+    bar_ax.set_yticks([])
+    bar_ax.set_xticks([0, 0.5, 1])
+    bar_ax.tick_params(labelsize=7.5, colors="white", length=2, pad=1)
+    bar_ax.set_title("LiDAR gate weight", fontsize=8, color="white", pad=2)
+
+    if cameras:
+        _camera_panels(figure, frame, truth, detections["boxes"], colours, bev_bottom)
+    return figure
+
+
+def _camera_panels(figure, frame: Frame, truth: np.ndarray, boxes: np.ndarray, colours: list, top: float) -> None:
+    """Two rows of three camera images under the BEV panel, boxes projected with lidar2img."""
+    from .data.camera_rig import CAMERA_NAMES
+
+    height, width = (int(v) for v in frame.image_size.tolist())
+    images = frame.images.detach().cpu().permute(0, 2, 3, 1).clamp(0, 1).numpy()
+    lidar2img = frame.lidar2img.detach().cpu().double().numpy()
+    valid = frame.camera_valid.cpu().numpy() if frame.camera_valid is not None else np.ones(len(images), bool)
+    row_height = (top - 0.01) / 2
+    for row, names in enumerate(_CAMERA_GRID):
+        for col, name in enumerate(names):
+            cam = CAMERA_NAMES.index(name)
+            ax = figure.add_axes((0.005 + col / 3, top - (row + 1) * row_height, 1 / 3 - 0.01, row_height - 0.012))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(name, fontsize=8, pad=2)
+            if not valid[cam]:
+                ax.set_facecolor((0.5, 0.5, 0.5))
+                ax.text(0.5, 0.5, "missing", transform=ax.transAxes, ha="center", va="center", fontsize=9)
+                ax.set_xlim(0, width)
+                ax.set_ylim(height, 0)
+                continue
+            ax.imshow(images[cam], extent=(0, width, height, 0), interpolation="bilinear")
+            for box_set, box_colours in ((truth, [_rgb(COLOURS["truth"])] * len(truth)), (boxes, colours)):
+                for box, colour in zip(box_set, box_colours):
+                    for segment in _project_edges(_corners_3d(box), lidar2img[cam]):
+                        ax.plot(segment[:, 0], segment[:, 1], color=colour, lw=1.2)
+            ax.set_xlim(0, width)
+            ax.set_ylim(height, 0)
+
+
+def draw_frame(frame: Frame, output: dict | None, size: int = 800, extent: float = 51.2,
+               keep: torch.Tensor | None = None, cameras: bool = False, title: str | None = None) -> np.ndarray:
+    """The picture of `frame_figure`, rendered: (H, W, 3) uint8 RGB, W = `size` (H = `size`
+    without cameras)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    figure = frame_figure(frame, output, size, extent, keep, cameras, title)
+    canvas = FigureCanvasAgg(figure)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def write_png(path, image: np.ndarray) -> None:
+    """Writes an (H, W, 3) uint8 RGB image as a PNG file (Pillow)."""
+    from PIL import Image
+
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or min(image.shape[:2]) < 1:
+        raise ValueError(f"image must be (H, W, 3) uint8 with H, W >= 1, got {image.shape} {image.dtype}")
+    Image.fromarray(np.ascontiguousarray(image)).save(path, format="PNG")
 
 
 def visualize(argv: Sequence[str] | None = None) -> dict:
@@ -136,7 +303,9 @@ def visualize(argv: Sequence[str] | None = None) -> dict:
     output = outputs[index]
     keep = (output["scores"] >= args.score_threshold) if args.all_queries else output["track_ids"] >= 0
     extent = args.extent or (model.pc_range[3] - model.pc_range[0]) / 2
-    image = draw_frame(frames[index], output, args.size, extent, keep)
+    title = (f"held-out scene {args.seed} (seed {seed}), frame {index}: {int(frames[index].boxes.shape[0])} agents, "
+             f"{int(keep.sum())} detections")
+    image = draw_frame(frames[index], output, args.size, extent, keep, cameras=args.cameras, title=title)
     write_png(args.out, image)
     result = dict(path=args.out, image=image, num_truth=int(frames[index].boxes.shape[0]),
                   num_detections=int(keep.sum()), scene_seed=seed, frame=index)

@@ -7,5 +7,4 @@ concern per module:
 * `distributed`: `torch.distributed` set-up when launched by ``torchrun``.
 * `progress`: the training progress bar (tqdm).
 * `prefetch`: synthetic scenes generated ahead, in a DataLoader worker process (default) or a thread.
-* `png` / `raster`: a dependency-free PNG writer and a tiny RGB canvas to draw on.
 """
