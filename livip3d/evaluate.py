@@ -35,8 +35,9 @@ import torch
 
 from .data.scenes import CLASS_NAMES, Frame, SceneConfig, clip, make_scene
 from .metrics import end_to_end_metrics
-from .models import LiViP3D, build_model, detections, mean_lidar_weight
+from .models import LiViP3D, ModelConfig, build_model, detections, mean_lidar_weight
 from .training.checkpoint import load_model
+from .training.cli_help import HelpFormatter, field_names
 from .training.seeds import eval_scene_seed, scene_config, train_scene_seed
 
 __all__ = ["PAPER_RESULTS", "TABLE_ROWS", "build_parser", "ground_truth", "run_scenes", "format_table", "evaluate",
@@ -56,7 +57,7 @@ PAPER_RESULTS = dict(minADE=1.11, minFDE=1.80, MR=0.209, EPA=0.505, fp_ratio=0.0
 def build_parser() -> argparse.ArgumentParser:
     """The command-line parser of ``python -m livip3d.evaluate`` (every option documented in --help)."""
     p = argparse.ArgumentParser(prog="python -m livip3d.evaluate", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", metavar="PATH", help="a checkpoint of livip3d.train (e.g. runs/tiny/last.pt)")
     source.add_argument("--untrained", action="store_true",
@@ -65,8 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --untrained: the model and scene config (a checkpoint carries its own)")
     p.add_argument("--seed", type=int, default=0, help="with --untrained: the weight-init seed")
     p.add_argument("--set", dest="model_set", action="append", default=None, metavar="FIELD=VALUE",
-                   help="override a ModelConfig field (as in livip3d.train): any with --untrained; with --checkpoint "
-                        f"only the inference-time tracking fields {INFERENCE_FIELDS} (e.g. --set birth_score=0.4)")
+                   help="override a ModelConfig field (as in livip3d.train; repeatable), e.g. --set birth_score=0.4: "
+                        f"with --checkpoint only the inference-time tracking fields {', '.join(INFERENCE_FIELDS)}; "
+                        "with --untrained any of " + field_names(ModelConfig))
     p.add_argument("--scenes", type=int, default=20, help="number of held-out scenes (one 3-frame clip each)")
     p.add_argument("--first-scene", type=int, default=0, help="index of the first held-out scene")
     p.add_argument("--split", choices=("heldout", "train"), default="heldout",
@@ -76,7 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ops backend (default: the checkpoint's, or fused)")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default cuda when available, else cpu)")
     p.add_argument("--scene-set", dest="scene_set", action="append", default=None, metavar="FIELD=VALUE",
-                   help="override a SceneConfig field of the held-out scenes (default: the checkpoint's scene config)")
+                   help="override a SceneConfig field of the held-out scenes (default: the checkpoint's scene config; "
+                        "repeatable); fields: " + field_names(SceneConfig))
     p.add_argument("--score-threshold", type=float, default=0.0,
                    help="drop tracks scoring below this before matching (mAP uses all); 0 keeps the tracker's output")
     p.add_argument("--drop", action="append", choices=("camera", "lidar"), default=None,

@@ -40,9 +40,11 @@ from typing import Sequence
 
 import torch
 
-from .models import LiViP3D, build_model, clip_loss
+from .data.scenes import SceneConfig
+from .models import LiViP3D, ModelConfig, build_model, clip_loss
 from .training import distributed
 from .training.checkpoint import model_from_checkpoint, read_checkpoint, save_checkpoint, set_rng_state
+from .training.cli_help import HelpFormatter, field_names
 from .training.prefetch import first_frames, prefetched
 from .training.progress import ProgressBar
 from .training.schedule import learning_rate
@@ -64,17 +66,18 @@ _DEFAULTS = dict(config="tiny", backend="fused", weight_decay=0.01, grad_clip=35
 def build_parser() -> argparse.ArgumentParser:
     """The command-line parser of ``python -m livip3d.train`` (every option documented in --help)."""
     p = argparse.ArgumentParser(prog="python -m livip3d.train", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--config", choices=("tiny", "paper"), default=None,
-                   help="model and synthetic-scene config: 'tiny' (CPU, minutes) or 'paper' (SPEC shapes, GPU); "
+                   help="model and synthetic-scene config: 'tiny' (CPU, minutes) or 'paper' (the paper's shapes, GPU); "
                         "default tiny, or the checkpoint's with --resume")
     p.add_argument("--backend", choices=("fused", "reference"), default=None,
                    help="ops: livip3d's fused kernels or the pure-torch references (default fused, or the checkpoint's)")
     p.add_argument("--steps", type=int, default=100,
                    help="train until this many steps are done in total (a resumed run counts the earlier ones)")
     p.add_argument("--lr", type=float, default=None,
-                   help=f"peak AdamW learning rate (default per config: {DEFAULT_LR}, or the checkpoint's)")
-    p.add_argument("--weight-decay", type=float, default=None, help="AdamW weight decay (default 0.01)")
+                   help="peak AdamW learning rate (default per config: "
+                        + ", ".join(f"{name} {lr:g}" for name, lr in DEFAULT_LR.items()) + "; or the checkpoint's)")
+    p.add_argument("--weight-decay", type=float, default=None, help="AdamW weight decay (default 0.01, or the checkpoint's)")
     p.add_argument("--warmup-steps", type=int, default=None,
                    help="linear warm-up steps from lr/3 (default min(500, schedule-steps // 10))")
     p.add_argument("--schedule-steps", type=int, default=None,
@@ -82,9 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "run will be continued with --resume, so that the interrupted run follows the same "
                         "learning rates; past it the rate stays at lr * 1e-3")
     p.add_argument("--grad-clip", type=float, default=None,
-                   help="max L2 norm of all gradients (default 35, as ViP3D/DETR3D; 0 disables)")
+                   help="max L2 norm of all gradients (default 35, as ViP3D/DETR3D, or the checkpoint's; 0 disables)")
     p.add_argument("--seed", type=int, default=None,
-                   help="run seed: weight init and which training scenes are read (default 0)")
+                   help="run seed: weight init and which training scenes are read (default 0, or the checkpoint's)")
     p.add_argument("--out", default=None, help="output folder for checkpoints and log.jsonl "
                                                "(default runs/<config>; with --resume, the checkpoint's folder)")
     p.add_argument("--save-every", type=int, default=100,
@@ -99,21 +102,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cycle through this many training scenes (kept in memory) instead of a new scene every "
                         "step (default 0, or the checkpoint's); the scenes are the first N of the run seed's training sequence")
     p.add_argument("--clip-length", type=int, default=None,
-                   help="key frames per training clip, the first ones of each scene (default 3, SPEC's clip, or the "
+                   help="key frames per training clip, the first ones of each scene (default 3, the paper's clip, or the "
                         "checkpoint's); evaluation always reads 3-frame clips")
     p.add_argument("--prefetch", type=int, default=2,
                    help="synthetic scenes generated ahead of the training loop (0: generate inline; where: --prefetch-in)")
     p.add_argument("--prefetch-in", choices=("process", "thread"), default="process",
-                   help="where --prefetch generates scenes: one spawned worker process, or a thread (which shares "
+                   help="where --prefetch generates scenes: one DataLoader worker process, or a thread (which shares "
                         "the GIL with the training loop: a tiny step ran 2.4x slower beside a thread generating scenes non-stop); the scenes, "
                         "and so the training, are the same either way (with --train-scenes: a thread)")
     p.add_argument("--log-every", type=int, default=10,
                    help="steps between progress lines when stderr is not a terminal (on a terminal the bar "
                         "is redrawn every step)")
     p.add_argument("--set", dest="model_set", action="append", default=None, metavar="FIELD=VALUE",
-                   help="override a ModelConfig field, e.g. --set num_queries=12 (repeatable; Python literals)")
+                   help="override a ModelConfig field, e.g. --set num_queries=12 (repeatable; Python literals); fields: "
+                        + field_names(ModelConfig))
     p.add_argument("--scene-set", dest="scene_set", action="append", default=None, metavar="FIELD=VALUE",
-                   help="override a SceneConfig field of the synthetic scenes, e.g. --scene-set azimuth_steps=100")
+                   help="override a SceneConfig field of the synthetic scenes, e.g. --scene-set azimuth_steps=100 "
+                        "(repeatable); fields: " + field_names(SceneConfig))
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     return p
 

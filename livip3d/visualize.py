@@ -34,6 +34,7 @@ import torch
 from .data.scenes import Frame, SceneConfig, clip, make_scene
 from .models import build_model
 from .training.checkpoint import load_model
+from .training.cli_help import HelpFormatter
 from .training.seeds import eval_scene_seed, scene_config
 
 __all__ = ["build_parser", "gate_colour", "draw_frame", "frame_figure", "write_png", "visualize", "main", "COLOURS"]
@@ -46,7 +47,7 @@ COLOURS = dict(background=(18, 18, 24), rings=(40, 46, 64), ego=(255, 255, 255),
 def build_parser() -> argparse.ArgumentParser:
     """The command-line parser of ``python -m livip3d.visualize`` (every option documented in --help)."""
     p = argparse.ArgumentParser(prog="python -m livip3d.visualize", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", metavar="PATH", help="a checkpoint of livip3d.train")
     source.add_argument("--untrained", action="store_true", help="draw a freshly initialized model of --config")
@@ -56,13 +57,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0,
                    help="held-out scene index (scene seed = 1e9 + index, the scenes livip3d.evaluate reads)")
     p.add_argument("--frame", type=int, default=-1, help="which frame of the 3-frame clip to draw (-1: the last)")
-    p.add_argument("--size", type=int, default=800, help="picture width and height in pixels")
+    p.add_argument("--size", type=int, default=800, help="picture width in pixels (the bird's-eye view is square; --cameras adds rows below)")
     p.add_argument("--extent", type=float, default=None,
                    help="half width of the drawn square in metres (default: the point-cloud range's x extent)")
     p.add_argument("--all-queries", action="store_true",
                    help="draw every decoder query scoring >= --score-threshold, not only the live tracks")
     p.add_argument("--score-threshold", type=float, default=0.0, help="with --all-queries: the least score drawn")
-    p.add_argument("--backend", choices=("fused", "reference"), default=None, help="ops backend (default: the checkpoint's)")
+    p.add_argument("--backend", choices=("fused", "reference"), default=None, help="ops backend (default: the checkpoint's, or fused)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--cameras", action="store_true", help="add the six camera images with the boxes projected into them")
     return p
