@@ -57,15 +57,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0,
                    help="held-out scene index (scene seed = 1e9 + index, the scenes livip3d.evaluate reads)")
     p.add_argument("--frame", type=int, default=-1, help="which frame of the 3-frame clip to draw (-1: the last)")
-    p.add_argument("--size", type=int, default=800, help="picture width in pixels (the bird's-eye view is square; --cameras adds rows below)")
+    p.add_argument("--size", type=int, default=800, help="picture width in pixels (square; --cameras adds rows)")
     p.add_argument("--extent", type=float, default=None,
                    help="half width of the drawn square in metres (default: the point-cloud range's x extent)")
     p.add_argument("--all-queries", action="store_true",
                    help="draw every decoder query scoring >= --score-threshold, not only the live tracks")
     p.add_argument("--score-threshold", type=float, default=0.0, help="with --all-queries: the least score drawn")
-    p.add_argument("--backend", choices=("fused", "reference"), default=None, help="ops backend (default: the checkpoint's, or fused)")
+    p.add_argument("--backend", choices=("fused", "reference"), default=None, help="ops backend (default: the checkpoint's)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-    p.add_argument("--cameras", action="store_true", help="add the six camera images with the boxes projected into them")
+    p.add_argument("--cameras", action="store_true",
+                   help="add the six camera images below, with the boxes projected into them")
     return p
 
 
@@ -194,7 +195,8 @@ def frame_figure(frame: Frame, output: dict | None, size: int = 800, extent: flo
             path = np.concatenate([start, mode])
             ax.plot(path[:, 1], path[:, 0], color=colour, alpha=0.45, lw=1.0, zorder=5)
         best = np.concatenate([start, modes[int(np.argmax(prob))]])
-        ax.plot(best[:, 1], best[:, 0], color=_rgb(COLOURS["best_mode"]), lw=max(3.0, 3 * 72 / dpi), zorder=7, solid_capstyle="round")
+        ax.plot(best[:, 1], best[:, 0], color=_rgb(COLOURS["best_mode"]), lw=max(3.0, 3 * 72 / dpi), zorder=7,
+                solid_capstyle="round")
         ax.scatter(best[-1:, 1], best[-1:, 0], s=30, color=_rgb(COLOURS["best_mode"]), zorder=7)
         ax.add_patch(Polygon(_footprint(box)[:, ::-1], closed=True, fill=False, ec=colour, lw=box_lw, zorder=8))
         front = box[:2] + 0.5 * box[4] * np.array([np.cos(box[6]), np.sin(box[6])])

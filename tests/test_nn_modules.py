@@ -96,7 +96,8 @@ def test_multi_camera_sampling_is_the_op_with_its_logits(weight_mode):
     expected, e_mask = ops.multi_camera_sample(feats, ref, lidar2img, module.attention_weights(query), pc_range,
                                                (48, 80), weight_mode)
     assert mask.any() and torch.equal(mask, e_mask) and torch.equal(out, expected)
-    reference_module = lnn.MultiCameraSampling(32, 3, 2, pc_range, weight_mode=weight_mode, backend="reference").double()
+    reference_module = lnn.MultiCameraSampling(32, 3, 2, pc_range, weight_mode=weight_mode,
+                                               backend="reference").double()
     reference_module.load_state_dict(module.state_dict())
     torch.testing.assert_close(reference_module(query, ref, feats, lidar2img, (48, 80))[0], out, rtol=1e-12, atol=1e-12)
     out.square().sum().backward()
@@ -133,5 +134,6 @@ def test_bev_deformable_attention_loads_qgdf_lidar_weights():
                                attention_hidden=16)
     module = lnn.BEVDeformableAttention(embed_dims=32, num_heads=4, num_points=3, hidden_dims=16)
     assert torch.equal(module.offsets.bias, qgdf.offsets.bias)  # the same initial ring of offsets
-    state = {k: v for k, v in qgdf.state_dict().items() if k.split(".")[0] in ("offsets", "attention_fc1", "attention_fc2")}
+    names = ("offsets", "attention_fc1", "attention_fc2")
+    state = {k: v for k, v in qgdf.state_dict().items() if k.split(".")[0] in names}
     module.load_state_dict(state)  # strict: exactly these names

@@ -27,8 +27,8 @@ def test_subpackages_are_attributes_imported_on_first_use():
     import sys
 
     code = ("import sys, livip3d; lazy = [m for m in ('livip3d.models', 'livip3d.metrics', 'livip3d.nn') "
-            "if m in sys.modules]; livip3d.models.build_model; livip3d.nn.Voxelization; livip3d.metrics.end_to_end_metrics; "
-            "print(lazy, 'models' in dir(livip3d))")
+            "if m in sys.modules]; livip3d.models.build_model; livip3d.nn.Voxelization; "
+            "livip3d.metrics.end_to_end_metrics; print(lazy, 'models' in dir(livip3d))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=README.parent).stdout
     assert out.split() == ["[]", "True"]

@@ -39,7 +39,8 @@ class MultiCameraSampling(nn.Module):
 
         >>> import torch
         >>> from livip3d.nn import MultiCameraSampling
-        >>> sampling = MultiCameraSampling(embed_dims=32, num_cameras=2, num_levels=2, pc_range=(-10, -10, -2, 10, 10, 2))
+        >>> sampling = MultiCameraSampling(embed_dims=32, num_cameras=2, num_levels=2,
+        ...                                pc_range=(-10, -10, -2, 10, 10, 2))
         >>> feats = [torch.rand(1, 2, 16, 12, 20), torch.rand(1, 2, 16, 6, 10)]
         >>> lidar2img = torch.eye(4).repeat(1, 2, 1, 1)
         >>> lidar2img[..., 2, :] = torch.tensor([1.0, 0.0, 0.0, 0.0])  # depth = x: cameras look along x

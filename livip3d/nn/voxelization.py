@@ -61,7 +61,8 @@ class Voxelization(nn.Module):
             raise ValueError(f"max_num_points must be >= 1, got {max_num_points}")
         pair = (max_voxels, max_voxels) if isinstance(max_voxels, int) else tuple(int(v) for v in max_voxels)
         if len(pair) != 2 or min(pair) < 1:
-            raise ValueError(f"max_voxels must be an int >= 1 or a (training, inference) pair of them, got {max_voxels!r}")
+            raise ValueError(f"max_voxels must be an int >= 1 or a (training, inference) pair of them, "
+                             f"got {max_voxels!r}")
         self.voxel_size = float_list(voxel_size, "voxel_size", 3)
         self.point_cloud_range = float_list(point_cloud_range, "point_cloud_range", 6)
         nx, ny, nz = grid_dims(self.voxel_size, self.point_cloud_range)

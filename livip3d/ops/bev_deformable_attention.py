@@ -1,6 +1,6 @@
 """Deformable BEV sampling with offset-attention aggregation (SPEC §5), fused, differentiable.
 
-CPU kernel only for now; the semantics are those of the pure-torch reference
+CPU and CUDA kernels; the semantics are those of the pure-torch reference
 ``livip3d.reference.bev_deformable.bev_deformable_attention``.
 """
 from __future__ import annotations
@@ -37,7 +37,10 @@ def bev_deformable_attention(
     Args:
         value: (B, E, H, W) BEV value map, E = num_heads * D; any floating dtype (half and bfloat16
             are computed in float32).
-        reference_xy: (B, Nq, 2) reference points in [0, 1] map units, x along W, y along H.
+        reference_xy: (B, Nq, 2) reference points in [0, 1] map units, x along W, y along H: the
+            form DETR-style decoders keep their reference points in (sigmoid outputs, refined layer
+            by layer), so a decoder passes them unchanged; the op maps them to ``2 * r - 1``.
+            (`bev_sample`, the bare sampler, takes grid_sample's [-1, 1] grid instead.)
         offsets: (B, Nq, num_heads, P, 2) raw (pre-tanh) offsets, last dim (x, y).
         query: (B, Nq, E); head h uses channels h*D .. (h+1)*D - 1.
         w1, b1: (hidden, 2D + 2), (hidden,): first Linear of the attention MLP.
@@ -52,6 +55,19 @@ def bev_deformable_attention(
         centre: (B, Nq, E), the sample at the clamped reference point.
         context: (B, Nq, E), the attention-weighted sum of the P offset samples.
         Gradients flow to all eight tensors (zero through active clamps, as grid_sample gives).
+
+    Example::
+
+        >>> import torch
+        >>> from livip3d import ops
+        >>> value, query = torch.rand(1, 32, 16, 16), torch.rand(1, 5, 32)  # E = 4 heads x D = 8
+        >>> offsets = torch.randn(1, 5, 4, 3, 2)  # 3 points per head
+        >>> w1, b1 = torch.randn(16, 2 * 8 + 2), torch.zeros(16)  # the MLP: 2D + 2 -> 16 -> 1
+        >>> w2, b2 = torch.randn(1, 16), torch.zeros(1)
+        >>> centre, context = ops.bev_deformable_attention(value, torch.rand(1, 5, 2), offsets, query,
+        ...                                                w1, b1, w2, b2, num_heads=4)
+        >>> centre.shape, context.shape
+        (torch.Size([1, 5, 32]), torch.Size([1, 5, 32]))
     """
     return torch.ops.livip3d.bev_deformable_attention(
         value, reference_xy, offsets, query, w1, b1, w2, b2, int(num_heads), float(offset_scale), float(temperature)

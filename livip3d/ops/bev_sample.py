@@ -22,7 +22,9 @@ def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch
             coordinates: -1 and 1 are the outer edges of the first and last pixels
             (``align_corners=False``); x along W, y along H. Values outside [-1, 1] sample the
             border (``padding_mode='border'``); NaN samples the first row / column. Same dtype
-            and device as value.
+            and device as value. This is ``F.grid_sample``'s convention, so that a grid built for
+            grid_sample can be passed as it is (`bev_deformable_attention` takes [0, 1] reference
+            points instead, as the decoders that call it hold them).
         num_heads: number of heads (>= 1, divides E).
 
     Returns:
@@ -31,6 +33,15 @@ def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch
         padding_mode='border', align_corners=False)`` per head. Gradients flow to value and grid
         (zero along an axis where the border is active, as grid_sample gives); the value gradient
         has the layout of value.
+
+    Example::
+
+        >>> import torch
+        >>> from livip3d import ops
+        >>> value = torch.rand(2, 32, 16, 16)  # B = 2, 4 heads of D = 8 channels, 16 x 16 cells
+        >>> grid = torch.rand(2, 5, 4, 3, 2) * 2 - 1  # 5 queries, 3 points per head, in [-1, 1]
+        >>> ops.bev_sample(value, grid, num_heads=4).shape  # (B, Nq, heads, P, D)
+        torch.Size([2, 5, 4, 3, 8])
     """
     return torch.ops.livip3d.bev_sample(value, grid, int(num_heads))
 

@@ -37,6 +37,18 @@ def hard_voxelize(
         num_points: (M,) int32, points held by each voxel (1..max_points).
 
     The CUDA version synchronizes once, to learn M; `hard_voxelize_static` does not.
+
+    Example::
+
+        >>> import torch
+        >>> from livip3d import ops
+        >>> points = torch.tensor([[0.1, 0.1, 0.0, 1.0], [0.15, 0.12, 0.5, 2.0], [3.0, -2.0, 0.0, 3.0]])
+        >>> voxels, coors, num_points = ops.hard_voxelize(points, voxel_size=(0.2, 0.2, 8.0),
+        ...     point_cloud_range=(-4.0, -4.0, -4.0, 4.0, 4.0, 4.0), max_points=4, max_voxels=100)
+        >>> voxels.shape, coors.tolist(), num_points.tolist()  # 2 voxels, (z, y, x) cells
+        (torch.Size([2, 4, 4]), [[0, 20, 20], [0, 10, 35]], [2, 1])
+        >>> voxels[0, :, 3].tolist()  # the first voxel's slots: points 0 and 1, then zeros
+        [1.0, 2.0, 0.0, 0.0]
     """
     flat, sample_sizes = flatten_clouds(points)
     return torch.ops.livip3d.hard_voxelize(
@@ -63,6 +75,16 @@ def hard_voxelize_static(
         num_points: (B * max_voxels,) int32; rows past the voxel count are 0.
         num_voxels: (B,) int32 voxels of each cloud, on the device of points; the voxels of cloud b
             are rows ``sum(num_voxels[:b])`` to ``sum(num_voxels[:b + 1])``.
+
+    Example::
+
+        >>> import torch
+        >>> from livip3d import ops
+        >>> points = torch.tensor([[0.1, 0.1, 0.0, 1.0], [0.15, 0.12, 0.5, 2.0], [3.0, -2.0, 0.0, 3.0]])
+        >>> voxels, coors, num_points, num_voxels = ops.hard_voxelize_static(
+        ...     points, (0.2, 0.2, 8.0), (-4.0, -4.0, -4.0, 4.0, 4.0, 4.0), max_points=4, max_voxels=5)
+        >>> voxels.shape, num_voxels.tolist(), num_points.tolist(), coors[2].tolist()
+        (torch.Size([5, 4, 4]), [2], [2, 1, 0, 0, 0], [-1, -1, -1])
     """
     flat, sample_sizes = flatten_clouds(points)
     return torch.ops.livip3d.hard_voxelize_static(

@@ -43,6 +43,19 @@ def multi_camera_gather(
         mask: (B, Nq, Ncam) bool.
         Gradients flow to every level and to `reference_points` (zero where invalid);
         `lidar2img` and `image_size` are treated as constants.
+
+    Example::
+
+        >>> import torch
+        >>> from livip3d import ops
+        >>> feats = [torch.rand(1, 2, 8, 12, 20), torch.rand(1, 2, 8, 6, 10)]  # B = 1, 2 cameras, C = 8, 2 levels
+        >>> lidar2img = torch.eye(4).repeat(1, 2, 1, 1)
+        >>> lidar2img[..., 2, :] = torch.tensor([1.0, 0.0, 0.0, 0.0])  # depth = x: both cameras look along x
+        >>> reference_points = torch.rand(1, 5, 3)  # 5 queries, in [0, 1] over pc_range
+        >>> sampled, mask = ops.multi_camera_gather(feats, reference_points, lidar2img, (-10, -10, -2, 10, 10, 2),
+        ...                                         image_size=(48, 80))
+        >>> sampled.shape, mask.shape  # (B, Nq, Ncam, L, C)
+        (torch.Size([1, 5, 2, 2, 8]), torch.Size([1, 5, 2]))
     """
     feats = _levels(mlvl_feats)
     for value, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img")):

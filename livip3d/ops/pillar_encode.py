@@ -31,6 +31,16 @@ def pillar_encode(
     Returns:
         (B, F, ny, nx) canvas, B = 1 for a tensor, else the number of clouds. Not differentiable:
         train with `livip3d.models.PillarEncoder`, which uses the differentiable ops.
+
+    Example::
+
+        >>> import torch
+        >>> from livip3d import ops
+        >>> points = torch.rand(1000, 4) * torch.tensor([16.0, 16.0, 8.0, 1.0]) - torch.tensor([8.0, 8.0, 4.0, 0.0])
+        >>> weight, bias = torch.randn(16, 9), torch.zeros(16)  # F = 16 from C + 5 = 9 channels
+        >>> canvas = ops.pillar_encode(points, weight, bias, (0.5, 0.5, 8.0), (-8, -8, -4, 8, 8, 4), max_points=8)
+        >>> canvas.shape  # (B, F, ny, nx)
+        torch.Size([1, 16, 32, 32])
     """
     flat, sample_sizes = flatten_clouds(points)
     return torch.ops.livip3d.pillar_encode(

@@ -31,6 +31,19 @@ def pillar_features(
         (M, P, C + 5), dtype of voxels (computed in float32, or float64 for float64).
 
     Not differentiable: the decoration is data preparation; the PFN after it trains.
+
+    Example::
+
+        >>> import torch
+        >>> from livip3d import ops
+        >>> grid = dict(voxel_size=(0.2, 0.2, 8.0), point_cloud_range=(-4.0, -4.0, -4.0, 4.0, 4.0, 4.0))
+        >>> points = torch.tensor([[0.1, 0.1, 0.0, 1.0], [0.15, 0.12, 0.5, 2.0]])  # one pillar, centre (0.1, 0.1)
+        >>> voxels, coors, num_points = ops.hard_voxelize(points, max_points=4, **grid)
+        >>> features = ops.pillar_features(voxels, num_points, coors, **grid)
+        >>> features.shape  # (M, P, C + 5): x, y, z, intensity, f_cluster (3), f_center (2)
+        torch.Size([1, 4, 9])
+        >>> [round(v, 3) for v in features[0, 1, 4:].tolist()]  # point 1 minus the mean, minus the centre
+        [0.025, 0.01, 0.25, 0.05, 0.02]
     """
     return torch.ops.livip3d.pillar_features(
         voxels, num_points, coors, float_list(voxel_size, "voxel_size", 3),

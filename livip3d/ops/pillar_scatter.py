@@ -24,6 +24,16 @@ def pillar_scatter(
 
     Returns:
         (B, F, ny, nx) canvas, dtype of pillar_features. Gradients flow to pillar_features.
+
+    Example::
+
+        >>> import torch
+        >>> from livip3d import ops
+        >>> features = torch.tensor([[1.0, 2.0], [3.0, 4.0]])  # two pillars, F = 2
+        >>> coors = torch.tensor([[0, 1, 2], [0, 3, 0]], dtype=torch.int32)  # (z, y, x)
+        >>> canvas = ops.pillar_scatter(features, coors, grid_size=(4, 5))
+        >>> canvas.shape, canvas[0, :, 1, 2].tolist(), canvas[0, :, 3, 0].tolist()
+        (torch.Size([1, 2, 4, 5]), [1.0, 2.0], [3.0, 4.0])
     """
     grid = list(grid_size)
     if len(grid) != 2:

@@ -60,9 +60,11 @@ def multi_camera_gather(
         _require_floating(tensor, name)
         _require_device(tensor, name, device)
     if reference_points.dim() != 3 or reference_points.shape[0] != batch or reference_points.shape[2] != 3:
-        raise ValueError(f"reference_points must be (B, Nq, 3) with B = {batch}, got shape {tuple(reference_points.shape)}")
+        raise ValueError(f"reference_points must be (B, Nq, 3) with B = {batch}, "
+                         f"got shape {tuple(reference_points.shape)}")
     if tuple(lidar2img.shape) != (batch, cams, 4, 4):
-        raise ValueError(f"lidar2img must be (B, Ncam, 4, 4) = ({batch}, {cams}, 4, 4), got shape {tuple(lidar2img.shape)}")
+        raise ValueError(f"lidar2img must be (B, Ncam, 4, 4) = ({batch}, {cams}, 4, 4), "
+                         f"got shape {tuple(lidar2img.shape)}")
     pc_range = _check_pc_range(pc_range)
     eps = _check_eps(eps)
     dtype = _compute_dtype(mlvl_feats[0], reference_points, lidar2img)
