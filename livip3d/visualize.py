@@ -63,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--all-queries", action="store_true",
                    help="draw every decoder query scoring >= --score-threshold, not only the live tracks")
     p.add_argument("--score-threshold", type=float, default=0.0, help="with --all-queries: the least score drawn")
-    p.add_argument("--backend", choices=("fused", "reference"), default=None, help="ops backend (default: the checkpoint's)")
+    p.add_argument("--backend", choices=("fused", "reference"), default=None,
+                   help="ops backend (default: the checkpoint's; fused with --untrained)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--cameras", action="store_true",
                    help="add the six camera images below, with the boxes projected into them")
