@@ -169,8 +169,8 @@ def frame_figure(frame: Frame, output: dict | None, size: int = 800, extent: flo
     if len(points):
         points = points[(np.abs(points[:, 0]) < extent) & (np.abs(points[:, 1]) < extent)]
         height = np.clip((points[:, 2] + 2.0) / 4.0, 0.0, 1.0)
-        ax.scatter(points[:, 1], points[:, 0], s=(0.8 * 72 / dpi) ** 2, c=height, cmap="gray", vmin=-0.6, vmax=1.2,
-                   marker=".", linewidths=0, zorder=2, rasterized=True)
+        ax.scatter(points[:, 1], points[:, 0], s=(1.5 * 72 / dpi) ** 2, c=0.3 + 0.6 * height, cmap="gray", vmin=0.0,
+                   vmax=1.0, marker="o", linewidths=0, zorder=2, rasterized=True)
 
     ego_box = np.array([0, 0, 0, 1.9, 4.6, 1.5, 0.0, 0, 0])
     ax.add_patch(Polygon(_footprint(ego_box)[:, ::-1], closed=True, fill=False, ec=_rgb(COLOURS["ego"]), lw=2,
