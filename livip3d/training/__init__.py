@@ -7,4 +7,5 @@ concern per module:
 * `distributed`: `torch.distributed` set-up when launched by ``torchrun``.
 * `progress`: the training progress bar (tqdm).
 * `prefetch`: synthetic scenes generated ahead, in a DataLoader worker process (default) or a thread.
+* `cli_help`: the ``--help`` formatter of the command lines (each default stated once).
 """
