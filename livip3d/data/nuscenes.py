@@ -374,7 +374,7 @@ class NuScenesClips(torch.utils.data.Dataset):
                 image = image.convert("RGB").resize((width, height), Image.BILINEAR)
             else:
                 image = image.convert("RGB")
-            return np.asarray(image)
+            return np.array(image)
 
     def _ground_truth(self, scene: int, index: int) -> dict:
         samples = self.scenes[scene]
