@@ -424,3 +424,148 @@ class NuScenesClips(torch.utils.data.Dataset):
     def _centres(self, scene: int, index: int) -> dict:
         """{track id: global centre (3,)} of the annotations of a sample (every class kept)."""
         return {a["track_id"]: a["translation"] for a in self.scenes[scene][index]["anns"]}
+
+
+# ------------------------------------------------------------------------ detection export
+_MOVING_SPEED = 0.2  # m/s, above it an agent gets the "moving" attribute
+_ATTRIBUTES = {  # (moving, still) attribute of each class
+    "car": ("vehicle.moving", "vehicle.parked"), "truck": ("vehicle.moving", "vehicle.parked"),
+    "trailer": ("vehicle.moving", "vehicle.parked"), "bus": ("vehicle.moving", "vehicle.stopped"),
+    "motorcycle": ("cycle.with_rider", "cycle.without_rider"), "bicycle": ("cycle.with_rider", "cycle.without_rider"),
+    "pedestrian": ("pedestrian.moving", "pedestrian.standing")}
+#: ``meta`` of the submission: the sensors Li-ViP3D++ uses.
+SUBMISSION_META = dict(use_camera=True, use_lidar=True, use_radar=False, use_map=False, use_external=False)
+
+
+def _submission_boxes(sample_token: str, lidar2global: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
+                      labels: np.ndarray, class_names: Sequence[str], max_boxes: int) -> list[dict]:
+    from pyquaternion import Quaternion
+
+    order = np.argsort(-scores, kind="stable")[:max_boxes]
+    rot, shift = lidar2global[:3, :3], lidar2global[:3, 3]
+    out = []
+    for i in order:
+        x, y, z, w, l, h, yaw, vx, vy = (float(v) for v in boxes[i])
+        name = class_names[int(labels[i])]
+        if name not in DETECTION_NAME_OF_CLASS:
+            continue
+        c, s = math.cos(yaw), math.sin(yaw)
+        box_rotation = rot @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        velocity = rot @ np.array([vx, vy, 0.0])
+        moving, still = _ATTRIBUTES[name]
+        out.append(dict(sample_token=sample_token,
+                        translation=[float(v) for v in rot @ np.array([x, y, z]) + shift],
+                        size=[w, l, h],
+                        rotation=[float(v) for v in Quaternion(matrix=box_rotation, atol=1e-5, rtol=1e-5).elements],
+                        velocity=[float(velocity[0]), float(velocity[1])],
+                        detection_name=DETECTION_NAME_OF_CLASS[name], detection_score=float(scores[i]),
+                        attribute_name=moving if math.hypot(vx, vy) > _MOVING_SPEED else still))
+    return out
+
+
+def submission(samples: Sequence[dict], class_names: Sequence[str] = CLASS_NAMES, max_boxes_per_sample: int = 500,
+               meta: dict | None = None) -> dict:
+    """Detections as the official nuScenes detection-submission dict (``{"meta", "results"}``).
+
+    Args:
+        samples: one dict per sample: ``sample_token``, ``ego_pose`` (4, 4) the frame's LiDAR ->
+            global transform (`Frame.ego_pose`), ``boxes`` (N, 9) x, y, z, w, l, h, yaw, vx, vy in
+            that LiDAR frame (m, rad, m/s; the model's output layout), ``scores`` (N,), ``labels``
+            (N,) indices into `class_names`. Tensors or numpy arrays.
+        class_names: the label names (livip3d's `CLASS_NAMES`, which are nuScenes detection names).
+        max_boxes_per_sample: the devkit's limit (500): the highest scores are kept.
+        meta: the submission's meta (default `SUBMISSION_META`).
+
+    Returns:
+        ``{"meta": ..., "results": {sample_token: [box, ...]}}`` with boxes in the global frame:
+        translation (m), size [w, l, h] (m), rotation quaternion [w, x, y, z], velocity [vx, vy]
+        (m/s), detection_name, detection_score, attribute_name (moving / still by speed > 0.2 m/s).
+    """
+    results = {}
+    for sample in samples:
+        arrays = {k: (v.detach().cpu().double().numpy() if isinstance(v, torch.Tensor) else np.asarray(v, dtype=np.float64))
+                  for k, v in sample.items() if k in ("ego_pose", "boxes", "scores", "labels")}
+        boxes = arrays["boxes"].reshape(-1, 9)
+        results[sample["sample_token"]] = _submission_boxes(
+            sample["sample_token"], arrays["ego_pose"], boxes, arrays["scores"].reshape(-1),
+            arrays["labels"].reshape(-1).astype(np.int64), class_names, max_boxes_per_sample)
+    return dict(meta=dict(SUBMISSION_META if meta is None else meta), results=results)
+
+
+def write_submission(path: str | os.PathLike, samples: Sequence[dict], **kwargs) -> dict:
+    """`submission` written as JSON to `path` (through a temporary file: an existing `path` is only
+    replaced once the whole file is written). Returns the dict."""
+    data = submission(samples, **kwargs)
+    path = Path(path)
+    temporary = path.with_name(path.name + ".partial")
+    with open(temporary, "w") as handle:
+        json.dump(data, handle)
+    os.replace(temporary, path)
+    return data
+
+
+def detection_eval(dataroot: str | os.PathLike, version: str, result_path: str | os.PathLike, eval_set: str,
+                   output_dir: str | os.PathLike | None = None, class_names: Sequence[str] = CLASS_NAMES,
+                   nusc: Any = None) -> dict:
+    """Scores a submission file with the devkit's own ``DetectionEval`` (config
+    ``detection_cvpr_2019``: centre-distance matching at 0.5, 1, 2, 4 m, per-class range filters,
+    boxes without LiDAR/radar points dropped).
+
+    Args:
+        dataroot, version: the nuScenes dataset (or pass an open ``NuScenes`` as `nusc`).
+        result_path: the submission JSON (`write_submission`); it must list every sample of `eval_set`.
+        eval_set: a devkit split (val, mini_val, ...) or a custom split of ``<version>/splits.json``.
+        output_dir: where the devkit may write (its plots folder); default a temporary folder.
+        class_names: the classes the model predicts: the ``livip3d`` figures average over those of
+            them that have ground truth in `eval_set` (after the devkit's filters).
+
+    Returns:
+        dict with ``official``: the devkit's metrics over its 10 classes (``DetectionMetrics.serialize()``:
+        mean_ap, nd_score, tp_errors, label_aps, ...; classes livip3d does not predict count as AP 0),
+        ``livip3d``: mAP, NDS and the mean TP errors recomputed by the devkit's `DetectionMetrics`
+        over those classes only (NaN when none has ground truth), ``gt_count``: ground-truth boxes
+        per class after the devkit's filters, ``num_samples``, ``eval_set``.
+    """
+    import contextlib
+    import io
+    import tempfile
+
+    from nuscenes.eval.common.config import config_factory
+    from nuscenes.eval.detection.constants import TP_METRICS
+    from nuscenes.eval.detection.data_classes import DetectionMetrics
+    from nuscenes.eval.detection.evaluate import DetectionEval
+
+    if nusc is None:
+        check_dataroot(dataroot, version)
+        from nuscenes.nuscenes import NuScenes
+
+        nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    cfg = config_factory("detection_cvpr_2019")
+    quiet = io.StringIO()  # the devkit's progress bars and prints
+    with tempfile.TemporaryDirectory() as scratch, contextlib.redirect_stdout(quiet), contextlib.redirect_stderr(quiet):
+        evaluator = DetectionEval(nusc, cfg, str(result_path), eval_set=eval_set,
+                                  output_dir=str(output_dir or scratch), verbose=False)
+        metrics, _ = evaluator.evaluate()
+    gt_count = {name: 0 for name in cfg.class_names}
+    for token in evaluator.gt_boxes.sample_tokens:
+        for box in evaluator.gt_boxes[token]:
+            gt_count[box.detection_name] = gt_count.get(box.detection_name, 0) + 1
+    ours = [c for c in cfg.class_names if c in {DETECTION_NAME_OF_CLASS.get(n) for n in class_names} and gt_count[c]]
+    subset_cfg = config_factory("detection_cvpr_2019")
+    subset_cfg.class_names = ours
+    subset = DetectionMetrics(subset_cfg)
+    for name in ours:
+        for dist_th in cfg.dist_ths:
+            subset.add_label_ap(name, dist_th, metrics.get_label_ap(name, dist_th))
+        for metric in TP_METRICS:
+            subset.add_label_tp(name, metric, metrics.get_label_tp(name, metric))
+    official = metrics.serialize()
+    if not ours:
+        return dict(official=official, livip3d=dict(classes=[], mAP=float("nan"), NDS=float("nan"), tp_errors={},
+                                                    label_aps={}),
+                    gt_count=gt_count, num_samples=len(evaluator.sample_tokens), eval_set=eval_set)
+    return dict(official=official, gt_count=gt_count,
+                livip3d=dict(classes=ours, mAP=float(subset.mean_ap), NDS=float(subset.nd_score),
+                             tp_errors={k: float(v) for k, v in subset.tp_errors.items()},
+                             label_aps={k: float(v) for k, v in subset.mean_dist_aps.items()}),
+                num_samples=len(evaluator.sample_tokens), eval_set=eval_set)

@@ -30,7 +30,7 @@ pedestrian -> human.pedestrian.adult, ...), and the static barriers of the clutt
 ``movable_object.barrier`` (not a livip3d class: a loader must drop them; walls and poles are not
 annotated). ``num_lidar_pts`` counts key-sweep points in the box (the generator's
 ``num_lidar_points``), ``num_radar_pts`` is 0 (no radar), visibility is a proxy (``4`` when the
-box has LiDAR points, else ``1``), the attribute follows the agent's speed (> 0.2 m/s: moving).
+box has LiDAR points, else ``1``), the attribute follows the agent's speed (> 0.2 m/s: moving, or a cycle with rider).
 Velocities are not stored (nuScenes has none): the devkit's ``box_velocity`` differences the
 annotated centres.
 
@@ -348,7 +348,7 @@ def _attributes(category: str, speed: float) -> list[str]:
     if category.startswith("human.pedestrian"):
         return ["pedestrian.moving" if moving else "pedestrian.standing"]
     if category in ("vehicle.bicycle", "vehicle.motorcycle"):
-        return ["cycle.with_rider"]
+        return ["cycle.with_rider" if moving else "cycle.without_rider"]
     if category.startswith("vehicle."):
         return ["vehicle.moving" if moving else "vehicle.parked"]
     return []
