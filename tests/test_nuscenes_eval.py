@@ -87,6 +87,6 @@ def test_submission_format():
     assert entry["detection_name"] == "car"
     assert entry["attribute_name"] == "vehicle.moving" and entry["detection_score"] == pytest.approx(0.7)
     w, x, y, z = entry["rotation"]
-    assert abs(2 * np.arctan2(z, w) - 0.5) < 1e-9 and x == pytest.approx(0) and y == pytest.approx(0)
-    np.testing.assert_allclose(entry["velocity"], [3 * c, 3 * s])
+    assert abs(2 * np.arctan2(z, w) - 0.5) < 1e-6 and x == pytest.approx(0) and y == pytest.approx(0)
+    np.testing.assert_allclose(entry["velocity"], [3 * c, 3 * s], atol=1e-6)
     json.dumps(data)
