@@ -14,6 +14,13 @@ Examples::
     python -m livip3d.train --config tiny --steps 300 --out runs/tiny            # CPU, minutes
     python -m livip3d.train --resume runs/tiny/last.pt --steps 600 --schedule-steps 600
     torchrun --nproc_per_node 8 -m livip3d.train --config paper --steps 20000 --out runs/paper
+    python -m livip3d.train --dataset nuscenes --dataroot /data/nuscenes --version v1.0-mini --config tiny --out runs/mini
+
+With ``--dataset nuscenes`` every step reads one clip of ``--clip-length`` consecutive key frames
+of the nuScenes split (`livip3d.data.nuscenes.NuScenesClips`, the images resized to the config's
+synthetic image size, its number of sweeps), in a shuffled order that depends only on the run seed
+and the step (an epoch is one pass over the split's clips), loaded by ``--workers`` DataLoader
+worker processes.
 
 Checkpoints (rank 0 only): ``OUT/last.pt`` after every save and at the end, ``OUT/step_N.pt``
 every ``--save-every`` steps; with model, optimizer, step, configs, arguments and RNG state, so
@@ -56,9 +63,9 @@ DEFAULT_LR = {"tiny": 1e-3, "paper": 1e-4}
 
 # Settings a resumed run takes from its checkpoint unless given again on the command line.
 _RESUMED = ("config", "backend", "lr", "weight_decay", "warmup_steps", "schedule_steps", "grad_clip", "seed",
-            "model_set", "scene_set", "train_scenes", "clip_length")
+            "model_set", "scene_set", "train_scenes", "clip_length", "dataset", "dataroot", "version", "split")
 _DEFAULTS = dict(config="tiny", backend="fused", weight_decay=0.01, grad_clip=35.0, seed=0, model_set=(),
-                 scene_set=(), train_scenes=0, clip_length=3)
+                 scene_set=(), train_scenes=0, clip_length=3, dataset="synthetic", version="v1.0-mini")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -115,6 +122,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scene-set", dest="scene_set", action="append", default=None, metavar="FIELD=VALUE",
                    help="override a SceneConfig field of the synthetic scenes, e.g. --scene-set azimuth_steps=100")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    p.add_argument("--dataset", choices=("synthetic", "nuscenes"), default=None,
+                   help="training data: synthetic scenes made on the fly, or nuScenes read with the nuscenes-devkit "
+                        "(default synthetic, or the checkpoint's)")
+    p.add_argument("--dataroot", default=None, help="with --dataset nuscenes: the nuScenes folder (samples/, sweeps/, v1.0-*/)")
+    p.add_argument("--version", default=None, help="with --dataset nuscenes: the table version (default v1.0-mini)")
+    p.add_argument("--split", default=None,
+                   help="with --dataset nuscenes: a devkit split (train, mini_train, ... or one of <version>/splits.json); "
+                        "default mini_train for v1.0-mini, train for v1.0-trainval, else every scene")
+    p.add_argument("--workers", type=int, default=2, help="with --dataset nuscenes: DataLoader worker processes (0: inline)")
     return p
 
 
@@ -192,8 +208,14 @@ def train(argv: Sequence[str] | None = None) -> TrainResult:
         raise ValueError("--clip-length must be >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.workers < 0:
+        raise ValueError("--workers must be >= 0")
     checkpoint = read_checkpoint(args.resume) if args.resume else None
     settings = _resolve(args, checkpoint)
+    if settings["dataset"] == "nuscenes" and not settings["dataroot"]:
+        raise ValueError("--dataset nuscenes needs --dataroot (the nuScenes folder)")
+    if settings["dataset"] == "synthetic" and (args.dataroot or args.split):
+        raise ValueError("--dataroot and --split are for --dataset nuscenes")
     info = distributed.setup(args.device)
     try:
         return _run(args, settings, checkpoint, info)
@@ -204,6 +226,7 @@ def train(argv: Sequence[str] | None = None) -> TrainResult:
 def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistInfo) -> TrainResult:
     out = Path(args.out) if args.out else (Path(args.resume).parent if args.resume else Path("runs") / settings["config"])
     scenes = dataclasses.replace(scene_config(settings["config"]), **parse_overrides(settings["scene_set"]))
+    clips = _nuscenes_clips(settings, scenes) if settings["dataset"] == "nuscenes" else None
     torch.manual_seed(settings["seed"])
     if checkpoint is None:
         model, optimizer = _build(settings, info.device)
@@ -221,9 +244,12 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
             model, device_ids=[info.local_rank] if info.device.type == "cuda" else None, find_unused_parameters=True)
     saved_args = dict(settings, steps=args.steps, save_every=args.save_every)
     pool = settings["train_scenes"]
-    seeds = [train_scene_seed(settings["seed"], (step * info.world_size + info.rank) % pool, 0, 1)
-             if pool else train_scene_seed(settings["seed"], step, info.rank, info.world_size)
-             for step in range(start, args.steps)]
+    if clips is not None:  # the nuScenes clip index of every step (logged as "seed")
+        seeds = nuscenes_clip_order(len(clips), settings["seed"], start, args.steps, info.rank, info.world_size)
+    else:
+        seeds = [train_scene_seed(settings["seed"], (step * info.world_size + info.rank) % pool, 0, 1)
+                 if pool else train_scene_seed(settings["seed"], step, info.rank, info.world_size)
+                 for step in range(start, args.steps)]
     show = info.is_main and not args.quiet
     bar = ProgressBar(args.steps, start=start, every=args.log_every, enabled=show)
     log = open(out / "log.jsonl", "a") if info.is_main and args.steps > start and _mkdir(out) else None
@@ -253,7 +279,10 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
         # a pool's scenes are made once, then cached: the thread; --prefetch 0: inline
         in_process = args.prefetch > 0 and args.prefetch_in == "process" and not pool
         source = functools.partial(first_frames, scenes, settings["clip_length"]) if in_process else make
-        batches = prefetched(source, seeds, args.prefetch, process=in_process)
+        if clips is not None:
+            batches = _nuscenes_batches(clips, seeds, args.workers, info.device)
+        else:
+            batches = prefetched(source, seeds, args.prefetch, process=in_process)
         for step, seed, frames in zip(range(start, args.steps), seeds, batches):
             began = time.perf_counter()
             frames = [f.to(info.device) for f in frames]
@@ -305,6 +334,43 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
               f"{len(result.step_times)} steps){'; ranks in sync' if info.distributed else ''}; "
               f"last loss {result.history[-1]['total']:.4f}; checkpoint {out / 'last.pt'}", file=sys.stderr)
     return result
+
+
+def _nuscenes_clips(settings: dict, scenes):
+    """The training clips of a nuScenes run (images at the scene config's size, its sweeps and range)."""
+    from .data.nuscenes import NuScenesClips, default_split
+
+    split = settings["split"] or default_split(settings["dataroot"], settings["version"], train=True)
+    clips = NuScenesClips(settings["dataroot"], settings["version"], split=split, clip_length=settings["clip_length"],
+                          num_sweeps=scenes.num_sweeps, image_size=scenes.image_size,
+                          point_cloud_range=scenes.point_cloud_range)
+    if not len(clips):
+        raise ValueError(f"nuScenes split {split!r} of {settings['version']!r} has no scene with "
+                         f"{settings['clip_length']} samples (--clip-length)")
+    settings["split"] = split
+    return clips
+
+
+def nuscenes_clip_order(count: int, seed: int, start: int, stop: int, rank: int = 0, world_size: int = 1) -> list[int]:
+    """The clip index read at every step in [start, stop) by `rank`: step * world_size + rank walks
+    epochs of `count` clips, each epoch a permutation drawn from (seed, epoch) (resume-exact)."""
+    order, perms = [], {}
+    for step in range(start, stop):
+        epoch, position = divmod(step * world_size + rank, count)
+        if epoch not in perms:
+            perms[epoch] = torch.randperm(count, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
+        order.append(int(perms[epoch][position]))
+    return order
+
+
+def _nuscenes_batches(clips, order: list[int], workers: int, device: torch.device):
+    """The frames of clips[order[i]] in order, loaded by a DataLoader with `workers` processes."""
+    from .data.nuscenes import collate_clips
+
+    loader = torch.utils.data.DataLoader(clips, batch_size=1, sampler=order, num_workers=workers,
+                                         collate_fn=collate_clips, pin_memory=device.type == "cuda")
+    for clip in loader:
+        yield clip.frames
 
 
 def _mkdir(path: Path) -> bool:

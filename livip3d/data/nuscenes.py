@@ -67,7 +67,8 @@ from .scenes import CLASS_NAMES, Clip, Frame
 from .synthetic import DEFAULT_POINT_CLOUD_RANGE
 
 __all__ = ["NuScenesClips", "NuScenesClip", "collate_clips", "DETECTION_NAME_OF_CLASS", "OFFICIAL_SPLITS",
-           "submission", "write_submission", "detection_eval", "check_dataroot"]
+           "submission", "write_submission", "detection_eval", "check_dataroot", "default_split", "devkit_split",
+           "SUBMISSION_META"]
 
 #: nuScenes detection class of each livip3d class (the names coincide).
 DETECTION_NAME_OF_CLASS = {name: name for name in CLASS_NAMES}
@@ -113,6 +114,34 @@ def check_dataroot(dataroot: str | os.PathLike, version: str) -> Path:
         raise FileNotFoundError(f"nuScenes version folder {str(folder)!r} is missing or has no sample.json "
                                 f"(versions found in {str(root)!r}: {', '.join(found) or 'none'})")
     return folder
+
+
+def default_split(dataroot: str | os.PathLike, version: str, train: bool) -> str | None:
+    """The split a CLI reads when none is given: mini_train / mini_val for ``v1.0-mini``, train / val
+    for ``v1.0-trainval``; for another version the one split of ``<version>/splits.json`` whose name
+    ends in ``train`` / ``val`` (the fixture's livip3d_train / livip3d_val), else None (every scene)."""
+    kind = version.rsplit("-", 1)[-1]
+    if kind == "mini":
+        return "mini_train" if train else "mini_val"
+    if kind == "trainval":
+        return "train" if train else "val"
+    custom = Path(dataroot) / version / "splits.json"
+    if custom.is_file():
+        names = [n for n in json.loads(custom.read_text()) if n.endswith("train" if train else "val")]
+        if len(names) == 1:
+            return names[0]
+    return None
+
+
+def devkit_split(dataroot: str | os.PathLike, version: str, split: str | None) -> bool:
+    """Whether the devkit's evaluation can select `split` (a predefined split, or one of
+    ``<version>/splits.json``); False for None (every scene of the version)."""
+    if split is None:
+        return False
+    if split in OFFICIAL_SPLITS:
+        return True
+    custom = Path(dataroot) / version / "splits.json"
+    return custom.is_file() and split in json.loads(custom.read_text())
 
 
 def _quat_matrix(rotation: Sequence[float]) -> np.ndarray:
