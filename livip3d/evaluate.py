@@ -19,6 +19,17 @@ Examples::
 
 ``--split train`` reads the first scenes of the checkpoint's training sequence instead (how well
 the model fits what it was trained on; with ``--train-scenes N`` those are the N scenes it cycled).
+
+nuScenes (``--dataset nuscenes``, read with the nuscenes-devkit)::
+
+    python -m livip3d.evaluate --dataset nuscenes --dataroot /data/nuscenes --version v1.0-mini \
+        --checkpoint runs/mini/last.pt --json runs/mini/eval.json
+
+evaluates every sample of the split (``--split``, default mini_val for v1.0-mini, val for
+v1.0-trainval) in consecutive 3-frame clips (a shorter last clip where a scene's length is not a
+multiple of 3), and prints two tables: the end-to-end table above, and the devkit's own
+``DetectionEval`` (mAP, NDS, TP errors) of the tracks exported as the official detection-submission
+JSON (``--submission PATH`` keeps the file), over livip3d's classes and over the devkit's 10.
 """
 from __future__ import annotations
 
@@ -67,11 +78,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="model_set", action="append", default=None, metavar="FIELD=VALUE",
                    help="override a ModelConfig field (as in livip3d.train): any with --untrained; with --checkpoint "
                         f"only the inference-time tracking fields {INFERENCE_FIELDS} (e.g. --set birth_score=0.4)")
-    p.add_argument("--scenes", type=int, default=20, help="number of held-out scenes (one 3-frame clip each)")
+    p.add_argument("--scenes", type=int, default=None,
+                   help="number of held-out scenes (one 3-frame clip each; default 20); nuscenes: only the first N scenes "
+                        "of the split (default all; the devkit table then needs all and is skipped)")
     p.add_argument("--first-scene", type=int, default=0, help="index of the first held-out scene")
-    p.add_argument("--split", choices=("heldout", "train"), default="heldout",
-                   help="heldout: the evaluation scenes (never trained on); train: the first --scenes scenes of the "
-                        "checkpoint's training sequence (its run seed), to check how well the model fits what it saw")
+    p.add_argument("--split", default=None,
+                   help="synthetic: heldout (default; the evaluation scenes, never trained on) or train (the first "
+                        "--scenes scenes of the checkpoint's training sequence, to check how well the model fits what "
+                        "it saw); nuscenes: a devkit split (val, mini_val, ... or one of <version>/splits.json), "
+                        "default mini_val for v1.0-mini, val for v1.0-trainval")
+    p.add_argument("--dataset", choices=("synthetic", "nuscenes"), default="synthetic",
+                   help="evaluation data: held-out synthetic scenes, or nuScenes read with the nuscenes-devkit")
+    p.add_argument("--dataroot", default=None, help="with --dataset nuscenes: the nuScenes folder (samples/, sweeps/, v1.0-*/)")
+    p.add_argument("--version", default="v1.0-mini", help="with --dataset nuscenes: the table version")
+    p.add_argument("--workers", type=int, default=2, help="with --dataset nuscenes: DataLoader worker processes (0: inline)")
+    p.add_argument("--submission", metavar="PATH", default=None,
+                   help="with --dataset nuscenes: also keep the nuScenes detection-submission JSON the devkit scored here")
     p.add_argument("--backend", choices=("fused", "reference"), default=None,
                    help="ops backend (default: the checkpoint's, or fused)")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default cuda when available, else cpu)")
@@ -130,7 +152,7 @@ def _fmt(value, width: int = 10) -> str:
     return f"{value:{width}.3f}"
 
 
-def format_table(metrics: dict, title: str = "this model", paper: bool = True) -> str:
+def format_table(metrics: dict, title: str = "this model", paper: bool = True, data: str = "synthetic scenes") -> str:
     """The metrics in the paper's table layout (rows minADE ... mAP; the paper's Li-ViP3D++ column
     beside), then one line per class with counts and the same metrics."""
     head = f"{'Metric':<16}{title:>22}" + (f"{'paper Li-ViP3D++':>20}" if paper else "")
@@ -141,7 +163,7 @@ def format_table(metrics: dict, title: str = "this model", paper: bool = True) -
             line += _fmt(PAPER_RESULTS[key], 20)
         lines.append(line)
     if paper:
-        lines.append("(paper: nuScenes val, full model with HD map; these: synthetic scenes)")
+        lines.append(f"(paper: nuScenes val, full model with HD map; these: {data})")
     cols = [label.replace(" (m)", "") for _, label, _ in TABLE_ROWS]
     header = f"{'class':<12}{'GT':>6}{'pred':>6}" + "".join(f"{c:>11}" for c in cols)
     lines += ["", "per class:", header, "-" * len(header)]
@@ -175,8 +197,17 @@ def evaluate(argv: Sequence[str] | None = None, stream=None) -> dict:
 
     args = build_parser().parse_args(argv)
     stream = stream or sys.stdout
-    if args.scenes < 1 or args.first_scene < 0:
+    if (args.scenes is not None and args.scenes < 1) or args.first_scene < 0:
         raise ValueError("--scenes must be >= 1 and --first-scene >= 0")
+    if args.dataset == "synthetic":
+        if args.split not in (None, "heldout", "train"):
+            raise ValueError(f"--split for synthetic scenes is heldout or train, got {args.split!r}")
+        if args.dataroot or args.submission:
+            raise ValueError("--dataroot and --submission are for --dataset nuscenes")
+    elif not args.dataroot:
+        raise ValueError("--dataset nuscenes needs --dataroot (the nuScenes folder)")
+    if args.workers < 0:
+        raise ValueError("--workers must be >= 0")
     if args.threads:
         torch.set_num_threads(args.threads)
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
@@ -200,13 +231,18 @@ def evaluate(argv: Sequence[str] | None = None, stream=None) -> dict:
         scenes, name, step, title = scene_config(args.config), args.config, 0, "untrained"
         run_seed = 0
     scenes = dataclasses.replace(scenes, **parse_overrides(args.scene_set))
-    indices = list(range(args.first_scene, args.first_scene + args.scenes))
+    dropped = sorted(set(args.drop or ()))
+    modalities = tuple(m for m in ("camera", "lidar") if m not in dropped)
+    if args.dataset == "nuscenes":
+        return _evaluate_nuscenes(args, model, scenes, modalities, device, stream,
+                                  dict(checkpoint=args.checkpoint, step=step, config=name, backend=model.backend,
+                                       dropped_sensors=dropped), title)
+    args.split = args.split or "heldout"
+    indices = list(range(args.first_scene, args.first_scene + (args.scenes or 20)))
     if args.split == "train":
         seeds = [train_scene_seed(run_seed, i) for i in indices]
     else:
         seeds = [eval_scene_seed(i) for i in indices]
-    dropped = sorted(set(args.drop or ()))
-    modalities = tuple(m for m in ("camera", "lidar") if m not in dropped)
     run = run_scenes(model, scenes, seeds, device, tracks_only=not args.all_queries, modalities=modalities)
     metrics = end_to_end_metrics(run["predictions"], run["ground_truth"], score_threshold=args.score_threshold,
                                  num_modes=model.config.num_modes, num_steps=model.config.num_steps,
@@ -226,9 +262,152 @@ def evaluate(argv: Sequence[str] | None = None, stream=None) -> dict:
           f"FP {counts['fp']}; mean LiDAR gate weight {run['lidar_weight']:.3f} (paper ~0.46); "
           f"{1000 * run['seconds_per_frame']:.1f} ms/frame on {device}", file=stream)
     if args.json:
-        with open(args.json, "w") as handle:
-            json.dump(to_json(metrics), handle, indent=2)
+        _write_json(args.json, metrics)
     return metrics
+
+
+def _write_json(path: str, value: dict) -> None:
+    """`value` as JSON at `path`, through a temporary file: an existing `path` is replaced only
+    once the whole file is written."""
+    import os
+
+    temporary = f"{path}.partial"
+    try:
+        with open(temporary, "w") as handle:
+            json.dump(to_json(value), handle, indent=2)
+        os.replace(temporary, path)
+    finally:
+        if os.path.exists(temporary):
+            os.remove(temporary)
+
+
+#: (key of the devkit's tp_errors, label) of the nuScenes detection table.
+DEVKIT_ROWS = (("trans_err", "mATE (m)"), ("scale_err", "mASE"), ("orient_err", "mAOE (rad)"),
+               ("vel_err", "mAVE (m/s)"), ("attr_err", "mAAE"))
+
+
+def format_devkit_table(result: dict) -> str:
+    """The devkit's detection metrics: mAP, NDS and the mean TP errors over livip3d's classes (those
+    with ground truth in the split) and over the devkit's 10 classes (the official figures)."""
+    ours, official = result["livip3d"], result["official"]
+    head = f"{'Metric':<16}{'livip3d classes':>22}{'official 10 classes':>22}"
+    lines = [head, "-" * len(head), f"{'mAP':<16}{_fmt(ours['mAP'], 22)}{_fmt(official['mean_ap'], 22)}",
+             f"{'NDS':<16}{_fmt(ours['NDS'], 22)}{_fmt(official['nd_score'], 22)}"]
+    for key, label in DEVKIT_ROWS:
+        lines.append(f"{label:<16}{_fmt(ours['tp_errors'].get(key), 22)}{_fmt(official['tp_errors'].get(key), 22)}")
+    lines.append(f"(livip3d classes with ground truth: {', '.join(ours['classes']) or 'none'}; the official mean counts "
+                 "the classes livip3d does not predict (barrier, traffic_cone, construction_vehicle) as AP 0)")
+    return "\n".join(lines)
+
+
+@torch.no_grad()
+def _evaluate_nuscenes(args, model: LiViP3D, scenes: SceneConfig, modalities, device, stream, info: dict,
+                       title: str) -> dict:
+    """``--dataset nuscenes``: every sample of the split, both tables (see the module docstring)."""
+    import os
+    import tempfile
+
+    from tqdm import tqdm
+
+    from .data.nuscenes import (NuScenesClips, collate_clips, default_split, detection_eval, devkit_split,
+                                write_submission)
+
+    split = args.split or default_split(args.dataroot, args.version, train=False)
+    clips = NuScenesClips(args.dataroot, args.version, split=split, clip_length=3, num_sweeps=scenes.num_sweeps,
+                          image_size=scenes.image_size, point_cloud_range=scenes.point_cloud_range, stride=3,
+                          partial_last=True)
+    subset = args.scenes is not None or args.first_scene > 0
+    if subset:
+        chosen = set(range(args.first_scene, args.first_scene + (args.scenes or len(clips.scene_names))))
+        clips.items = [item for item in clips.items if item[0] in chosen]
+    if not clips.items:
+        raise ValueError(f"no nuScenes sample to evaluate in split {split!r} of {args.version!r}")
+    model.eval()
+    loader = torch.utils.data.DataLoader(clips, batch_size=1, shuffle=False, num_workers=args.workers,
+                                         collate_fn=collate_clips)
+    predictions, truths, outputs, samples, seconds = [], [], [], [], 0.0
+    for clip in tqdm(loader, total=len(clips.items), desc="nuScenes clips", unit="clip", file=sys.stderr,
+                     dynamic_ncols=True):
+        frames = [f.to(device) for f in clip.frames]
+        began = time.perf_counter()
+        result = model(frames, use_ground_truth=False, modalities=modalities)
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize(device)
+        seconds += time.perf_counter() - began
+        for out, frame, token in zip(result, frames, clip.sample_tokens):
+            keep = out["track_ids"] >= 0 if not args.all_queries else torch.ones_like(out["scores"], dtype=torch.bool)
+            predictions.append(detections(out, tracks_only=not args.all_queries))
+            truths.append(ground_truth(frame))
+            outputs.append(out)
+            samples.append(dict(sample_token=token, ego_pose=frame.ego_pose, boxes=out["boxes"][keep],
+                                scores=out["scores"][keep], labels=out["labels"][keep]))
+    metrics = end_to_end_metrics(predictions, truths, score_threshold=args.score_threshold,
+                                 num_modes=model.config.num_modes, num_steps=model.config.num_steps,
+                                 class_names=CLASS_NAMES)
+    scene_names = sorted({clips.scene_names[item[0]] for item in clips.items})
+    metrics.update(lidar_weight=mean_lidar_weight(outputs, not args.all_queries),
+                   seconds_per_frame=seconds / max(len(samples), 1), num_frames=len(samples), dataset="nuscenes",
+                   dataroot=str(args.dataroot), version=args.version, split=split, scenes=scene_names, **info)
+
+    devkit, skipped = None, None
+    if subset:
+        skipped = "--scenes / --first-scene chose a part of the split, and the devkit scores every sample of a split"
+    elif not devkit_split(args.dataroot, args.version, split):
+        skipped = (f"the devkit's DetectionEval needs a split of {args.version!r} (--split NAME: a devkit split or one of "
+                   f"{args.version}/splits.json); every scene was read instead")
+    target = args.submission
+    with tempfile.TemporaryDirectory() as scratch:
+        partial = os.path.join(scratch, "submission.json")
+        if skipped is None or target:
+            write_submission(partial, samples)
+        if skipped is None:
+            devkit = detection_eval(args.dataroot, args.version, partial, split)
+            metrics["nuscenes_detection"] = devkit
+        else:
+            metrics["nuscenes_detection_skipped"] = skipped
+
+        where = f"split {split}" if split else "every scene"
+        print(f"{args.checkpoint or 'untrained model'}: {info['config']} config, {model.backend} backend, nuScenes "
+              f"{args.version} {where}: {len(scene_names)} scenes, {len(samples)} samples"
+              + (f", WITHOUT {' and '.join(info['dropped_sensors'])}" if info["dropped_sensors"] else ""), file=stream)
+        print(format_table(metrics, title, data=f"nuScenes {args.version} {where}"), file=stream)
+        counts = metrics["counts"]
+        print(f"\nground truths {counts['num_gt']}, predictions {counts['num_pred']}, TP {counts['tp']}, "
+              f"FP {counts['fp']}; mean LiDAR gate weight {metrics['lidar_weight']:.3f} (paper ~0.46); "
+              f"{1000 * metrics['seconds_per_frame']:.1f} ms/frame on {device}", file=stream)
+        if counts["num_gt"] == 0:
+            print("The end-to-end table is empty: no ground-truth agent of livip3d's classes lies within 50 m in "
+                  "the evaluated samples.", file=stream)
+        elif counts["num_gt_final"] == 0:
+            print("minFDE, MR and EPA are empty: no ground-truth agent is annotated 12 samples (6 s) later in its "
+                  "scene (scenes shorter than 13 samples have none).", file=stream)
+        print(f"\nnuScenes detection, the devkit's DetectionEval (detection_cvpr_2019), {where}:", file=stream)
+        if devkit is None:
+            print(f"Not computed: {skipped}.", file=stream)
+        else:
+            print(format_devkit_table(devkit), file=stream)
+            if not devkit["livip3d"]["classes"]:
+                print("The livip3d column is empty: no ground-truth box of livip3d's classes passes the devkit's "
+                      "filters (class range 40-50 m, at least one LiDAR or radar point).", file=stream)
+        if target:
+            _copy_into_place(partial, target)
+        if args.json:
+            _write_json(args.json, metrics)
+    return metrics
+
+
+def _copy_into_place(source: str, target: str) -> None:
+    """Copies `source` to `target` through a temporary file beside `target` (atomic replace)."""
+    import os
+    import shutil
+
+    temporary = f"{target}.partial"
+    try:
+        shutil.copyfile(source, temporary)
+        os.replace(temporary, target)
+    finally:
+        if os.path.exists(temporary):
+            os.remove(temporary)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
