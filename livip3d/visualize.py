@@ -17,6 +17,12 @@ Examples::
 
     python -m livip3d.visualize --checkpoint runs/tiny/last.pt --out scene.png --seed 3
     python -m livip3d.visualize --untrained --config tiny --out untrained.png
+    python -m livip3d.visualize --dataset nuscenes --dataroot /data/nuscenes --version v1.0-mini \
+        --checkpoint runs/mini/last.pt --out frame.png
+
+With ``--dataset nuscenes`` the clip is the first 3 samples of scene ``--seed`` (an index into the
+split's scenes; ``--split``, default mini_val / val) or of ``--scene NAME``, read with the devkit
+(`livip3d.data.nuscenes.NuScenesClips`, images at the model's scene-config size).
 """
 from __future__ import annotations
 
@@ -62,6 +68,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=float, default=0.0, help="with --all-queries: the least score drawn")
     p.add_argument("--backend", choices=("fused", "reference"), default=None, help="ops backend (default: the checkpoint's)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--dataset", choices=("synthetic", "nuscenes"), default="synthetic",
+                   help="draw a held-out synthetic scene, or a nuScenes scene read with the nuscenes-devkit")
+    p.add_argument("--dataroot", default=None, help="with --dataset nuscenes: the nuScenes folder (samples/, sweeps/, v1.0-*/)")
+    p.add_argument("--version", default="v1.0-mini", help="with --dataset nuscenes: the table version")
+    p.add_argument("--split", default=None,
+                   help="with --dataset nuscenes: the devkit split whose scenes --seed indexes (default mini_val for "
+                        "v1.0-mini, val for v1.0-trainval, else every scene)")
+    p.add_argument("--scene", default=None, help="with --dataset nuscenes: a scene name (e.g. scene-0103) instead of --seed")
     return p
 
 
@@ -126,8 +140,15 @@ def visualize(argv: Sequence[str] | None = None) -> dict:
         torch.manual_seed(0)
         model = build_model(args.config, backend=args.backend or "fused").to(args.device).eval()
         scenes = scene_config(args.config)
-    seed = eval_scene_seed(args.seed)
-    frames = [f.to(args.device) for f in clip(make_scene(scenes, seed=seed), 0, min(3, scenes.num_frames)).frames]
+    if args.dataset == "nuscenes":
+        frames, seed, where = _nuscenes_frames(args, scenes)
+    else:
+        if args.dataroot or args.split or args.scene:
+            raise ValueError("--dataroot, --split and --scene are for --dataset nuscenes")
+        seed = eval_scene_seed(args.seed)
+        frames = clip(make_scene(scenes, seed=seed), 0, min(3, scenes.num_frames)).frames
+        where = f"held-out scene {args.seed} (seed {seed})"
+    frames = [f.to(args.device) for f in frames]
     with torch.no_grad():
         outputs = model(frames, use_ground_truth=False)
     index = args.frame if args.frame >= 0 else len(frames) + args.frame
@@ -140,10 +161,34 @@ def visualize(argv: Sequence[str] | None = None) -> dict:
     write_png(args.out, image)
     result = dict(path=args.out, image=image, num_truth=int(frames[index].boxes.shape[0]),
                   num_detections=int(keep.sum()), scene_seed=seed, frame=index)
-    print(f"wrote {args.out}: held-out scene {args.seed} (seed {seed}) frame {index}, "
+    print(f"wrote {args.out}: {where} frame {index}, "
           f"{result['num_truth']} ground-truth agents (green), {result['num_detections']} detections "
           f"(blue = camera .. orange = LiDAR gate), most likely trajectory in yellow")
     return result
+
+
+def _nuscenes_frames(args, scenes: SceneConfig):
+    """The first 3 samples of the chosen nuScenes scene: (frames, scene name, description)."""
+    from .data.nuscenes import NuScenesClips, default_split
+
+    if not args.dataroot:
+        raise ValueError("--dataset nuscenes needs --dataroot (the nuScenes folder)")
+    split = args.split or default_split(args.dataroot, args.version, train=False)
+    clips = NuScenesClips(args.dataroot, args.version, split=split, clip_length=3, num_sweeps=scenes.num_sweeps,
+                          image_size=scenes.image_size, point_cloud_range=scenes.point_cloud_range, stride=3,
+                          partial_last=True)
+    if args.scene is not None:
+        if args.scene not in clips.scene_names:
+            raise ValueError(f"scene {args.scene!r} is not in split {split!r} of {args.version!r} "
+                             f"(its scenes: {', '.join(clips.scene_names[:10])}{' ...' if len(clips.scene_names) > 10 else ''})")
+        index = clips.scene_names.index(args.scene)
+    else:
+        if not 0 <= args.seed < len(clips.scene_names):
+            raise ValueError(f"--seed must index the {len(clips.scene_names)} scenes of split {split!r}, got {args.seed}")
+        index = args.seed
+    first = next(i for i, item in enumerate(clips.items) if item[0] == index)
+    item = clips[first]
+    return item.frames, item.scene_name, f"nuScenes {args.version} {item.scene_name} (samples {item.sample_tokens[0][:8]}...)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
