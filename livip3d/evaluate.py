@@ -355,6 +355,9 @@ def _evaluate_nuscenes(args, model: LiViP3D, scenes: SceneConfig, modalities, de
     elif not devkit_split(args.dataroot, args.version, split):
         skipped = (f"the devkit's DetectionEval needs a split of {args.version!r} (--split NAME: a devkit split or one of "
                    f"{args.version}/splits.json); every scene was read instead")
+    if skipped is None and not any(len(sample["boxes"]) for sample in samples):
+        skipped = ("the model gave no detection in any sample, and the devkit's DetectionEval cannot score an empty "
+                   "submission (its mAP and NDS would be 0)")
     target = args.submission
     with tempfile.TemporaryDirectory() as scratch:
         partial = os.path.join(scratch, "submission.json")

@@ -542,7 +542,8 @@ def detection_eval(dataroot: str | os.PathLike, version: str, result_path: str |
 
     Args:
         dataroot, version: the nuScenes dataset (or pass an open ``NuScenes`` as `nusc`).
-        result_path: the submission JSON (`write_submission`); it must list every sample of `eval_set`.
+        result_path: the submission JSON (`write_submission`); it must list every sample of `eval_set`
+            and hold at least one box (the devkit raises on an empty one; a ValueError here).
         eval_set: a devkit split (val, mini_val, ...) or a custom split of ``<version>/splits.json``.
         output_dir: where the devkit may write (its plots folder); default a temporary folder.
         class_names: the classes the model predicts: the ``livip3d`` figures average over those of
@@ -569,6 +570,10 @@ def detection_eval(dataroot: str | os.PathLike, version: str, result_path: str |
         from nuscenes.nuscenes import NuScenes
 
         nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    with open(result_path) as handle:
+        if not any(json.load(handle).get("results", {}).values()):
+            raise ValueError(f"the submission {str(result_path)!r} holds no box: the devkit's DetectionEval cannot "
+                             "score it (mAP and NDS would be 0)")
     cfg = config_factory("detection_cvpr_2019")
     quiet = io.StringIO()  # the devkit's progress bars and prints
     with tempfile.TemporaryDirectory() as scratch, contextlib.redirect_stdout(quiet), contextlib.redirect_stderr(quiet):
