@@ -145,9 +145,12 @@ def devkit_split(dataroot: str | os.PathLike, version: str, split: str | None) -
 
 
 def _quat_matrix(rotation: Sequence[float]) -> np.ndarray:
-    from pyquaternion import Quaternion
-
-    return Quaternion(rotation).rotation_matrix
+    """3x3 rotation of a unit quaternion (w, x, y, z) as the devkit stores it (normalized first,
+    as pyquaternion does)."""
+    w, x, y, z = np.asarray(rotation, dtype=np.float64) / np.linalg.norm(rotation)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _transform(record: dict) -> np.ndarray:
@@ -218,6 +221,7 @@ class NuScenesClips(torch.utils.data.Dataset):
         scenes = self._select_scenes(nusc, split)
         self.scene_names = [s["name"] for s in scenes]
         self.scenes = [self._read_scene(nusc, s) for s in scenes]  # per scene: list of sample dicts
+        self.__dict__.pop("_calib_cache", None)
         self.items: list[tuple[int, int, int]] = []
         for index, samples in enumerate(self.scenes):
             count = len(samples)
@@ -304,11 +308,13 @@ class NuScenesClips(torch.utils.data.Dataset):
                                 sweeps=sweeps, cameras=cameras, anns=anns))
         return samples
 
-    @staticmethod
-    def _sensor2global(nusc, sd: dict) -> np.ndarray:
-        calib = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        pose = nusc.get("ego_pose", sd["ego_pose_token"])
-        return _transform(pose) @ _transform(calib)
+    def _sensor2global(self, nusc, sd: dict) -> np.ndarray:
+        """(4, 4) sensor -> global of a sample_data record: ego2global (its timestamp) @ sensor2ego."""
+        cache = self.__dict__.setdefault("_calib_cache", {})
+        token = sd["calibrated_sensor_token"]
+        if token not in cache:
+            cache[token] = _transform(nusc.get("calibrated_sensor", token))
+        return _transform(nusc.get("ego_pose", sd["ego_pose_token"])) @ cache[token]
 
     # ------------------------------------------------------------------------------- items
     def __len__(self) -> int:
@@ -384,8 +390,9 @@ class NuScenesClips(torch.utils.data.Dataset):
             lidar2cam[i] = cam["lidar2cam"]
             if pixels is None:
                 continue
-            images[i] = torch.from_numpy(pixels).permute(2, 0, 1).float().div_(255.0)
+            images[i].copy_(torch.from_numpy(pixels).permute(2, 0, 1))  # uint8 HWC -> float CHW in one pass
             valid[i] = True
+        images.div_(255.0)
         return images, intrinsics, lidar2cam, valid, size
 
     @staticmethod
@@ -401,7 +408,7 @@ class NuScenesClips(torch.utils.data.Dataset):
                 # JPEG DCT scaling by 1/2, 1/4, 1/8 (corner-aligned) before the exact resize: faster decoding
                 image.draft("RGB", (width, height))
                 image = image.convert("RGB").resize((width, height), Image.BILINEAR)
-            else:
+            elif image.mode != "RGB":
                 image = image.convert("RGB")
             return np.array(image)
 
