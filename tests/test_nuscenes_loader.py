@@ -202,3 +202,23 @@ def test_missing_sweep_and_image(small):
     os.remove(os.path.join(small.dataroot, sweep["filename"]))
     with pytest.raises(FileNotFoundError, match=os.path.basename(sweep["filename"])):
         clips[0]
+
+
+def test_lidar2img_goes_through_the_global_frame_at_the_camera_time(tmp_path):
+    """Cameras firing 2 sweeps (0.1 s) before the LiDAR: lidar2cam = cam <- ego(t_cam) <- global <-
+    ego(t_lidar) <- LiDAR, i.e. the rig's extrinsics composed with the ego motion in between."""
+    from livip3d.data.nuscenes_fixture import _lidar2global
+
+    config = tiny_config(num_frames=2, azimuth_steps=40, num_sweeps=2)
+    info = nuscenes_fixture.write(tmp_path, scenes=1, config=config, seed=1, camera_lag_steps=2)  # a moving ego
+    clips = NuScenesClips(tmp_path, info.version, clip_length=2, num_sweeps=1)
+    scene = info.scenes[0]
+    _, rig, _ = camera_rig(config.image_size)
+    moved = 0.0
+    for k, frame in enumerate(clips[0].frames):
+        step = int(scene.key_steps[k])
+        motion = np.linalg.inv(_lidar2global(scene.ego_states[step - 2])) @ _lidar2global(scene.ego_states[step])
+        moved = max(moved, float(np.abs(motion[:2, 3]).max()))
+        for cam in range(len(CAMERA_NAMES)):
+            np.testing.assert_allclose(frame.lidar2cam[cam].double().numpy(), rig[cam] @ motion, atol=1e-5)
+    assert moved > 0.05  # the ego moved between the two instants: the test sees the difference

@@ -160,7 +160,8 @@ def _barriers(scene: Scene) -> np.ndarray:
 def write(dataroot: str | os.PathLike, version: str = "v1.0-livip3d", scenes: int = 2,
           config: SceneConfig | None = None, seed: int = 0, *, jpeg_quality: int = 95,
           lidar2ego_yaw_deg: float = LIDAR2EGO_YAW_DEG,
-          lidar2ego_translation: tuple[float, float, float] = LIDAR2EGO_TRANSLATION) -> FixtureInfo:
+          lidar2ego_translation: tuple[float, float, float] = LIDAR2EGO_TRANSLATION,
+          camera_lag_steps: int = 0) -> FixtureInfo:
     """Write `scenes` synthetic scenes (seeds ``seed, seed + 1, ...``) as a nuScenes dataset.
 
     Args:
@@ -172,6 +173,10 @@ def write(dataroot: str | os.PathLike, version: str = "v1.0-livip3d", scenes: in
         seed: seed of the first scene.
         jpeg_quality: Pillow JPEG quality of the camera images.
         lidar2ego_yaw_deg, lidar2ego_translation: LIDAR_TOP's mounting in the ego frame (deg, m).
+        camera_lag_steps: for tests of the camera timestamps only: the camera sample_data get the
+            timestamp and ego pose of this many simulation steps before the key LiDAR sweep (as
+            nuScenes' cameras fire at other instants than the LiDAR), while the images stay those
+            rendered at the key instant (so they no longer match that pose).
 
     Returns:
         A `FixtureInfo` (the generated scenes and their tokens).
@@ -179,6 +184,9 @@ def write(dataroot: str | os.PathLike, version: str = "v1.0-livip3d", scenes: in
     if scenes < 1:
         raise ValueError(f"scenes must be >= 1, got {scenes}")
     config = tiny_config(num_frames=6) if config is None else config
+    first_key = max(config.num_past * config.steps_per_frame, config.num_sweeps - 1)
+    if not 0 <= camera_lag_steps <= first_key:
+        raise ValueError(f"camera_lag_steps must be in [0, {first_key}], got {camera_lag_steps}")
     root = Path(dataroot)
     table_dir = root / version
     for sub in [table_dir, root / "maps", root / "samples" / "LIDAR_TOP", root / "sweeps" / "LIDAR_TOP",
@@ -278,11 +286,12 @@ def write(dataroot: str | os.PathLike, version: str = "v1.0-livip3d", scenes: in
         for cam, channel in enumerate(CAMERA_NAMES):
             tokens = [_token("sample_data", version, index, channel, k) for k in range(len(key_steps))]
             for k, (key_step, frame) in enumerate(zip(key_steps, scene.frames)):
-                timestamp = stamp(key_step)
+                camera_step = key_step - camera_lag_steps
+                timestamp = stamp(camera_step)
                 filename = f"samples/{channel}/livip3d-{index:04d}__{channel}__{timestamp}.jpg"
                 _save_jpeg(root / filename, frame.images[cam].numpy(), jpeg_quality)
                 pose_token = _token("ego_pose", version, index, channel, timestamp)
-                ego2global = _lidar2global(scene.ego_states[key_step]) @ ego2lidar
+                ego2global = _lidar2global(scene.ego_states[camera_step]) @ ego2lidar
                 tables["ego_pose"].append(_pose_record(pose_token, timestamp, ego2global))
                 tables["sample_data"].append(dict(
                     token=tokens[k], sample_token=sample_tokens[k], ego_pose_token=pose_token,
