@@ -51,7 +51,7 @@ from .training.checkpoint import load_model
 from .training.seeds import eval_scene_seed, scene_config, train_scene_seed
 
 __all__ = ["PAPER_RESULTS", "TABLE_ROWS", "build_parser", "ground_truth", "run_scenes", "format_table", "evaluate",
-           "main", "to_json"]
+           "main", "to_json", "format_devkit_table"]
 
 #: (metric key, label in the table, unit) in the paper's row order (Table "performance comparison").
 TABLE_ROWS = (("minADE", "minADE_k (m)", "m"), ("minFDE", "minFDE_k (m)", "m"), ("MR", "MR", ""),
