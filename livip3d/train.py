@@ -25,7 +25,8 @@ worker processes.
 Checkpoints (rank 0 only): ``OUT/last.pt`` after every save and at the end, ``OUT/step_N.pt``
 every ``--save-every`` steps; with model, optimizer, step, configs, arguments and RNG state, so
 ``--resume`` continues exactly (bitwise on the CPU) where the run stopped. ``OUT/log.jsonl`` has
-one line of losses, learning rate, gradient norm and seconds per step.
+one line of losses, learning rate, gradient norm, seconds per step and the seconds the loop waited
+for the step's clip (``data_seconds``; the first step's includes starting the loader).
 
 Under ``torchrun`` (RANK / WORLD_SIZE set) the processes form a process group (NCCL on CUDA with
 ``NCCL_NVLS_ENABLE=0`` unless set, gloo on the CPU), the model is wrapped in
@@ -283,8 +284,10 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
             batches = _nuscenes_batches(clips, seeds, args.workers, info.device)
         else:
             batches = prefetched(source, seeds, args.prefetch, process=in_process)
+        ready = time.perf_counter()
         for step, seed, frames in zip(range(start, args.steps), seeds, batches):
             began = time.perf_counter()
+            waited = began - ready  # the loop waited this long for the clip (data_seconds in the log)
             frames = [f.to(info.device) for f in frames]
             model.set_training_step(step)
             lr = learning_rate(step, settings["lr"], settings["schedule_steps"], settings["warmup_steps"])
@@ -306,7 +309,8 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
                 torch.cuda.synchronize(info.device)
             seconds = time.perf_counter() - began
             values = {k: float(distributed.all_mean(v.detach(), info)) for k, v in losses.items()}
-            record = dict(step=step + 1, seed=seed, lr=lr, grad_norm=grad_norm, seconds=seconds, **values)
+            record = dict(step=step + 1, seed=seed, lr=lr, grad_norm=grad_norm, seconds=seconds, data_seconds=waited,
+                          **values)
             result.history.append(record)
             result.step_times.append(seconds)
             result.step = step + 1
@@ -316,6 +320,7 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
             bar.update(step + 1, loss=values["total"], lr=lr)
             if args.save_every and (step + 1) % args.save_every == 0:
                 save(step + 1)
+            ready = time.perf_counter()
         bar.close()
         if args.steps > start and not (args.save_every and args.steps % args.save_every == 0):
             save(args.steps)
