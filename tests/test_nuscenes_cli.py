@@ -32,7 +32,7 @@ def test_train_reads_the_training_split(run):
     info, _, out, result = run
     assert result.step == 2 and (out / "last.pt").is_file()
     records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-    assert len(records) == 2 and all(r["total"] > 0 for r in records)
+    assert len(records) == 2 and all(r["total"] > 0 and r["data_seconds"] >= 0 for r in records)
     saved = train_cli.read_checkpoint(str(out / "last.pt"))["args"]
     assert saved["dataset"] == "nuscenes" and saved["split"] == "livip3d_train"
     assert train_cli.nuscenes_clip_order(3, 0, 0, 6) == train_cli.nuscenes_clip_order(3, 0, 0, 3) + \
