@@ -353,7 +353,9 @@ class NuScenesClips(torch.utils.data.Dataset):
         clouds = []
         for path, to_key, dt in sample["sweeps"]:
             if not os.path.isfile(path):
-                raise FileNotFoundError(f"nuScenes LiDAR sweep file {path!r} is missing (sample {sample['token']})")
+                raise FileNotFoundError(f"nuScenes LiDAR sweep file {path!r} is missing (sample {sample['token']}; "
+                                        f"with the key frames only on disk, read 1 sweep: num_sweeps=1, or "
+                                        f"--scene-set num_sweeps=1 on the command line)")
             raw = np.fromfile(path, dtype=np.float32)
             if raw.size % 5:
                 raise ValueError(f"nuScenes LiDAR file {path!r} is not float32 x 5 per point ({raw.size} values)")
