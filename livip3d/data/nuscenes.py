@@ -407,9 +407,15 @@ class NuScenesClips(torch.utils.data.Dataset):
         height, width = size
         with Image.open(path) as image:
             if (image.height, image.width) != (height, width):
-                # JPEG DCT scaling by 1/2, 1/4, 1/8 (corner-aligned) before the exact resize: faster decoding
+                # JPEG DCT scaling by 1/2, 1/4 or 1/8 before the resize (faster decoding); the scaled
+                # image may end in a partial pixel (ceil), so the resize reads exactly the region of
+                # the original image (box), keeping the mapping of the corners (and so K's scaling) exact
+                full_width, full_height = image.width, image.height
                 image.draft("RGB", (width, height))
-                image = image.convert("RGB").resize((width, height), Image.BILINEAR)
+                scale = next((s for s in (1.0, 0.5, 0.25, 0.125) if math.ceil(full_width * s) == image.width
+                              and math.ceil(full_height * s) == image.height), None)
+                box = (0.0, 0.0, full_width * scale, full_height * scale) if scale else None
+                image = image.convert("RGB").resize((width, height), Image.BILINEAR, box=box)
             elif image.mode != "RGB":
                 image = image.convert("RGB")
             return np.array(image)
