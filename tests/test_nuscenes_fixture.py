@@ -92,3 +92,17 @@ def test_devkit_geometry_matches_the_generator(fixture):
 def test_bad_scene_count(tmp_path):
     with pytest.raises(ValueError, match="scenes must be >= 1"):
         nuscenes_fixture.write(tmp_path, scenes=0)
+
+
+def test_devkit_listing_and_renderers_run(fixture, tmp_path, capsys):
+    """The devkit's own listing and rendering code runs on the fixture (camera with boxes, LiDAR sweeps)."""
+    matplotlib = pytest.importorskip("matplotlib")
+    matplotlib.use("Agg")
+    info, nusc = fixture
+    nusc.list_scenes()
+    nusc.list_categories()
+    assert "scene-livip3d-0000" in capsys.readouterr().out
+    sample = nusc.get("sample", info.sample_tokens[0][1])
+    nusc.render_sample_data(sample["data"]["CAM_FRONT"], out_path=str(tmp_path / "cam.png"), verbose=False)
+    nusc.render_sample_data(sample["data"]["LIDAR_TOP"], nsweeps=3, out_path=str(tmp_path / "lidar.png"), verbose=False)
+    assert (tmp_path / "cam.png").stat().st_size > 0 and (tmp_path / "lidar.png").stat().st_size > 0
