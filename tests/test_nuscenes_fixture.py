@@ -105,4 +105,7 @@ def test_devkit_listing_and_renderers_run(fixture, tmp_path, capsys):
     sample = nusc.get("sample", info.sample_tokens[0][1])
     nusc.render_sample_data(sample["data"]["CAM_FRONT"], out_path=str(tmp_path / "cam.png"), verbose=False)
     nusc.render_sample_data(sample["data"]["LIDAR_TOP"], nsweeps=3, out_path=str(tmp_path / "lidar.png"), verbose=False)
+    import matplotlib.pyplot as plt
+
+    plt.close("all")
     assert (tmp_path / "cam.png").stat().st_size > 0 and (tmp_path / "lidar.png").stat().st_size > 0
