@@ -157,6 +157,10 @@ def test_clips_and_dataloader_workers(fixture):
     assert len(collate_clips([item, item])) == 2
     covering = NuScenesClips(info.dataroot, info.version, clip_length=3, num_sweeps=1, stride=3, partial_last=True)
     assert [(s, start, length) for s, start, length in covering.items] == [(0, 0, 3), (0, 3, 1), (1, 0, 3), (1, 3, 1)]
+    spaced = NuScenesClips(info.dataroot, info.version, clip_length=2, num_sweeps=1, stride=3, partial_last=True)
+    assert spaced.items == [(0, 0, 2), (0, 3, 1), (1, 0, 2), (1, 3, 1)]
+    assert NuScenesClips(info.dataroot, info.version, clip_length=2, num_sweeps=1, partial_last=True).items == \
+        [(s, k, 2) for s in range(2) for k in range(3)]  # stride 1 covers everything: no extra clip
     longer = NuScenesClips(info.dataroot, info.version, clip_length=5, num_sweeps=1, partial_last=True)
     assert longer.items == [(0, 0, 4), (1, 0, 4)]
     assert len(NuScenesClips(info.dataroot, info.version, clip_length=5, num_sweeps=1)) == 0

@@ -186,8 +186,9 @@ class NuScenesClips(torch.utils.data.Dataset):
         point_cloud_range: (x0, y0, z0, x1, y1, z1) m, LiDAR frame: boxes with centres outside
             are dropped, futures / pasts outside are invalid (the synthetic scenes' rule); None: keep all.
         stride: first frames of consecutive clips of a scene are this many samples apart.
-        partial_last: also a shorter last clip of a scene when ``stride`` leaves frames uncovered
-            (or the scene is shorter than ``clip_length``), so that every sample is in a clip.
+        partial_last: also a shorter last clip of a scene at the next stride when the clips leave
+            its last samples out (or the scene is shorter than ``clip_length``): with ``stride <=
+            clip_length`` every sample is then in a clip.
         num_future, num_past: ground-truth steps (2 Hz samples).
         min_lidar_points: drop boxes with fewer LiDAR points (nuScenes' num_lidar_pts).
         verbose: let the devkit print while loading its tables.
@@ -229,9 +230,9 @@ class NuScenesClips(torch.utils.data.Dataset):
             for start in starts:
                 self.items.append((index, start, self.clip_length))
             covered = starts[-1] + self.clip_length if starts else 0
-            if partial_last and covered < count:
-                start = starts[-1] + stride if starts else 0
-                self.items.append((index, start, count - start))
+            start = starts[-1] + stride if starts else 0
+            if partial_last and covered < count and start < count:
+                self.items.append((index, start, min(self.clip_length, count - start)))
 
     # ------------------------------------------------------------------------------ tables
     def _select_scenes(self, nusc, split: str | None) -> list[dict]:
