@@ -508,3 +508,107 @@ def test_cuda_wrong_device():
     with pytest.raises(ValueError, match="query is on cpu but value is on cuda"):
         ops.bev_deformable_attention(inputs[0].cuda(), *[t.cuda() for t in inputs[1:3]], inputs[3],
                                      *[t.cuda() for t in inputs[4:]], num_heads=2)
+
+
+# ------------------------------------------------------------------------------ non-finite inputs
+NONFINITE = {"nan": float("nan"), "inf": float("inf"), "-inf": float("-inf")}
+NONFINITE_SHAPES = {
+    # (B, Nq, E, Hh, H, W, P, hidden, T): hidden 5 and 24 leave padding units (CPU vectors, CUDA lanes)
+    "d4_hid5": (1, 3, 8, 2, 5, 6, 3, 5, 1.5),
+    "d32_hid24": (1, 4, 64, 2, 6, 7, 4, 24, 1.5),  # the CUDA fast path's shape class
+}
+
+
+class _NanGridSafeFunctional:
+    """torch.nn.functional for the reference, except that grid_sample first puts NaN grid entries at
+    -1, where border padding clamps them to the first pixel with a zero grid gradient: what
+    grid_sample's forward does with a NaN entry (its CPU backward crashes on one)."""
+
+    def __getattr__(self, name):
+        return getattr(torch.nn.functional, name)
+
+    @staticmethod
+    def grid_sample(x, grid, **kwargs):
+        return torch.nn.functional.grid_sample(x, torch.where(torch.isnan(grid), -1.0, grid), **kwargs)
+
+
+def nan_safe_reference(*args, **kwargs):
+    import livip3d.reference.bev_deformable as module
+    from unittest import mock
+
+    with mock.patch.object(module, "F", _NanGridSafeFunctional()):
+        return reference(*args, **kwargs)
+
+
+def assert_same_values(a, e, what, **tol):
+    """NaN where e is NaN, +-inf where e is +-inf, finite values close."""
+    a = a.detach().cpu()
+    for kind in (torch.isnan, torch.isposinf, torch.isneginf):
+        assert torch.equal(kind(a), kind(e)), f"{what}: {kind.__name__} differs\n{a}\n{e}"
+    finite = torch.isfinite(e)
+    torch.testing.assert_close(a[finite], e[finite], **tol, msg=lambda m: f"{what}: {m}")
+
+
+def nonfinite_inputs(shape, name, special, dtype, gen):
+    inputs = make_inputs(shape, "interior", 1.0, dtype=dtype, generator=gen)
+    i = NAMES.index(name)
+    t = inputs[i].clone()
+    flat = t.view(-1)
+    for k in (1, flat.numel() // 2 + 3):  # two entries (b2 has one)
+        flat[k % flat.numel()] = special
+    inputs[i] = t
+    return inputs
+
+
+def check_nonfinite(shape, name, special, dtype, device, gen):
+    inputs = nonfinite_inputs(shape, name, special, dtype, gen)
+    grads = [torch.randn(shape[0], shape[1], shape[2], generator=gen, dtype=torch.float64).to(dtype)
+             for _ in range(2)]
+    # The reference on the CPU (CUDA's grid_sample backward mishandles NaN grids too).
+    e_out, e_grads = forward_backward(nan_safe_reference, inputs, shape, 1.5, grads)
+    tol = dict(rtol=1e-10, atol=1e-11) if dtype == torch.float64 else dict(rtol=1e-4, atol=1e-4)
+    for layout, value in list(value_layouts(inputs[0].to(device)))[:2]:
+        out, got = forward_backward(ops.bev_deformable_attention, [value] + [t.to(device) for t in inputs[1:]],
+                                    shape, 1.5, [g.to(device) for g in grads])
+        for what, a, e in zip(("centre", "context"), out, e_out):
+            assert_same_values(a, e, f"{layout} {what}", **tol)
+        for what, a, e in zip(NAMES, got, e_grads):
+            scale = max(1.0, float(e[torch.isfinite(e)].abs().max())) if bool(torch.isfinite(e).any()) else 1.0
+            assert_same_values(a, e, f"{layout} grad {what}", rtol=tol["rtol"], atol=tol["atol"] * scale)
+    return e_out
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("special", list(NONFINITE))
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("shape", list(NONFINITE_SHAPES))
+def test_nonfinite_inputs_match_reference(shape, name, special, dtype, gen):
+    """NaN and +-inf in any input give the reference's outputs and gradients, NaN for NaN: the
+    ReLU of the attention MLP lets NaN through (and its gradient) as torch.relu does, so a NaN
+    sample, offset, query or weight makes the head's context NaN instead of a plausible number. A
+    NaN sampling location (NaN offsets or reference point) is sampled at the border, as grid_sample
+    samples it."""
+    e_out = check_nonfinite(NONFINITE_SHAPES[shape], name, NONFINITE[special], dtype, "cpu", gen)
+    if special == "nan" and name != "reference_xy":  # a NaN reference point only moves the centre sample
+        assert bool(torch.isnan(e_out[1]).any())
+
+
+def test_nan_does_not_become_a_number(gen):
+    """The case that was wrong: a NaN in w1 (or in a sample) used to be zeroed by the fused ReLU."""
+    shape = NONFINITE_SHAPES["d4_hid5"]
+    inputs = make_inputs(shape, "interior", 1.0, generator=gen)
+    inputs[4] = inputs[4].clone()
+    inputs[4][0, 0] = float("nan")
+    _, context = run(ops.bev_deformable_attention, inputs, shape, 1.5)
+    assert bool(torch.isnan(context).all())
+
+
+@requires_cuda
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("special", list(NONFINITE))
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("shape", list(NONFINITE_SHAPES))
+def test_cuda_nonfinite_inputs_match_reference(shape, name, special, dtype, gen):
+    """The same on the GPU, generic kernels and (float32, D = 32) the fast path, both layouts."""
+    check_nonfinite(NONFINITE_SHAPES[shape], name, NONFINITE[special], dtype, "cuda", gen)

@@ -257,3 +257,66 @@ def test_cuda_paper_shape(gen):
     cpu = ops.bev_sample(value, grid, 8)
     gpu = ops.bev_sample(value.cuda(), grid.cuda(), 8)
     torch.testing.assert_close(gpu.cpu(), cpu, rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------ non-finite inputs
+class _NanGridSafeFunctional:
+    """torch.nn.functional for the reference, except that grid_sample first puts NaN grid entries at
+    -1, where border padding clamps them to the first pixel with a zero grid gradient: what
+    grid_sample's forward does with a NaN entry (its CPU backward crashes on one)."""
+
+    def __getattr__(self, name):
+        return getattr(torch.nn.functional, name)
+
+    @staticmethod
+    def grid_sample(x, grid, **kwargs):
+        return torch.nn.functional.grid_sample(x, torch.where(torch.isnan(grid), -1.0, grid), **kwargs)
+
+
+def nan_safe_reference(value, grid, num_heads):
+    import livip3d.reference.bev_deformable as module
+    from unittest import mock
+
+    with mock.patch.object(module, "F", _NanGridSafeFunctional()):
+        return reference(value, grid, num_heads)
+
+
+def assert_same_values(a, e, what, **tol):
+    """NaN where e is NaN, +-inf where e is +-inf, finite values close."""
+    a = a.detach().cpu()
+    for kind in (torch.isnan, torch.isposinf, torch.isneginf):
+        assert torch.equal(kind(a), kind(e)), f"{what}: {kind.__name__} differs\n{a}\n{e}"
+    finite = torch.isfinite(e)
+    torch.testing.assert_close(a[finite], e[finite], **tol, msg=lambda m: f"{what}: {m}")
+
+
+@pytest.mark.parametrize("device", devices)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("special", ["nan", "inf", "-inf"])
+@pytest.mark.parametrize("name", ["value", "grid"])
+def test_nonfinite_inputs_match_reference(name, special, dtype, device, gen):
+    """NaN and +-inf in value or grid give the reference's output and gradients: non-finite values
+    propagate through the samples that read them (and through the grid gradient, which reads the
+    neighbours' values); a NaN grid entry samples the first pixel along its axis with a zero grid
+    gradient, +-inf the last / first pixel (border padding), as grid_sample does."""
+    shape = CASES["b2_h2_p3"]
+    value, grid = make(shape, dtype=dtype, gen=gen)
+    t = value if name == "value" else grid
+    flat = t.view(-1)
+    for k in (1, 7, flat.numel() // 2):
+        flat[k] = float(special)
+    batch, nq, channels, heads, _, _, points = shape
+    upstream = torch.randn(batch, nq, heads, points, channels // heads, generator=gen, dtype=torch.float64).to(dtype)
+    v, g = value.clone().requires_grad_(), grid.clone().requires_grad_()
+    e_out = nan_safe_reference(v, g, shape[3])
+    expected = torch.autograd.grad((e_out * upstream).sum(), (v, g))
+    tol = dict(rtol=1e-10, atol=1e-11) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5)
+    for layout, lay in list(layouts(value.to(device)))[:2]:
+        v, g = lay.detach().clone().requires_grad_(), grid.to(device).requires_grad_()
+        out = ops.bev_sample(v, g, shape[3])
+        assert_same_values(out, e_out.detach(), f"{layout} out", **tol)
+        got = torch.autograd.grad((out * upstream.to(device)).sum(), (v, g))
+        for what, a, e in zip(("value", "grid"), got, expected):
+            assert_same_values(a, e, f"{layout} grad {what}", **tol)
+    if name == "value" and special == "nan":
+        assert bool(torch.isnan(e_out).any())

@@ -1,7 +1,8 @@
 // Math of the deformable BEV attention (SPEC §5) shared by the CPU and CUDA kernels: the bounded
 // offsets, the grid clamp, bilinear border sampling (grid_sample's align_corners=False, border
-// padding) with its gradient, the attention MLP and the softmax over the sampling points. The
-// formulas follow livip3d/reference/bev_deformable.py step by step.
+// padding) with its gradient, the attention MLP's ReLU and the softmax over the sampling points.
+// The formulas follow livip3d/reference/bev_deformable.py step by step, non-finite values included
+// (see relu, border_axis and softmax_t).
 #pragma once
 
 #include <c10/macros/Macros.h>
@@ -139,44 +140,36 @@ C10_HOST_DEVICE inline void sample_channel_pixel_grad(const Bilinear<acc_t>& s, 
   *giy += g * ((v[2] - v[0]) * wx0 + (v[3] - v[1]) * wx1);
 }
 
-// Pre-activations of the attention MLP for one point: pre[j] = base[j] + sum_d w1[j, d] * sample[d]
-// + w1[j, 2D] * dx + w1[j, 2D + 1] * dy (summed in that order), base[j] = b1[j] + sum_d w1[j, D + d] *
-// query[d] being the part shared by the P points of a head. w1t is w1 transposed, (2D + 2, hidden)
-// row-major, so that the loop over j is contiguous. Returns logit = b2 + sum_j w2[j] * relu(pre[j]).
+// The attention MLP's ReLU as torch.relu gives it for every input: NaN passes (a NaN sample,
+// offset or weight must not become a plausible number), +inf stays, -inf and every v <= 0 give 0
+// (+0, also for -0: the sign of a zero never reaches an output). relu_passes is its gradient mask
+// (torch's threshold_backward): the upstream gradient passes where v is not <= 0, NaN included.
 template <typename acc_t>
-C10_HOST_DEVICE inline acc_t mlp_logit(const acc_t* w1t, const acc_t* base, const acc_t* w2, acc_t b2,
-                                       const acc_t* sample, acc_t dx, acc_t dy, int64_t head_dim, int64_t hidden,
-                                       acc_t* pre) {
-  for (int64_t j = 0; j < hidden; ++j) pre[j] = base[j];
-  for (int64_t d = 0; d < head_dim; ++d) {
-    const acc_t* col = w1t + d * hidden;
-    const acc_t v = sample[d];
-    for (int64_t j = 0; j < hidden; ++j) pre[j] += col[j] * v;
-  }
-  const acc_t* cx = w1t + 2 * head_dim * hidden;
-  const acc_t* cy = cx + hidden;
-  for (int64_t j = 0; j < hidden; ++j) pre[j] += cx[j] * dx;
-  for (int64_t j = 0; j < hidden; ++j) pre[j] += cy[j] * dy;
-  acc_t logit = b2;
-  for (int64_t j = 0; j < hidden; ++j) logit += w2[j] * (pre[j] > acc_t(0) ? pre[j] : acc_t(0));
-  return logit;
+C10_HOST_DEVICE C10_ALWAYS_INLINE acc_t relu(acc_t v) {
+  return v <= acc_t(0) ? acc_t(0) : v;
 }
 
-// The shared part base[j] = b1[j] + sum_d w1[j, D + d] * query[d]; w1t as in mlp_logit.
 template <typename acc_t>
-C10_HOST_DEVICE inline void mlp_query_part(const acc_t* w1t, const acc_t* b1, const acc_t* query, int64_t head_dim,
-                                           int64_t hidden, acc_t* base) {
-  for (int64_t j = 0; j < hidden; ++j) base[j] = b1[j];
-  for (int64_t d = 0; d < head_dim; ++d) {
-    const acc_t* col = w1t + (head_dim + d) * hidden;
-    const acc_t v = query[d];
-    for (int64_t j = 0; j < hidden; ++j) base[j] += col[j] * v;
-  }
+C10_HOST_DEVICE C10_ALWAYS_INLINE bool relu_passes(acc_t v) {
+  return !(v <= acc_t(0));
 }
 
-// In place: logits[p] -> softmax over p of logits[p] / temperature.
+// exp in the precision of acc_t: on the host std::exp (expf for float; the global ::exp may be the
+// double function), on the device CUDA's overload (expf for float).
 template <typename acc_t>
-C10_HOST_DEVICE inline void softmax_t(acc_t* logits, int64_t n, acc_t temperature) {
+C10_HOST_DEVICE C10_ALWAYS_INLINE acc_t exp_acc(acc_t x) {
+#if defined(__CUDA_ARCH__)
+  return ::exp(x);
+#else
+  return std::exp(x);
+#endif
+}
+
+// In place: logits[p] -> softmax over p of logits[p] / temperature. Non-finite logits give what
+// torch.softmax gives: a NaN or a +inf logit (inf - inf) makes every weight of the row NaN, as do
+// all -inf; some -inf among finite logits get weight 0.
+template <typename acc_t>
+C10_HOST_DEVICE C10_ALWAYS_INLINE void softmax_t(acc_t* logits, int64_t n, acc_t temperature) {
   acc_t top = logits[0] / temperature;
   for (int64_t p = 0; p < n; ++p) {
     logits[p] = logits[p] / temperature;
@@ -184,7 +177,7 @@ C10_HOST_DEVICE inline void softmax_t(acc_t* logits, int64_t n, acc_t temperatur
   }
   acc_t total = acc_t(0);
   for (int64_t p = 0; p < n; ++p) {
-    logits[p] = ::exp(logits[p] - top);
+    logits[p] = exp_acc(logits[p] - top);
     total += logits[p];
   }
   for (int64_t p = 0; p < n; ++p) logits[p] = logits[p] / total;

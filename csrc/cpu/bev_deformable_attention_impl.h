@@ -7,8 +7,8 @@
 // declares before it (Sizes, MlpPacked, the bev:: math) is used from here; this file includes nothing.
 //
 // Layouts (MlpPacked): the hidden units are padded to hp (a multiple of 64 bytes) and the head's
-// channels to dp; the padding weights are zero, so padded pre-activations are 0, their ReLU is 0
-// and w2's padding is 0: they contribute nothing.
+// channels to dp; the padding weights are zero and the padding units' ReLU is masked to 0 (live),
+// so they contribute nothing, even where an infinite sample makes their pre-activation NaN.
 
 template <typename T>
 struct Vecs {
@@ -21,7 +21,10 @@ struct Vecs {
   }
   static inline void store(T* p, Vec v) { std::memcpy(p, &v, sizeof(Vec)); }
   static inline Vec splat(T x) { return x - Vec{}; }  // x - 0 is x (also -0 and NaN)
-  static inline Vec relu(Vec v) { return v > Vec{} ? v : Vec{}; }
+  // bev::relu lane by lane: NaN passes (as torch.relu), -0 and every other v <= 0 give +0.
+  static inline Vec relu(Vec v) { return v <= Vec{} ? Vec{} : v; }
+  // relu of a hidden unit's lanes, 0 where live is 0 (MlpPacked's padding units).
+  static inline Vec relu_live(Vec v, Vec live) { return (v <= Vec{}) | (live == Vec{}) ? Vec{} : v; }
   // a * b + c
   static inline Vec madd(Vec a, Vec b, Vec c) {
 #if LIVIP3D_BEV_FMA && LIVIP3D_BEV_VEC_BYTES == 64
@@ -76,30 +79,10 @@ inline int pass_vectors(int64_t n) {
   return 1;
 }
 
-// tanh and exp in the precision of acc_t (float: tanhf / expf, not the double functions).
+// tanh in the precision of acc_t (float: tanhf, not the double function).
 template <typename acc_t>
 inline acc_t tanh_acc(acc_t x) {
   return std::tanh(x);
-}
-template <typename acc_t>
-inline acc_t exp_acc(acc_t x) {
-  return std::exp(x);
-}
-
-// bev::softmax_t with exp_acc.
-template <typename acc_t>
-inline void softmax_t(acc_t* logits, int64_t n, acc_t temperature) {
-  acc_t top = logits[0] / temperature;
-  for (int64_t p = 0; p < n; ++p) {
-    logits[p] = logits[p] / temperature;
-    top = logits[p] > top ? logits[p] : top;
-  }
-  acc_t total = acc_t(0);
-  for (int64_t p = 0; p < n; ++p) {
-    logits[p] = exp_acc(logits[p] - top);
-    total += logits[p];
-  }
-  for (int64_t p = 0; p < n; ++p) logits[p] = logits[p] / total;
 }
 
 // tanh of n floats, computed in double precision W / 2 at a time: 1 - 2 / (exp(2|x|) + 1) with the
@@ -314,11 +297,12 @@ inline void mlp_points_pass(const MlpPacked<acc_t>& m, const acc_t* base, const 
         for (int r = 0; r < JV; ++r) a[p][r] = V::madd(w[r], sv, a[p][r]);
       }
     }
-    Vec wx[JV], wy[JV], w2[JV];
+    Vec wx[JV], wy[JV], w2[JV], live[JV];
     for (int r = 0; r < JV; ++r) {
       wx[r] = V::load(m.wx.data() + j0 + r * W);
       wy[r] = V::load(m.wy.data() + j0 + r * W);
       w2[r] = V::load(m.w2.data() + j0 + r * W);
+      live[r] = V::load(m.live.data() + j0 + r * W);
     }
     for (int p = 0; p < NP; ++p) {
       const Vec xv = V::splat(dx[p]), yv = V::splat(dy[p]);
@@ -326,7 +310,7 @@ inline void mlp_points_pass(const MlpPacked<acc_t>& m, const acc_t* base, const 
         a[p][r] = V::madd(wx[r], xv, a[p][r]);
         a[p][r] = V::madd(wy[r], yv, a[p][r]);
         V::store(pre + p * hp + j0 + r * W, a[p][r]);
-        lacc[p] = V::madd(V::relu(a[p][r]), w2[r], lacc[p]);
+        lacc[p] = V::madd(V::relu_live(a[p][r], live[r]), w2[r], lacc[p]);
       }
     }
   }
@@ -486,7 +470,7 @@ inline void head_mlp(const Sizes<acc_t>& s, const MlpPacked<acc_t>& m, const acc
     case 2: mlp_points_all<acc_t, 2>(m, base, samples, dx, dy, p_n, d_n, dp, pre, w, tick); break;
     default: mlp_points_all<acc_t, 1>(m, base, samples, dx, dy, p_n, d_n, dp, pre, w, tick); break;
   }
-  softmax_t(k.weights.data(), p_n, s.temperature);
+  bev::softmax_t(k.weights.data(), p_n, s.temperature);
 }
 
 // Second half (the backward's recomputation): the P samples, the query in opmath, the MLP
@@ -945,13 +929,14 @@ void backward_range(const BackwardArgs<scalar_t, acc_t>& a, int64_t begin, int64
         g.gb2 += glogit[p];
       }
       for (int64_t j0 = 0; j0 < hp; j0 += W) {
-        const Vec w2 = V::load(m.w2.data() + j0);
+        const Vec w2 = V::load(m.w2.data() + j0), live = V::load(m.live.data() + j0);
         Vec sum = {}, gx = V::load(g.gwx.data() + j0), gy = V::load(g.gwy.data() + j0),
             g2 = V::load(g.gw2.data() + j0);
         for (int64_t p = 0; p < p_n; ++p) {
           const Vec pre = V::load(k.pre.data() + p * hp + j0);
           const Vec gl = V::splat(glogit[p]);
-          const Vec gpv = pre > Vec{} ? gl * w2 : Vec{};
+          // bev::relu_passes (NaN passes), 0 for the padding units
+          const Vec gpv = (pre <= Vec{}) | (live == Vec{}) ? Vec{} : gl * w2;
           V::store(gp.data() + p * hp + j0, gpv);
           sum += gpv;
           g2 = V::madd(gl, V::relu(pre), g2);

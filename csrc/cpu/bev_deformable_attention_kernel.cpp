@@ -71,11 +71,13 @@ Sizes<acc_t> sizes_of(const at::Tensor& value, const at::Tensor& offsets, const 
 // The MLP parameters in opmath, packed for the kernels: the hidden units padded to hp and the head's
 // channels to dp (multiples of 64 bytes), the padding zero. ws_t / wq_t (D x hp): w1's sample and
 // query columns transposed (a row per channel, contiguous over hidden units); wx, wy (hp): its two
-// delta columns; ws / wq (hp x dp): the sample and query columns as rows (contiguous over channels).
+// delta columns; ws / wq (hp x dp): the sample and query columns as rows (contiguous over channels);
+// live (hp): 1 for a real hidden unit, 0 for the padding, whose pre-activation is 0 * x and so NaN
+// where a sample or the query is infinite: the kernels mask its ReLU (and ReLU gradient) with live.
 template <typename acc_t>
 struct MlpPacked {
   int64_t hidden, head_dim, hp, dp;
-  std::vector<acc_t> ws_t, wq_t, wx, wy, b1, w2, ws, wq;
+  std::vector<acc_t> ws_t, wq_t, wx, wy, b1, w2, ws, wq, live;
   acc_t b2;
   MlpPacked(const at::Tensor& w1_in, const at::Tensor& b1_in, const at::Tensor& w2_in, const at::Tensor& b2_in,
             int64_t d_n) {
@@ -99,6 +101,7 @@ struct MlpPacked {
     w2.assign(hp, acc_t(0));
     ws.assign(hp * dp, acc_t(0));
     wq.assign(hp * dp, acc_t(0));
+    live.assign(hp, acc_t(0));
     for (int64_t j = 0; j < hidden; ++j) {
       const acc_t* r = pw1 + j * width1;
       for (int64_t d = 0; d < d_n; ++d) {
@@ -111,6 +114,7 @@ struct MlpPacked {
       wy[j] = r[2 * d_n + 1];
       b1[j] = pb1[j];
       w2[j] = pw2[j];
+      live[j] = acc_t(1);
     }
     b2 = b2c.const_data_ptr<acc_t>()[0];
   }

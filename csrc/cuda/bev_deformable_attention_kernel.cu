@@ -220,7 +220,7 @@ __device__ void task_forward(const BevShape<acc_t>& s, const WarpScratch<acc_t>&
       pre += cx * w.DX[p];
       pre += cy * w.DY[p];
       if (keep_pre) w.PRE[p * hid + j] = pre;
-      w.LP[p * 32 + lane] += w2s[j] * (pre > acc_t(0) ? pre : acc_t(0));
+      w.LP[p * 32 + lane] += w2s[j] * bev::relu(pre);
     }
   }
   for (int64_t p = 0; p < p_n; ++p) {
@@ -346,11 +346,12 @@ __global__ void bev_attention_backward_kernel(
       acc_t gdx = acc_t(0), gdy = acc_t(0);
       for (int64_t j = lane; j < hid; j += 32) {
         const acc_t pre = w.PRE[p * hid + j];
-        const bool active = pre > acc_t(0);
-        const acc_t gp = active ? glogit * w2s[j] : acc_t(0);
+        // torch.relu's gradient: NaN passes; glogit * relu(pre) for every unit, as the reference's
+        // w2 gradient (a non-finite glogit reaches the inactive units too).
+        const acc_t gp = bev::relu_passes(pre) ? glogit * w2s[j] : acc_t(0);
         w.GP[j] = gp;
         w.GPS[j] += gp;
-        if (active) gw2[j] += glogit * pre;
+        gw2[j] += glogit * bev::relu(pre);
         gb1[j] += gp;
         for (int64_t d = 0; d < d_n; ++d) gw1t[d * hid + j] += gp * sp[d];
         gw1t[2 * d_n * hid + j] += gp * w.DX[p];
@@ -614,7 +615,8 @@ __device__ __forceinline__ void fast_forward(const BevShape<float>& s, const Fas
       pre += c.wx * t.dx[p];
       pre += c.wy * t.dy[p];
       t.pre[p] = pre;
-      t.w[p] = (warp_sum(c.w2 * (pre > 0.f ? pre : 0.f)) + b2) / s.temperature;
+      // A lane past hidden has zero weights, but 0 * inf is NaN: its ReLU term is masked (c.on).
+      t.w[p] = (warp_sum(c.on ? c.w2 * bev::relu(pre) : 0.f) + b2) / s.temperature;
       top = fmaxf(top, t.w[p]);
     }
   }
@@ -754,9 +756,9 @@ __global__ void __launch_bounds__(kFastBackwardWarps * 32, 3) bev_attention_back
       const float weight = UW[p], pre = PRE[p * 32 + lane];
       const float glogit = weight * (UG[p] - dot) / s.temperature;
       gb2 += glogit;  // the same on every lane; lane 0's is kept
-      const bool active = pre > 0.f;
-      const float gp = active ? glogit * c.w2 : 0.f;
-      if (active) gw2 += glogit * pre;
+      // torch.relu's gradient (NaN passes); 0 on the lanes past hidden, as in the forward
+      const float gp = c.on && bev::relu_passes(pre) ? glogit * c.w2 : 0.f;
+      gw2 += glogit * bev::relu(pre);  // every unit, as the generic kernel
       gb1 += gp;
       gps += gp;
       const float4* s4 = reinterpret_cast<const float4*>(S + p * kFastD);

@@ -1,7 +1,7 @@
 """Deformable BEV sampling with offset-attention aggregation (SPEC §5), fused, differentiable.
 
-CPU kernel only for now; the semantics are those of the pure-torch reference
-``livip3d.reference.bev_deformable.bev_deformable_attention``.
+CPU and CUDA kernels; the semantics are those of the pure-torch reference
+``livip3d.reference.bev_deformable.bev_deformable_attention``, non-finite values included.
 """
 from __future__ import annotations
 
@@ -52,6 +52,22 @@ def bev_deformable_attention(
         centre: (B, Nq, E), the sample at the clamped reference point.
         context: (B, Nq, E), the attention-weighted sum of the P offset samples.
         Gradients flow to all eight tensors (zero through active clamps, as grid_sample gives).
+
+    Non-finite inputs give what the reference gives (forward and backward, CPU and CUDA): NaN and
+    +-inf propagate as torch propagates them. The MLP's ReLU lets NaN through (as ``torch.relu``;
+    its gradient passes there too), so a NaN in value (a sample), offsets, query, w1, b1, w2 or b2
+    makes that head's weights and context NaN, never a plausible number; a +inf or NaN logit makes
+    the softmax over the P points NaN (inf - inf). The centre output is NaN only where a sample
+    reads a NaN (or an infinite value with zero weight). A NaN sampling location (NaN
+    reference_xy, or offsets) is sampled at the border, as ``grid_sample`` samples it: the first
+    pixel along that axis, with a zero grid gradient; +-inf locations are clamped to the map like
+    any point outside it.
+
+    Kernels: on CUDA a fast path runs when head_dim == 32, hidden <= 32, P <= 4 and the computation
+    is in float32 (value float32, float16 or bfloat16), the paper's configuration; every other
+    shape (float64, and the tiny config's head_dim of 8) runs the generic kernels, with the same
+    results up to float rounding. The CPU runs one code path for every shape (AVX2 + FMA where the
+    CPU has both, else portable vectors).
     """
     return torch.ops.livip3d.bev_deformable_attention(
         value, reference_xy, offsets, query, w1, b1, w2, b2, int(num_heads), float(offset_scale), float(temperature)
