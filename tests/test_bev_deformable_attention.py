@@ -589,7 +589,9 @@ def test_nonfinite_inputs_match_reference(shape, name, special, dtype, gen):
     NaN sampling location (NaN offsets or reference point) is sampled at the border, as grid_sample
     samples it."""
     e_out = check_nonfinite(NONFINITE_SHAPES[shape], name, NONFINITE[special], dtype, "cpu", gen)
-    if special == "nan" and name != "reference_xy":  # a NaN reference point only moves the centre sample
+    # A NaN in offsets, query or the MLP reaches the context (a NaN value entry only where it is
+    # sampled; a NaN reference point only moves the centre sample).
+    if special == "nan" and name not in ("value", "reference_xy"):
         assert bool(torch.isnan(e_out[1]).any())
 
 

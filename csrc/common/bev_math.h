@@ -9,7 +9,7 @@
 #include <cmath>
 #include <cstdint>
 
-#include "pillar_math.h"  // LIVIP3D_UNROLL
+#include "rounding.h"  // LIVIP3D_UNROLL
 
 namespace livip3d {
 namespace bev {

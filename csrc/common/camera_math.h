@@ -9,39 +9,10 @@
 #include <cmath>
 #include <cstdint>
 
+#include "rounding.h"  // mul_rn, add_rn
+
 namespace livip3d {
 namespace camera {
-
-// IEEE multiply and add, never contracted into a fused multiply-add: nvcc contracts a * b + c by
-// default, which would move points across the strict image bounds relative to the reference.
-C10_HOST_DEVICE inline float mul_rn(float a, float b) {
-#if defined(__CUDA_ARCH__)
-  return __fmul_rn(a, b);
-#else
-  return a * b;
-#endif
-}
-C10_HOST_DEVICE inline double mul_rn(double a, double b) {
-#if defined(__CUDA_ARCH__)
-  return __dmul_rn(a, b);
-#else
-  return a * b;
-#endif
-}
-C10_HOST_DEVICE inline float add_rn(float a, float b) {
-#if defined(__CUDA_ARCH__)
-  return __fadd_rn(a, b);
-#else
-  return a + b;
-#endif
-}
-C10_HOST_DEVICE inline double add_rn(double a, double b) {
-#if defined(__CUDA_ARCH__)
-  return __dadd_rn(a, b);
-#else
-  return a + b;
-#endif
-}
 
 template <typename acc_t>
 C10_HOST_DEVICE inline bool is_finite(acc_t x) {

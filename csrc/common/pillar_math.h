@@ -6,31 +6,9 @@
 #include <cmath>
 #include <cstdint>
 
-// Loop unrolling for nvcc; host compilers unroll these short loops themselves.
-#if defined(__CUDACC__)
-#define LIVIP3D_UNROLL _Pragma("unroll")
-#else
-#define LIVIP3D_UNROLL
-#endif
+#include "rounding.h"  // mul_rn, LIVIP3D_UNROLL
 
 namespace livip3d {
-
-// Products whose rounding must not depend on the compiler: nvcc contracts a*b+c into one FMA
-// by default, gcc on x86-64 does not, and the pure-torch reference never does.
-C10_HOST_DEVICE inline float mul_rn(float a, float b) {
-#ifdef __CUDA_ARCH__
-  return __fmul_rn(a, b);
-#else
-  return a * b;
-#endif
-}
-C10_HOST_DEVICE inline double mul_rn(double a, double b) {
-#ifdef __CUDA_ARCH__
-  return __dmul_rn(a, b);
-#else
-  return a * b;
-#endif
-}
 
 // The voxel grid in the precision used for coordinates (float for float/half/bfloat16 points,
 // double for double points).

@@ -1,16 +1,23 @@
-// bev_deformable_attention on the CPU: one fused pass per (b, q, h) computes the bounded offsets,
-// the grid, the bilinear border samples of the head's D channels, the attention MLP and the softmax
-// over the P points, keeping the P x D samples in a per-thread scratch. The forward's work is cut into
-// chunks the threads claim in turn; on a channels-last map a chunk is a run of (b, q, h) tasks, on a
+// bev_deformable_attention on the CPU, the host side: argument checks, the work plan, the dispatch
+// to the kernels of the instruction set the CPU has, and the backward's deterministic reductions.
+//
+// One fused pass per (b, q, h) computes the bounded offsets, the grid, the bilinear border samples
+// of the head's D channels, the attention MLP and the softmax over the P points, keeping the P x D
+// samples in a per-thread scratch. The forward's work is cut into chunks the threads claim in turn
+// (cpu::parallel_workers); on a channels-last map a chunk is a run of (b, q, h) tasks, on a
 // channel-major (contiguous) map it is one head's queries, whose samples are gathered plane by plane
-// in row order (forward_planar) with the same per-sample arithmetic, so both layouts give the same
-// bits. The backward recomputes that forward per (b, q, h) and backpropagates analytically; it runs in
-// parallel over the (b, h) heads, which own disjoint channels of value, query and the outputs, so the
-// value scatter needs no atomics.
-// MLP weight gradients are summed per head task and then reduced in task order; the reference_xy
-// gradient is kept per head and summed over heads in head order: the result does not depend on the
-// thread count. The hot loops live in bev_deformable_attention_impl.h, compiled here twice on x86-64
-// with GCC (portable 16-byte vectors, and AVX2 + FMA with 32-byte vectors) and picked at run time.
+// in row order with the same per-sample arithmetic, so both layouts give the same bits. The backward
+// recomputes that forward per (b, q, h) and backpropagates analytically; it runs in parallel over the
+// (b, h) heads, which own disjoint channels of value, query and the outputs, so the value scatter
+// needs no atomics. MLP weight gradients are summed per head task and then reduced in task order; the
+// reference_xy gradient is kept per head and summed over heads in head order: the result does not
+// depend on the thread count.
+//
+// The kernels (bev_deformable_attention/: simd.h, mlp.h, prefetch.h, task.h, forward.h, backward.h)
+// are compiled twice: a portable build (16-byte vectors: SSE2 / NEON,
+// bev_deformable_attention_portable.cpp) and, on x86-64 with GCC, an AVX2 + FMA build (32-byte
+// vectors, bev_deformable_attention_avx2.cpp); use_avx2() picks one at run time. Every shape and
+// dtype takes the same code on the CPU (no shape-specific fast path, unlike the CUDA kernels).
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
@@ -27,100 +34,14 @@
 #include <vector>
 
 #include "../bev_deformable_attention.h"
-#include "../common/bev_math.h"
-#include "os_zeros.h"
-
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-#define LIVIP3D_BEV_X86 1
-#include <immintrin.h>
-#else
-#define LIVIP3D_BEV_X86 0
-#endif
+#include "bev_deformable_attention/plan.h"
+#include "runtime.h"
 
 namespace livip3d {
+namespace bev_cpu {
 namespace {
 
-template <typename acc_t>
-struct Sizes {
-  int64_t batch, channels, height, width, num_query, num_heads, head_dim, num_points, hidden;
-  MapStrides map;  // of value and of its gradient
-  acc_t offset_scale, temperature, per_axis_x, per_axis_y;
-};
-
-template <typename acc_t>
-Sizes<acc_t> sizes_of(const at::Tensor& value, const at::Tensor& offsets, const at::Tensor& w1, int64_t num_heads,
-                      double offset_scale, double temperature) {
-  Sizes<acc_t> s;
-  s.batch = value.size(0);
-  s.channels = value.size(1);
-  s.height = value.size(2);
-  s.width = value.size(3);
-  s.num_query = offsets.size(1);
-  s.num_heads = num_heads;
-  s.head_dim = s.channels / num_heads;
-  s.num_points = offsets.size(3);
-  s.hidden = w1.size(0);
-  s.map = map_strides(value);
-  s.offset_scale = static_cast<acc_t>(offset_scale);
-  s.temperature = static_cast<acc_t>(temperature);
-  s.per_axis_x = static_cast<acc_t>(2.0 / static_cast<double>(s.width));
-  s.per_axis_y = static_cast<acc_t>(2.0 / static_cast<double>(s.height));
-  return s;
-}
-
-// The MLP parameters in opmath, packed for the kernels: the hidden units padded to hp and the head's
-// channels to dp (multiples of 64 bytes), the padding zero. ws_t / wq_t (D x hp): w1's sample and
-// query columns transposed (a row per channel, contiguous over hidden units); wx, wy (hp): its two
-// delta columns; ws / wq (hp x dp): the sample and query columns as rows (contiguous over channels);
-// live (hp): 1 for a real hidden unit, 0 for the padding, whose pre-activation is 0 * x and so NaN
-// where a sample or the query is infinite: the kernels mask its ReLU (and ReLU gradient) with live.
-template <typename acc_t>
-struct MlpPacked {
-  int64_t hidden, head_dim, hp, dp;
-  std::vector<acc_t> ws_t, wq_t, wx, wy, b1, w2, ws, wq, live;
-  acc_t b2;
-  MlpPacked(const at::Tensor& w1_in, const at::Tensor& b1_in, const at::Tensor& w2_in, const at::Tensor& b2_in,
-            int64_t d_n) {
-    const auto t = c10::CppTypeToScalarType<acc_t>::value;
-    const at::Tensor w1c = w1_in.to(t).contiguous(), b1c = b1_in.to(t).contiguous(), w2c = w2_in.to(t).contiguous(),
-                     b2c = b2_in.to(t).contiguous();
-    const acc_t* pw1 = w1c.const_data_ptr<acc_t>();
-    const acc_t* pb1 = b1c.const_data_ptr<acc_t>();
-    const acc_t* pw2 = w2c.const_data_ptr<acc_t>();
-    constexpr int64_t kPad = 64 / static_cast<int64_t>(sizeof(acc_t));
-    hidden = w1c.size(0);
-    head_dim = d_n;
-    hp = (hidden + kPad - 1) / kPad * kPad;
-    dp = (d_n + kPad - 1) / kPad * kPad;
-    const int64_t width1 = 2 * d_n + 2;
-    ws_t.assign(d_n * hp, acc_t(0));
-    wq_t.assign(d_n * hp, acc_t(0));
-    wx.assign(hp, acc_t(0));
-    wy.assign(hp, acc_t(0));
-    b1.assign(hp, acc_t(0));
-    w2.assign(hp, acc_t(0));
-    ws.assign(hp * dp, acc_t(0));
-    wq.assign(hp * dp, acc_t(0));
-    live.assign(hp, acc_t(0));
-    for (int64_t j = 0; j < hidden; ++j) {
-      const acc_t* r = pw1 + j * width1;
-      for (int64_t d = 0; d < d_n; ++d) {
-        ws_t[d * hp + j] = r[d];
-        wq_t[d * hp + j] = r[d_n + d];
-        ws[j * dp + d] = r[d];
-        wq[j * dp + d] = r[d_n + d];
-      }
-      wx[j] = r[2 * d_n];
-      wy[j] = r[2 * d_n + 1];
-      b1[j] = pb1[j];
-      w2[j] = pw2[j];
-      live[j] = acc_t(1);
-    }
-    b2 = b2c.const_data_ptr<acc_t>()[0];
-  }
-};
-
-// A zero tensor with the sizes and strides of the dense map value, for its gradient (os_zeros.h).
+// A zero tensor with the sizes and strides of the dense map value, for its gradient (runtime.h).
 // It starts 512 bytes (mod 4 KiB) after value's address: the backward stores to the gradient and
 // loads value at the same offsets, which would otherwise alias in the low 12 address bits
 // (neighbours are 0 or +-1 KiB apart mod 4 KiB, channels 128 bytes).
@@ -128,55 +49,6 @@ at::Tensor zeros_like_map(const at::Tensor& value, const at::TensorOptions& opti
   const uintptr_t shift = (reinterpret_cast<uintptr_t>(value.const_data_ptr()) + 512) & 4095;
   return cpu::os_zeros(value.sizes(), value.strides(), options, shift);
 }
-
-// Everything the backward of one head task (b, h) needs.
-template <typename scalar_t, typename acc_t>
-struct BackwardArgs {
-  const Sizes<acc_t>* s;
-  const MlpPacked<acc_t>* m;
-  const scalar_t *pv, *pr, *po, *pq, *pgc, *pgx;
-  acc_t *pgv, *pgref, *pgoff, *pgq, *pgmlp;
-  int64_t mlp_size;
-};
-
-// How the forward's work is cut into the chunks the threads claim (forward_chunks).
-struct ForwardPlan {
-  bool planar;  // value channel-major: chunks (b, h, queries) for forward_planar; else tasks (b, q, h)
-  int64_t chunks, chunk_tasks, planar_queries, query_chunks, max_tasks, ahead;
-};
-
-// How many tasks ahead the value lines are prefetched: LIVIP3D_BEV_AHEAD in the environment, else
-// fallback (the backward: 2 measured best on a 2-core Sapphire Rapids VM, 2026-12-12; the forward,
-// whose prefetches are spread over the MLP (LinePrefetch): 4, against 1, 2 and 8).
-int64_t bev_ahead(int64_t fallback = 2) {
-  static const char* env = std::getenv("LIVIP3D_BEV_AHEAD");
-  return env != nullptr ? std::max(0, std::atoi(env)) : fallback;
-}
-
-// The portable build of the kernels (16-byte vectors: SSE2 on x86-64, NEON on arm64).
-namespace portable {
-#define LIVIP3D_BEV_VEC_BYTES 16
-#define LIVIP3D_BEV_FMA 0
-#include "bev_deformable_attention_impl.h"
-#undef LIVIP3D_BEV_FMA
-#undef LIVIP3D_BEV_VEC_BYTES
-}  // namespace portable
-
-#if LIVIP3D_BEV_X86
-// The AVX2 + FMA build (32-byte vectors, explicit fused multiply-adds; no automatic contraction, so
-// the sampling arithmetic is the same for every layout of value).
-#pragma GCC push_options
-#pragma GCC target("avx2,fma")
-#pragma GCC optimize("fp-contract=off")
-namespace avx2 {
-#define LIVIP3D_BEV_VEC_BYTES 32
-#define LIVIP3D_BEV_FMA 1
-#include "bev_deformable_attention_impl.h"
-#undef LIVIP3D_BEV_FMA
-#undef LIVIP3D_BEV_VEC_BYTES
-}  // namespace avx2
-#pragma GCC pop_options
-#endif
 
 // Which build runs: AVX2 + FMA where the CPU has both (checked once); LIVIP3D_CPU_ISA=portable in the
 // environment forces the portable build (to test it on such a CPU).
@@ -226,16 +98,14 @@ std::tuple<at::Tensor, at::Tensor> bev_deformable_attention_cpu(
     plan.chunks = plan.planar ? s.batch * s.num_heads * plan.query_chunks : (total_tasks + kChunkTasks - 1) / kChunkTasks;
     plan.max_tasks = plan.planar ? std::min(s.num_query, kPlanarQueries) : std::min(total_tasks, kChunkTasks);
     plan.ahead = bev_ahead(4);
-    std::atomic<int64_t> next_chunk{0};
-    const int64_t workers = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), plan.chunks));
-    at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
+    cpu::parallel_workers(plan.chunks, [&](cpu::TaskQueue& chunks) {
 #if LIVIP3D_BEV_X86
       if (avx2) {
-        avx2::forward_chunks(s, mlp, pv, pr, po, pq, out_centre, out_context, plan, next_chunk);
+        avx2::forward_chunks(s, mlp, pv, pr, po, pq, out_centre, out_context, plan, chunks);
         return;
       }
 #endif
-      portable::forward_chunks(s, mlp, pv, pr, po, pq, out_centre, out_context, plan, next_chunk);
+      portable::forward_chunks(s, mlp, pv, pr, po, pq, out_centre, out_context, plan, chunks);
     });
   });
   return {centre, context};
@@ -329,4 +199,5 @@ TORCH_LIBRARY_IMPL(livip3d, CPU, m) {
   m.impl("_bev_deformable_attention_backward", &bev_deformable_attention_backward_cpu);
 }
 
+}  // namespace bev_cpu
 }  // namespace livip3d

@@ -13,9 +13,9 @@
 //      owns its gradient planes, so no atomics and a fixed summation order;
 //   3. per (b, q): reduce the partials over channel blocks in block order, then the logit and the
 //      reference-point gradients through the weights and the projection.
-// The threads pull tasks one at a time (parallel_tasks), the float taps with all four corners
+// The threads pull tasks one at a time (cpu::parallel_tasks), the float taps with all four corners
 // inside are sampled four channels at a time (Quad), and the feature gradients come from a pool of
-// mappings (zero_level_grads).
+// mappings (zero_level_grads, cpu::pooled_zeros).
 //
 // What bounds it (2-core VM, paper shapes): the taps' cache lines. A tap reads two lines per row
 // pair in each channel plane (the planes lie H * W elements apart), ~0.9 M distinct feature lines
@@ -38,14 +38,13 @@
 #include <type_traits>
 #include <vector>
 
+#include "../dispatch.h"
 #include "../multi_camera_sample.h"
+#include "runtime.h"
 
 #if defined(__SSE2__)
 #include <emmintrin.h>
 #include <xmmintrin.h>
-#endif
-#if defined(__linux__)
-#include <sys/mman.h>
 #endif
 
 namespace livip3d {
@@ -107,20 +106,6 @@ struct Problem {
   }
   int64_t entries() const { return cams * levels; }
 };
-
-// Runs fn(task) for every task in [0, tasks) on all threads, each thread taking the next task when
-// it is done with one. On a shared machine a thread can lose its core for a while: with
-// at::parallel_for's static split the call then waits for that thread's whole share, here only for
-// its current task. fn must not depend on the thread that runs it (the results do not).
-template <typename Fn>
-void parallel_tasks(int64_t tasks, const Fn& fn) {
-  if (tasks <= 0) return;
-  std::atomic<int64_t> next{0};
-  const int64_t workers = std::min<int64_t>(at::get_num_threads(), tasks);
-  at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
-    for (int64_t task = next.fetch_add(1); task < tasks; task = next.fetch_add(1)) fn(task);
-  });
-}
 
 // Per-query state: the point, its projection into every camera and the entry weights.
 template <typename acc_t>
@@ -333,7 +318,7 @@ void forward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feat
   const int64_t blocks = (C + kForwardBlock - 1) / kForwardBlock;
   const int64_t others = std::max<int64_t>(1, blocks * p.batch);
   const int64_t ranges = std::max<int64_t>(1, std::min(p.queries, (kForwardTasks + others - 1) / others));
-  parallel_tasks(blocks * p.batch * ranges, [&](int64_t task) {
+  cpu::parallel_tasks(blocks * p.batch * ranges, [&](int64_t task) {
     const int64_t block = task / (p.batch * ranges), b = task / ranges % p.batch, range = task % ranges;
     const int64_t c0 = block * kForwardBlock, nc = std::min(kForwardBlock, C - c0);
     const int64_t q_begin = b * p.queries + range * p.queries / ranges;
@@ -389,7 +374,7 @@ void gather_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& feats
   std::vector<const scalar_t*> level_data;
   for (const at::Tensor& f : feats) level_data.push_back(f.const_data_ptr<scalar_t>());
   const int64_t blocks = (C + kBackwardBlock - 1) / kBackwardBlock;
-  parallel_tasks(blocks * p.batch, [&](int64_t task) {
+  cpu::parallel_tasks(blocks * p.batch, [&](int64_t task) {
     const int64_t block = task / p.batch, b = task % p.batch;
     const int64_t c0 = block * kBackwardBlock, nc = std::min(kBackwardBlock, C - c0);
     for (int64_t bq = b * p.queries; bq < (b + 1) * p.queries; ++bq) {
@@ -441,7 +426,7 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
     grad_data.push_back(grad_levels[l].mutable_data_ptr<acc_t>());
   }
   const scalar_t* go = upstream.const_data_ptr<scalar_t>();
-  parallel_tasks(blocks * p.batch * p.cams, [&](int64_t task) {
+  cpu::parallel_tasks(blocks * p.batch * p.cams, [&](int64_t task) {
     // Block-major order: the tasks taken one after the other span every camera, so the threads
     // share the (unevenly) visible cameras evenly.
     const int64_t block = task / (p.batch * p.cams), bc = task % (p.batch * p.cams);
@@ -559,149 +544,18 @@ void backward_kernel(const Problem<acc_t>& p, const std::vector<at::Tensor>& fea
 }
 
 // The feature gradients (~190 MB at paper scale) must come zeroed, and getting that many zero bytes
-// was most of the backward: fresh pages cost a page fault each and the kernel zeroes them about as
-// fast as a memset (~25-30 ms for 190 MB on the 2-core VM when faulted in up front); faulted in one
-// by one from inside the scatter's random updates, they added ~45 ms to it. So the gradients'
-// memory is kept: all levels share one mapping, which goes back to a small pool when the last of
-// them is freed, and the next backward of the same size zeroes it with streaming stores (~8 ms)
-// instead of mapping new pages. The pool keeps at most kKeep freed mappings (that memory stays
-// reserved while they wait).
-struct Mapping {
-  void* base;
-  size_t length;
-};
-
-class MappingPool {
- public:
-  static constexpr size_t kKeep = 2;
-  static constexpr size_t kHuge = size_t(2) << 20;
-
-  // Never destroyed: a gradient may be freed during static destruction.
-  static MappingPool& get() {
-    static MappingPool* pool = new MappingPool();
-    return *pool;
-  }
-
-  // A mapping of length bytes (a multiple of kHuge) starting on a kHuge boundary. *fresh: new zero
-  // pages, else a pooled mapping with stale contents. base is nullptr where no mapping is available.
-  Mapping take(size_t length, bool* fresh) {
-    *fresh = true;
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-    {
-      std::lock_guard<std::mutex> lock(mutex_);
-      for (auto it = free_.begin(); it != free_.end(); ++it) {
-        if (it->length == length) {
-          const Mapping m = *it;
-          free_.erase(it);
-          *fresh = false;
-          return m;
-        }
-      }
-    }
-    void* raw = mmap(nullptr, length + kHuge, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
-    if (raw == MAP_FAILED) return {nullptr, 0};
-    // Trimmed to start on a huge-page boundary, so that all of it can be backed by huge pages (fewer
-    // faults, and the scatter's random updates miss the TLB less).
-    const uintptr_t start = (reinterpret_cast<uintptr_t>(raw) + kHuge - 1) & ~(uintptr_t(kHuge) - 1);
-    const size_t head = start - reinterpret_cast<uintptr_t>(raw);
-    if (head > 0) munmap(raw, head);
-    munmap(reinterpret_cast<void*>(start + length), kHuge - head);
-    madvise(reinterpret_cast<void*>(start), length, MADV_HUGEPAGE);  // a hint only
-    return {reinterpret_cast<void*>(start), length};
-#else
-    (void)length;
-    return {nullptr, 0};
-#endif
-  }
-
-  void give(const Mapping& m) {
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-    std::lock_guard<std::mutex> lock(mutex_);
-    free_.push_front(m);
-    while (free_.size() > kKeep) {
-      munmap(free_.back().base, free_.back().length);
-      free_.pop_back();
-    }
-#else
-    (void)m;
-#endif
-  }
-
- private:
-  std::mutex mutex_;
-  std::deque<Mapping> free_;  // the most recently freed first
-};
-
-// Zeroes [d, d + n) with stores that bypass the caches (no read of the stale lines first).
-void stream_zero(char* d, size_t n) {
-#if defined(__SSE2__)
-  size_t i = 0;
-  for (; i < n && (reinterpret_cast<uintptr_t>(d + i) & 15) != 0; ++i) d[i] = 0;
-  const __m128i zero = _mm_setzero_si128();
-  for (; i + 16 <= n; i += 16) _mm_stream_si128(reinterpret_cast<__m128i*>(d + i), zero);
-  for (; i < n; ++i) d[i] = 0;
-  _mm_sfence();
-#else
-  std::memset(d, 0, n);
-#endif
-}
-
-// Zero gradients of the levels in the computation dtype (options): from the pool when they are
-// large, else at::zeros.
+// was most of the backward: fresh pages cost a page fault each, and faulted in one by one from
+// inside the scatter's random updates they cost more than the scatter. So all levels share one
+// mapping from cpu::MappingPool (runtime.h), reused (zeroed with streaming stores) by the next
+// backward of the same size.
 std::vector<at::Tensor> zero_level_grads(const std::vector<at::Tensor>& feats, const at::TensorOptions& options) {
-  constexpr size_t kPage = 4096;
-  const size_t elem = c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
-  std::vector<size_t> offsets;
-  size_t total = 0;
-  for (const at::Tensor& f : feats) {
-    offsets.push_back(total);
-    total += (static_cast<size_t>(f.numel()) * elem + kPage - 1) / kPage * kPage;
-  }
-  constexpr size_t kHuge = MappingPool::kHuge;
-  const size_t length = (total + kHuge - 1) / kHuge * kHuge;
-  bool fresh = true;
-  const Mapping m = total >= 4 * kHuge ? MappingPool::get().take(length, &fresh) : Mapping{nullptr, 0};
-  std::vector<at::Tensor> grads;
-  if (m.base == nullptr) {
-    for (const at::Tensor& f : feats) grads.push_back(at::zeros(f.sizes(), options));
-    return grads;
-  }
-  char* base = static_cast<char*>(m.base);
-  parallel_tasks(static_cast<int64_t>(length / kHuge), [&](int64_t chunk) {
-    char* d = base + chunk * kHuge;
-    if (fresh) {
-      // Fault the (zero) pages in now, both threads at once, rather than one by one in the scatter.
-      for (size_t i = 0; i < kHuge; i += kPage) d[i] = 0;
-    } else {
-      stream_zero(d, kHuge);
-    }
-  });
-  const std::shared_ptr<Mapping> owner(new Mapping(m), [](Mapping* mapping) {
-    MappingPool::get().give(*mapping);
-    delete mapping;
-  });
-  for (size_t l = 0; l < feats.size(); ++l) {
-    grads.push_back(at::from_blob(base + offsets[l], feats[l].sizes(), [owner](void*) {}, options));
-  }
-  return grads;
+  return cpu::pooled_zeros(feats, options);
 }
 
 std::vector<at::Tensor> contiguous_levels(at::TensorList mlvl_feats) {
   std::vector<at::Tensor> feats;
   for (const at::Tensor& f : mlvl_feats) feats.push_back(f.contiguous());
   return feats;
-}
-
-// Calls fn.template operator()<scalar_t, acc_t>() for the features' dtype and the computation dtype.
-template <typename Fn>
-void dispatch(at::ScalarType feat_dtype, at::ScalarType compute, Fn&& fn) {
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, feat_dtype, "multi_camera_sample_cpu", [&] {
-    if (compute == at::kDouble) {
-      fn.template operator()<scalar_t, double>();
-    } else if constexpr (!std::is_same_v<scalar_t, double>) {
-      fn.template operator()<scalar_t, float>();
-    }
-  });
 }
 
 std::tuple<at::Tensor, at::Tensor> multi_camera_sample_cpu(at::TensorList mlvl_feats,
@@ -720,7 +574,7 @@ std::tuple<at::Tensor, at::Tensor> multi_camera_sample_cpu(at::TensorList mlvl_f
   at::Tensor mask = at::empty({batch, queries, cams}, feats[0].options().dtype(at::kBool));
   if (out.numel() == 0 && mask.numel() == 0) return {out, mask};
   const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, logits);
-  dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
+  dispatch_with_compute(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
     const Problem<acc_t> p(feats, reference_points, lidar2img, logits, pc_range, image_size, mode, eps);
     forward_kernel<scalar_t, acc_t>(p, feats, out, mask);
   });
@@ -741,7 +595,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
   std::vector<at::Tensor> grad_levels = zero_level_grads(feats, acc_opts);
   at::Tensor grad_ref = at::empty(reference_points.sizes(), acc_opts);
   at::Tensor grad_logits = at::empty(logits.sizes(), acc_opts);
-  dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
+  dispatch_with_compute(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
     const Problem<acc_t> p(feats, reference_points, lidar2img, logits, pc_range, image_size, mode, eps);
     backward_kernel<scalar_t, acc_t, false>(p, feats, grad_out, grad_levels, grad_ref, &grad_logits);
   });
@@ -761,7 +615,7 @@ std::tuple<at::Tensor, at::Tensor> multi_camera_gather_cpu(at::TensorList mlvl_f
   at::Tensor mask = at::empty({batch, queries, cams}, feats[0].options().dtype(at::kBool));
   if (mask.numel() == 0) return {sampled, mask};
   const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, at::Tensor());
-  dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
+  dispatch_with_compute(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
     const Problem<acc_t> p(feats, reference_points, lidar2img, at::Tensor(), pc_range, image_size,
                            camera::WeightMode::kSoftmax, eps);
     gather_kernel<scalar_t, acc_t>(p, feats, sampled, mask);
@@ -780,7 +634,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor> multi_camera_gather_backward_cpu
   const auto acc_opts = feats[0].options().dtype(compute);
   std::vector<at::Tensor> grad_levels = zero_level_grads(feats, acc_opts);
   at::Tensor grad_ref = at::empty(reference_points.sizes(), acc_opts);
-  dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
+  dispatch_with_compute(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
     const Problem<acc_t> p(feats, reference_points, lidar2img, at::Tensor(), pc_range, image_size,
                            camera::WeightMode::kSoftmax, eps);
     backward_kernel<scalar_t, acc_t, true>(p, feats, grad_sampled, grad_levels, grad_ref, nullptr);

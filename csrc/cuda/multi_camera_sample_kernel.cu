@@ -17,6 +17,7 @@
 #include <type_traits>
 #include <vector>
 
+#include "../dispatch.h"
 #include "../multi_camera_sample.h"
 #include "cuda_helpers.cuh"
 
@@ -362,18 +363,6 @@ std::vector<at::Tensor> zeroed_like(const std::vector<at::Tensor>& feats, at::Sc
   return out;
 }
 
-// Calls fn.template operator()<scalar_t, acc_t>() for the features' dtype and the computation dtype.
-template <typename Fn>
-void dispatch(at::ScalarType feat_dtype, at::ScalarType compute, Fn&& fn) {
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, feat_dtype, "multi_camera_sample_cuda", [&] {
-    if (compute == at::kDouble) {
-      fn.template operator()<scalar_t, double>();
-    } else if constexpr (!std::is_same_v<scalar_t, double>) {
-      fn.template operator()<scalar_t, float>();
-    }
-  });
-}
-
 std::tuple<at::Tensor, at::Tensor> multi_camera_sample_cuda(at::TensorList mlvl_feats,
                                                             const at::Tensor& reference_points,
                                                             const at::Tensor& lidar2img, const at::Tensor& logits,
@@ -392,7 +381,7 @@ std::tuple<at::Tensor, at::Tensor> multi_camera_sample_cuda(at::TensorList mlvl_
   if (batch * queries == 0) return {out, mask};
   const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, logits);
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
-  dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
+  dispatch_with_compute(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
     const Prepared<acc_t> prep(feats, reference_points, lidar2img, logits, pc_range, image_size, mode, eps);
     const size_t shared = Shared<acc_t>::bytes(cams, cams * prep.in.levels);
     check_shared_memory(shared, cams, static_cast<int64_t>(feats.size()));
@@ -427,7 +416,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
   const int64_t queries = reference_points.size(1);
   if (batch * queries > 0) {
     cudaStream_t stream = at::cuda::getCurrentCUDAStream();
-    dispatch(feat_dtype, compute, [&]<typename scalar_t, typename acc_t>() {
+    dispatch_with_compute(feat_dtype, compute, [&]<typename scalar_t, typename acc_t>() {
       using grad_t = std::conditional_t<std::is_same_v<scalar_t, double>, double, float>;
       const Prepared<acc_t> prep(feats, reference_points, lidar2img, logits, pc_range, image_size, mode, eps);
       const int64_t entries = cams * prep.in.levels;
@@ -463,7 +452,7 @@ std::tuple<at::Tensor, at::Tensor> multi_camera_gather_cuda(at::TensorList mlvl_
   if (batch * queries == 0) return {sampled, mask};
   const at::ScalarType compute = multi_camera_compute_dtype(mlvl_feats, reference_points, lidar2img, at::Tensor());
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
-  dispatch(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
+  dispatch_with_compute(feats[0].scalar_type(), compute, [&]<typename scalar_t, typename acc_t>() {
     const Prepared<acc_t> prep(feats, reference_points, lidar2img, at::Tensor(), pc_range, image_size,
                                camera::WeightMode::kSoftmax, eps);
     const size_t shared = Shared<acc_t>::bytes(cams, cams * levels);
@@ -495,7 +484,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor> multi_camera_gather_backward_cud
   const int64_t queries = reference_points.size(1);
   if (batch * queries > 0) {
     cudaStream_t stream = at::cuda::getCurrentCUDAStream();
-    dispatch(feat_dtype, compute, [&]<typename scalar_t, typename acc_t>() {
+    dispatch_with_compute(feat_dtype, compute, [&]<typename scalar_t, typename acc_t>() {
       using grad_t = std::conditional_t<std::is_same_v<scalar_t, double>, double, float>;
       const Prepared<acc_t> prep(feats, reference_points, lidar2img, at::Tensor(), pc_range, image_size,
                                  camera::WeightMode::kSoftmax, eps);
