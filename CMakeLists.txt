@@ -83,6 +83,16 @@ set_target_properties(livip3d_ops PROPERTIES
 # CMake's Release flags already have -O3 for GCC, Clang and nvcc; explicit for toolchains whose
 # Release flags don't, to match the pip build.
 target_compile_options(livip3d_ops PRIVATE $<$<CONFIG:Release>:-O3>)
+
+# OpenMP, as the pip build has it on Linux: at::parallel_for is inline (ATen/ParallelOpenMP.h), so
+# without -fopenmp its `omp parallel` is ignored and every CPU kernel runs on one thread. torch's
+# own libgomp.so.1, loaded first, serves the library too. -DWITH_OPENMP=OFF for a torch built
+# without OpenMP (torch.backends.openmp.is_available() is False: macOS, some source builds).
+option(WITH_OPENMP "Build the CPU kernels with OpenMP (torch's at::parallel_for)" ON)
+if(WITH_OPENMP)
+  find_package(OpenMP REQUIRED COMPONENTS CXX)
+  target_link_libraries(livip3d_ops PRIVATE OpenMP::OpenMP_CXX)
+endif()
 if(WITH_CUDA)
   target_compile_definitions(livip3d_ops PRIVATE WITH_CUDA)
   # The libcudart.so that torch uses, not a second, static runtime (CMake's default).

@@ -2,6 +2,8 @@
 
 * ``devices``: ``["cpu"]`` plus ``"cuda"`` when livip3d has CUDA kernels and torch sees a GPU.
 * ``@pytest.mark.cuda`` (or ``requires_cuda``): tests that need a GPU; skipped cleanly without one.
+* ``@pytest.mark.slow``: not run by the default ``pytest`` (pyproject.toml's addopts); ``pytest -m ""``
+  runs everything, as CI does. Both markers are declared in pyproject.toml.
 * ``seed`` / ``gen`` / ``np_rng``: per-test seeds, stable across runs (derived from the test id).
 * ``assert_voxelization_equal(a, b)``: bitwise equality of op outputs, reporting the first
   differing row on a mismatch.
@@ -37,11 +39,6 @@ PAPER_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 FLOAT_DTYPES = [torch.float32, torch.float64, torch.float16, torch.bfloat16]
 _INT_VIEW = {torch.float64: torch.int64, torch.float32: torch.int32, torch.float16: torch.int16,
              torch.bfloat16: torch.int16}
-
-
-def pytest_configure(config):
-    config.addinivalue_line("markers", "cuda: needs a CUDA device")
-    config.addinivalue_line("markers", "slow: takes more than a few seconds (still runs in CI)")
 
 
 def pytest_collection_modifyitems(config, items):

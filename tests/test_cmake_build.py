@@ -1,7 +1,8 @@
 """The CMake/libtorch build (CMakeLists.txt): configure and build liblivip3d_ops.so from csrc/, load
 it with torch.ops.load_library in a fresh interpreter that never imports livip3d (so the operators
 come from that library, not the pip-built livip3d._C), and check its results against the pure-torch
-references. CPU only; the build takes a minute or two on 2 cores.
+references. CPU only; the build takes a few minutes on 2 cores, so the test is marked slow: the
+default `pytest` skips it, `pytest -m ""` (CI) runs it.
 """
 from __future__ import annotations
 
@@ -64,6 +65,10 @@ def test_cmake_build_loads_and_matches_reference(tmp_path):
     print(f"CMake configure + build: {time.monotonic() - start:.0f} s")
     library = build / "liblivip3d_ops.so"
     assert library.is_file(), f"the build made no {library.name}: {sorted(p.name for p in build.iterdir())}"
+    if sys.platform.startswith("linux") and torch.backends.openmp.is_available() and shutil.which("readelf"):
+        # Built with OpenMP like the pip build (else at::parallel_for runs every kernel on one thread).
+        dynamic = _run(["readelf", "-d", str(library)]).stdout
+        assert "libgomp" in dynamic, f"liblivip3d_ops.so does not link OpenMP:\n{dynamic}"
 
     gen = torch.Generator().manual_seed(1234)
     lo, hi = torch.tensor(RANGE[:3]), torch.tensor(RANGE[3:])

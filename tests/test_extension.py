@@ -33,3 +33,14 @@ def test_cuda_query_matches_the_build():
     assert livip3d.ops.cuda_compiled() == build_info.WITH_CUDA
     assert livip3d.ops.cuda_available() == (build_info.WITH_CUDA and torch.cuda.is_available())
 
+
+
+def test_wheel_user_is_told_which_torch_to_install(monkeypatch):
+    # An installed wheel has no source tree to rebuild from: the message names the torch to install.
+    build_info = importlib.import_module("livip3d._build_info")
+    monkeypatch.setattr(build_info, "TORCH_VERSION", "2.13.0+cpu")
+    monkeypatch.setattr(_extension, "_source_tree", lambda: False)
+    monkeypatch.setattr(torch, "__version__", "2.14.1+cu130")
+    with pytest.raises(ImportError, match=r"pip install torch==2\.13\.0\+cpu --index-url "
+                                          r"https://download\.pytorch\.org/whl/cpu"):
+        _extension.load()
