@@ -248,6 +248,11 @@ def _targets(rows: list[dict[str, Any]], device: torch.device) -> None:
         row["target"], row["target_met"] = text, bool(met)
 
 
+def groups(device: torch.device | str) -> int:
+    """How many timed groups `run` reports (the command line's progress count)."""
+    return 5
+
+
 def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
     """The deformable BEV benchmarks on `device`: attention fwd and fwd+bwd, the LiDAR branch, bev_sample."""
     device = torch.device(device)

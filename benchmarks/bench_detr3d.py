@@ -34,7 +34,8 @@ import torch
 from livip3d import ops
 from livip3d.compat import detr3d as compat
 
-from .timing import measure_interleaved, peak_memory_mib, tensor_bytes
+from . import timing
+from .timing import measure_interleaved, peak_memory_mib, report, tensor_bytes
 
 LEVEL_SIZES = ((116, 200), (58, 100), (29, 50), (15, 25))
 CAMS = 6
@@ -135,7 +136,7 @@ def _rows_for(name: str, variants: dict[str, tuple[Callable[[], Any], bool | Non
     reference = rows[0]
     for row in rows:
         row["speedup"] = reference["median_ms"] / row["median_ms"]
-    return rows
+    return report(rows)
 
 
 def _bench_shape(original: ModuleType, queries: int, device: torch.device, quick: bool) -> list[dict]:
@@ -178,7 +179,7 @@ def _bench_shape(original: ModuleType, queries: int, device: torch.device, quick
                 return (out, *torch.autograd.grad(out, wrt + params, grad_out))
         return fn
 
-    rows: list[dict] = [info]
+    rows: list[dict] = report([info])
     fwd: dict[str, tuple] = {"DETR3D (pure torch)": (forward(theirs), None, None)}
     both: dict[str, tuple] = {"DETR3D (pure torch)": (step(theirs), None, None)}
     if fused:
@@ -195,7 +196,12 @@ def _bench_shape(original: ModuleType, queries: int, device: torch.device, quick
     rows += _rows_for("detr3d cross-attn (fwd)", fwd, context, device, quick, _bytes(inputs, theirs, valid_pairs, False))
     rows += _rows_for("detr3d cross-attn (fwd+bwd)", both, context, device, quick,
                       _bytes(inputs, theirs, valid_pairs, True))
-    return rows + skipped
+    return rows + report(skipped)
+
+
+def groups(device: torch.device | str) -> int:
+    """How many timed groups `run` reports (the command line's progress count)."""
+    return 2 * (len(QUERIES) if timing.FULL else 1)
 
 
 def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
@@ -206,6 +212,6 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
     if original is None:
         return [dict(op="detr3d cross-attn", variant="all", skipped=f"{ORIGINAL_PATH} not found (needs the source tree)")]
     rows: list[dict[str, Any]] = []
-    for queries in (QUERIES[:1] if quick else QUERIES):
+    for queries in QUERIES if timing.FULL else QUERIES[:1]:  # the first is the paper's Nq
         rows += _bench_shape(original, queries, device, quick)
     return rows

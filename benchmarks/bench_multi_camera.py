@@ -30,7 +30,8 @@ import torch
 from livip3d import ops
 from livip3d.reference.multi_camera import detr3d_feature_sampling, detr3d_img_metas
 
-from .timing import measure_interleaved, peak_memory_mib
+from . import timing
+from .timing import measure_interleaved, peak_memory_mib, report
 
 PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 IMAGE_SIZE = (900.0, 1600.0)  # unpadded: what DETR3D normalizes by
@@ -40,6 +41,7 @@ CHANNELS = 256
 QUERIES = (900, 300)
 TARGET_QUERIES = 900
 OP = "multi_camera_sample"
+REFERENCE = "reference (DETR3D sampling+softmax)"  # DETR3D's feature_sampling, then the masked softmax
 
 
 def _log(message: str) -> None:
@@ -201,11 +203,16 @@ def _target(row: dict[str, Any], device: torch.device, backward: bool) -> None:
     row["target"], row["target_met"] = text, bool(met)
 
 
+def groups(device: torch.device | str) -> int:
+    """How many timed groups `run` reports (the command line's progress count)."""
+    return 2 * (len(QUERIES) if timing.FULL else 1)
+
+
 def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
     """multi_camera_sample forward and forward + backward at Nq = 900 and 300 on `device`."""
     device = torch.device(device)
     rows: list[dict[str, Any]] = []
-    for queries in QUERIES:
+    for queries in QUERIES if timing.FULL else QUERIES[:1]:  # the target Nq first
         inputs = make_inputs(queries, device)
         label = f"Nq={queries}, 6 cams, L=4, C={CHANNELS}"
         for backward in (False, True):
@@ -222,8 +229,9 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
                                       f"{float((seen == 0).float().mean()):.0%} seen by none, "
                                       f"{float((seen >= 2).float().mean()):.0%} by two or more",
                                  cloud=label, queries=queries))
+                report(rows[-1:])
             moved = bytes_moved(inputs, mask, backward)
-            variants = {"reference (DETR3D sampling + masked softmax)": (reference_fn, None, None),
+            variants = {REFERENCE: (reference_fn, None, None),
                         "fused": (fused_fn, agrees, err)}
             if device.type == "cuda":
                 # The levels channels-last (C innermost), read in place: each tap one coalesced read.
@@ -234,7 +242,7 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
             _log(f"{label}: timing {variant_of}")
             stats = measure_interleaved({name: fn for name, (fn, _, _) in variants.items()}, device=device,
                                         quick=quick)
-            reference_ms = stats["reference (DETR3D sampling + masked softmax)"]["median_ms"]
+            reference_ms = stats[REFERENCE]["median_ms"]
             for name, (fn, ok, error) in variants.items():
                 st = stats[name]
                 row = dict(op=f"{OP} ({variant_of})", variant=name, cloud=label, queries=queries, **st,
@@ -244,4 +252,5 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
                 rows.append(row)
                 if ok is not None:
                     _target(row, device, backward)
+            report(rows[-len(variants):])
     return rows

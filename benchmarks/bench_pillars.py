@@ -25,7 +25,8 @@ from livip3d import ops
 from livip3d import reference as ref
 from livip3d.data import synthetic_lidar
 
-from .timing import OpBench, tensor_bytes
+from . import timing
+from .timing import OpBench, report, tensor_bytes
 
 VOXEL_SIZE = (0.2, 0.2, 8.0)
 POINT_CLOUD_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
@@ -35,7 +36,7 @@ PFN_CHANNELS = 64
 NX, NY = 512, 512
 SWEEPS = (10, 5)
 TARGET_CLOUD = "10 sweeps"  # the performance targets are stated for the 10-sweep cloud
-SPCONV_LABEL = "spconv PointToVoxel (hash order, not first-come)"
+SPCONV_LABEL = "spconv PointToVoxel (hash order)"  # not first-come: its note says how far it overlaps
 
 
 def _log(message: str) -> None:
@@ -251,11 +252,16 @@ def _targets(rows: list[dict], device: torch.device) -> None:
         row["target"], row["target_met"] = text, bool(met)
 
 
+def groups(device: torch.device | str) -> int:
+    """How many timed groups `run` reports (the command line's progress count)."""
+    return 4 * (len(SWEEPS) if timing.FULL else 1)
+
+
 def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
     """All pillar benchmarks on `device`; one dict per (op, variant, cloud), plus info rows."""
     device = torch.device(device)
     rows: list[dict[str, Any]] = []
-    for sweeps in SWEEPS:
+    for sweeps in SWEEPS if timing.FULL else SWEEPS[:1]:  # the target cloud first
         points = synthetic_lidar(sweeps, seed=0).to(device)
         cloud = f"{sweeps} sweeps"
         # Non-empty pillars before the max_voxels cap, from the reference's cell assignment.
@@ -270,6 +276,7 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
                               f"(max_points {MAX_POINTS})",
                          cloud=cloud, points=int(points.shape[0]), points_in_range=inside,
                          pillars_nonempty=nonempty, pillars_kept=m, points_kept=kept))
+        report(rows[-1:])
         context = dict(cloud=cloud, points=int(points.shape[0]), pillars=m)
         rows += _bench_hard_voxelize(points, context, device, quick)
         rows += _bench_pfn_scatter(points, voxelized, context, device, quick)

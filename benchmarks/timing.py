@@ -23,16 +23,46 @@ from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 import numpy as np
 import torch
 
-# Defaults per (device type, quick). Repeats are adaptive: at least `repeats` timed calls, more
+# Defaults per (device type, mode). Repeats are adaptive: at least `repeats` timed calls, more
 # until `min_time_s` of timed work is spent, never more than `max_repeats`. On the 2-core CPU
 # machine the slow torch references (~0.3-0.7 s a call) then get the minimum count, while the
-# sub-millisecond fused ops get enough calls for a stable median.
+# sub-millisecond fused ops get enough calls for a stable median. "default" is the plain
+# `livip3d-bench` run (a minute or two on a 2-core CPU), "full" is `--full`, "quick" `--quick`.
 _DEFAULTS = {
-    ("cpu", True): dict(warmup=1, repeats=5, min_time_s=0.3, max_repeats=200),
-    ("cpu", False): dict(warmup=2, repeats=11, min_time_s=1.5, max_repeats=1000),
-    ("cuda", True): dict(warmup=5, repeats=20, min_time_s=0.1, max_repeats=500),
-    ("cuda", False): dict(warmup=10, repeats=100, min_time_s=0.5, max_repeats=5000),
+    ("cpu", "quick"): dict(warmup=1, repeats=3, min_time_s=0.1, max_repeats=50),
+    ("cpu", "default"): dict(warmup=1, repeats=5, min_time_s=0.3, max_repeats=200),
+    ("cpu", "full"): dict(warmup=2, repeats=11, min_time_s=1.5, max_repeats=1000),
+    ("cuda", "quick"): dict(warmup=5, repeats=20, min_time_s=0.1, max_repeats=500),
+    ("cuda", "default"): dict(warmup=10, repeats=100, min_time_s=0.5, max_repeats=5000),
+    ("cuda", "full"): dict(warmup=10, repeats=100, min_time_s=0.5, max_repeats=5000),
 }
+
+#: Set by ``--full``: every input shape of every benchmark and the longer CPU timing runs. Without
+#: it each benchmark times its paper-target shape only (the benchmark modules read this flag).
+FULL = False
+
+
+def mode(quick: bool) -> str:
+    """The timing mode of a run: "quick" (--quick), "full" (--full) or "default"."""
+    return "quick" if quick else ("full" if FULL else "default")
+
+
+#: Called with the rows of each finished group (one op on one input) as soon as it is timed, so
+#: the command line can print them while the rest runs; None: nothing is reported early.
+_reporter: Callable[[list[dict[str, Any]]], None] | None = None
+
+
+def set_reporter(fn: Callable[[list[dict[str, Any]]], None] | None) -> None:
+    global _reporter
+    _reporter = fn
+
+
+def report(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Hands a finished group's rows (timed, skipped or info rows) to the reporter; returns them."""
+    if _reporter is not None and rows:
+        _reporter(rows)
+    return rows
+
 
 _L2_FLUSH_BYTES = 256 << 20  # larger than any current GPU's L2 (H100: 50 MB, B200: 126 MB)
 _l2_buffers: dict[str, torch.Tensor] = {}
@@ -40,7 +70,7 @@ _l2_buffers: dict[str, torch.Tensor] = {}
 
 def defaults(device: torch.device | str, quick: bool) -> dict[str, Any]:
     """The warm-up / repeat settings `measure_interleaved` uses for this device type and mode."""
-    return dict(_DEFAULTS[(torch.device(device).type, bool(quick))])
+    return dict(_DEFAULTS[(torch.device(device).type, mode(quick))])
 
 
 def _flush_l2(device: torch.device) -> None:
@@ -359,7 +389,7 @@ class OpBench:
         reference = next((r for r in rows if r["variant"] == "reference"), None)
         for row in rows:
             row["speedup"] = reference["median_ms"] / row["median_ms"] if reference else None
-        return rows + self.skipped
+        return report(rows + self.skipped)
 
 
 # --- reporting -------------------------------------------------------------------------------
