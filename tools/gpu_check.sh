@@ -21,7 +21,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-$PWD/gpu-out}
 mkdir -p "$out"
-sanitize=0 bench=1 model=0 tests=() bench_args=()
+sanitize=0 bench=1 model=0 tests=() bench_args=(--full)  # --full: every shape (the default run is the short one)
 while [ $# -gt 0 ]; do
   case $1 in
     --sanitize) sanitize=1 ;;
@@ -57,7 +57,7 @@ echo "built in $((SECONDS - start)) s"
 python -c 'import livip3d; assert livip3d.ops.cuda_available(), "CUDA kernels missing"; print("cuda kernels: ok")' || exit 1
 
 step "tests"
-python -m pytest tests -q -rs -p no:cacheprovider --continue-on-collection-errors "${tests[@]}" --junitxml="$out/tests.xml" 2>&1 | tee "$out/tests.log" | tail -25
+python -m pytest tests -q -rs -p no:cacheprovider -m "" --continue-on-collection-errors "${tests[@]}" --junitxml="$out/tests.xml" 2>&1 | tee "$out/tests.log" | tail -25
 [ "${PIPESTATUS[0]}" = 0 ] || status=1
 
 if [ "$bench" = 1 ]; then

@@ -88,7 +88,7 @@ fi
 # ------------------------------------------------------------------------------------ tests
 pytest_check() {  # pytest_check name file...: runs pytest, records PASS/FAIL/SKIP from its result line
   local name=$1; shift
-  timeout "${TEST_TIMEOUT:-240}" python -m pytest "$@" -q -rs -p no:cacheprovider --junitxml="$out/$name.xml" \
+  timeout "${TEST_TIMEOUT:-240}" python -m pytest -m "" "$@" -q -rs -p no:cacheprovider --junitxml="$out/$name.xml" \
     > "$out/$name.log" 2>&1
   local rc=$? line
   line=$(grep -E '^(=+ )?[0-9]+ (passed|failed|skipped|error)|no tests ran' "$out/$name.log" | tail -1 | sed 's/=//g; s/^ *//; s/ *$//')
