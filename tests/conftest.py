@@ -41,7 +41,45 @@ _INT_VIEW = {torch.float64: torch.int64, torch.float32: torch.int32, torch.float
              torch.bfloat16: torch.int16}
 
 
+# Tests that take the longest on a 2-core CPU (`--durations`), marked slow here in one place
+# rather than in each file: node ids relative to tests/, a parametrized test by its name (all
+# its cases) or by one case id. The default `pytest` skips them; `pytest -m ""` (CI) runs them.
+SLOW_TESTS = frozenset({
+    # --durations on the 2-core CPU under heavy load (s): the whole default run took 2283 s there,
+    # these 1449 s of it.
+    "test_model_learns_from_sensors.py::test_tiny_model_learns_from_sensors",  # 381
+    "test_bench_model.py::test_ops_model_quick_runs_on_cpu",  # 271
+    "test_bev_deformable_attention.py::test_gradcheck",  # 118 + 71
+    "test_bev_deformable_attention.py::test_opcheck[float32]",  # 117 (float64 stays: 30)
+    "test_bev_deformable_attention.py::test_random_sweep",  # 104
+    "test_train_cli.py::test_ddp_two_cpu_processes_stay_in_sync",  # 69
+    "test_train_cli.py::test_checkpoints_and_bitwise_resume",  # 53
+    "test_train_cli.py::test_process_and_thread_prefetch_train_the_same",  # 17
+    "test_reference_multi_camera.py::test_gradcheck",  # 20 + 16
+    "test_reference_bev_deformable.py::test_gradcheck_all_inputs",  # 21 + 14
+    "test_multi_camera_sample.py::test_random_sweep",  # 30
+    "test_multi_camera_gather.py::test_random_sweep",  # 27
+    "test_bev_sample.py::test_random_sweep",  # 16
+    # The random voxelization sweep: chunk 0 stays in the default run, the other nine (~10 s each) not.
+    "test_hard_voxelize.py::test_random_sweep[1]",
+    "test_hard_voxelize.py::test_random_sweep[2]",
+    "test_hard_voxelize.py::test_random_sweep[3]",
+    "test_hard_voxelize.py::test_random_sweep[4]",
+    "test_hard_voxelize.py::test_random_sweep[5]",
+    "test_hard_voxelize.py::test_random_sweep[6]",
+    "test_hard_voxelize.py::test_random_sweep[7]",
+    "test_hard_voxelize.py::test_random_sweep[8]",
+    "test_hard_voxelize.py::test_random_sweep[9]",
+})
+
+
+@pytest.hookimpl(tryfirst=True)  # before the -m selection, which must see these marks
 def pytest_collection_modifyitems(config, items):
+    slow = pytest.mark.slow
+    for item in items:
+        node = item.nodeid.split("tests/", 1)[-1]
+        if node in SLOW_TESTS or node.split("[", 1)[0] in SLOW_TESTS:
+            item.add_marker(slow)
     if CUDA:
         return
     skip = pytest.mark.skip(reason=CUDA_SKIP_REASON)
