@@ -11,6 +11,7 @@ links. `pip install -v ...` shows ninja's [n/N] progress.
 """
 import glob
 import os
+import shutil
 import sys
 import sysconfig
 
@@ -61,6 +62,19 @@ class Build(BuildExtension):
         tag = f"{sysconfig.get_platform()}-{sys.implementation.cache_tag}"
         self.build_temp = os.path.join(ROOT, "build", f"temp.{tag}")
         self.force = True
+
+    def copy_extensions_to_source(self) -> None:
+        # Into the source tree (inplace / editable builds) by rename, not by rewriting the file in
+        # place: a Python process that has the old library loaded (a test run, a notebook) keeps
+        # its copy instead of crashing on a truncated mapping.
+        build_py = self.get_finalized_command("build_py")
+        for ext in self.extensions:
+            inplace_file, regular_file = self._get_inplace_equivalent(build_py, ext)
+            os.makedirs(os.path.dirname(inplace_file) or ".", exist_ok=True)
+            partial = f"{inplace_file}.partial"
+            shutil.copyfile(regular_file, partial)
+            shutil.copymode(regular_file, partial)
+            os.replace(partial, inplace_file)
 
 
 def extensions():

@@ -2,7 +2,7 @@
 // Shared checks both backends use; the math lives in common/bev_math.h.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include "bev_map.h"
 

@@ -1,7 +1,7 @@
 // The BEV map (B, E, H, W) as the bev_* kernels read it: through its strides.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include <cstdint>
 

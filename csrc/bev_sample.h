@@ -2,7 +2,7 @@
 // for models with other attention forms). Shared checks; the math is common/bev_math.h's.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include "bev_map.h"
 

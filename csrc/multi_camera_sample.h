@@ -3,7 +3,7 @@
 // Shared checks both backends use; the math lives in common/camera_math.h.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include <string>
 

@@ -1,7 +1,7 @@
 // pillar_features: the 10-D PointPillars point decoration (SPEC §3). Shared checks.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include "voxel_grid.h"
 

@@ -2,7 +2,7 @@
 // and the row -> cell rule both backends use.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 #include <c10/macros/Macros.h>
 
 namespace livip3d {

@@ -1,5 +1,6 @@
 // hard_voxelize on the CPU: one sequential first-come pass over the points (cell indices and the
 // copy into voxels run in parallel around it).
+#include <ATen/ops/empty.h>
 #include <torch/library.h>
 
 #include "voxel_assign.h"

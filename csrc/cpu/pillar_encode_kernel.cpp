@@ -1,5 +1,6 @@
 // pillar_encode on the CPU: the first-come assignment, then each voxel decorated point by point
 // and reduced through the PFN, then the pillars scattered into the canvas plane by plane.
+#include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
 #include <cstring>

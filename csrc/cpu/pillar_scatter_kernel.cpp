@@ -2,6 +2,8 @@
 // the GPU), then the canvas is written plane by plane.
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#include <ATen/ops/full.h>
+#include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
 #include "../pillar_scatter.h"

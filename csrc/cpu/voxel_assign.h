@@ -1,7 +1,7 @@
 // First-come voxel assignment on the CPU, shared by hard_voxelize and the fused pillar encoder.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
