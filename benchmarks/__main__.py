@@ -63,11 +63,14 @@ def say(label: str, text: str) -> None:
     print(textwrap.fill(text, WIDTH, initial_indent=f"{label:<9}", subsequent_indent=" " * 9,
                         break_on_hyphens=False, break_long_words=False), flush=True)
 
-MODES_HELP = """modes (times on a busy 2-core CPU; a GPU run takes a fraction of these):
-  default   each op at its paper-target shape (10-sweep cloud, Nq=900, the BEV map), short timing
-            runs: first row within ~20 s, ~1-2 min in all
-  --full    every shape (5- and 10-sweep clouds, Nq=900 and 300) and longer timing runs: ~10 min
-  --quick   the default shapes, fewest calls (a smoke run): ~1 min
+MODES_HELP = """modes (CPU times for a 2-core machine; a GPU run takes a fraction of these):
+  default   each op at its paper-target shape (10-sweep cloud, Nq=900, the BEV map), 12 groups with
+            short timing runs: about a minute on an idle machine, first row after ~10 s (estimated
+            from the per-call times at load 1.5; at a load average of 11 the first row came after
+            80 s, half of it importing torch, and the run took several minutes)
+  --full    every shape (5- and 10-sweep clouds, Nq=900 and 300), the PFN + scatter training chain
+            and longer timing runs: 21 groups, ~10 min on an idle machine
+  --quick   the default shapes with the fewest calls (a smoke run)
   --ops model   the whole Li-ViP3D++ model per frame: ~1 min on CPU (tiny model), minutes on a GPU
 """
 

@@ -254,7 +254,7 @@ def _targets(rows: list[dict], device: torch.device) -> None:
 
 def groups(device: torch.device | str) -> int:
     """How many timed groups `run` reports (the command line's progress count)."""
-    return 4 * (len(SWEEPS) if timing.FULL else 1)
+    return 4 * len(SWEEPS) if timing.FULL else 3
 
 
 def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
@@ -279,7 +279,8 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
         report(rows[-1:])
         context = dict(cloud=cloud, points=int(points.shape[0]), pillars=m)
         rows += _bench_hard_voxelize(points, context, device, quick)
-        rows += _bench_pfn_scatter(points, voxelized, context, device, quick)
+        if timing.FULL:  # the training chain is mostly torch's own Linear/BN/amax: slow on a CPU, --full only
+            rows += _bench_pfn_scatter(points, voxelized, context, device, quick)
         rows += _bench_encode(points, context, device, quick)
         rows += _bench_scatter(voxelized[1], context, device, quick)
     _targets(rows, device)
