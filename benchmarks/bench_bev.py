@@ -40,7 +40,7 @@ TARGETS_CPU_SPEEDUP = {"fwd": 5.0, "fwd+bwd": 3.0}
 
 
 def _log(message: str) -> None:
-    print(f"[bev] {message}", file=sys.stderr, flush=True)
+    print(f"[bev] {message}"[:120], file=sys.stderr, flush=True)  # progress, beside the table on stdout
 
 
 def _inputs(device: torch.device) -> list[torch.Tensor]:

@@ -48,7 +48,7 @@ ORIGINAL_PATH = Path(__file__).resolve().parents[1] / "tests" / "detr3d_original
 
 
 def _log(message: str) -> None:
-    print(f"[detr3d] {message}", file=sys.stderr, flush=True)
+    print(f"[detr3d] {message}"[:120], file=sys.stderr, flush=True)  # progress, beside the table on stdout
 
 
 def _load_original() -> ModuleType | None:

@@ -45,7 +45,7 @@ REFERENCE = "reference (DETR3D sampling+softmax)"  # DETR3D's feature_sampling, 
 
 
 def _log(message: str) -> None:
-    print(f"[multi_camera] {message}", file=sys.stderr, flush=True)
+    print(f"[multi_camera] {message}"[:120], file=sys.stderr, flush=True)  # progress, beside the table on stdout
 
 
 def camera_rig(batch: int = 1) -> torch.Tensor:

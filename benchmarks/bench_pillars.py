@@ -41,7 +41,7 @@ SPCONV_LABEL = "spconv PointToVoxel (hash order)"  # not first-come: its note sa
 
 def _log(message: str) -> None:
     # Progress goes to stderr so stdout stays the report (header, table, notes).
-    print(f"[pillars] {message}", file=sys.stderr, flush=True)
+    print(f"[pillars] {message}"[:120], file=sys.stderr, flush=True)  # progress, beside the table on stdout
 
 
 def _nonzero(*tensors: torch.Tensor) -> bool:
