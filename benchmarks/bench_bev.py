@@ -40,7 +40,7 @@ TARGETS_CPU_SPEEDUP = {"fwd": 5.0, "fwd+bwd": 3.0}
 
 
 def _log(message: str) -> None:
-    print(f"[bev] {message}", file=sys.stderr, flush=True)
+    print(f"[bev] {message}"[:120], file=sys.stderr, flush=True)  # progress, beside the table on stdout
 
 
 def _inputs(device: torch.device) -> list[torch.Tensor]:
@@ -246,6 +246,11 @@ def _targets(rows: list[dict[str, Any]], device: torch.device) -> None:
             speedup = row.get("speedup") or float("nan")
             text, met = f">= {want:g}x the torch reference on CPU (got {speedup:.2f}x)", speedup >= want
         row["target"], row["target_met"] = text, bool(met)
+
+
+def groups(device: torch.device | str) -> int:
+    """How many timed groups `run` reports (the command line's progress count)."""
+    return 5
 
 
 def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
