@@ -340,3 +340,52 @@ def test_not_differentiable_is_explicit(op_name):
     except RuntimeError:
         return  # explicit: backward refuses
     assert leaf.grad is not None, "backward succeeded but gave no gradient to an input that requires grad"
+
+
+# ------------------------------------------------------------- PillarEncoder BatchNorm precision
+def _exact_grid_cloud(cloud):
+    """The cloud with x, y, z on a 1/1024 m lattice and a grid of 0.25 m cells on whole metres:
+    float32 and float64 then voxelize alike (p - lo and the division are exact), so a float64
+    copy of the encoder is the truth of the float32 one."""
+    cloud = cloud.clone()
+    cloud[:, :3] = torch.round(cloud[:, :3] * 1024) / 1024
+    return cloud, (0.25, 0.25, 8.0), (-51.0, -51.0, -5.0, 51.0, 51.0, 3.0)
+
+
+def _bn_precision(cloud, device):
+    import copy
+
+    from livip3d.models import PillarEncoder
+
+    points, voxel_size, point_cloud_range = _exact_grid_cloud(cloud)
+    torch.manual_seed(0)
+    encoder = PillarEncoder(voxel_size=voxel_size, point_cloud_range=point_cloud_range).train()
+    with torch.no_grad():
+        encoder.norm.weight.uniform_(0.5, 1.5)
+        encoder.norm.bias.uniform_(-0.5, 0.5)
+    truth = copy.deepcopy(encoder).double()
+    with torch.no_grad():
+        expected = truth(points.double())
+        got = encoder.to(device)(points.to(device)).cpu().double()
+
+    def rel(a, b):
+        return float((a.cpu().double() - b).abs().max() / b.abs().max())
+
+    return rel(got, expected), rel(encoder.norm.running_var, truth.norm.running_var)
+
+
+def test_pillar_encoder_batch_norm_precision(synthetic_cloud):
+    """Training-mode float32 against a float64 truth on a 10-sweep cloud: the BatchNorm over the
+    (M, F, P) layout mmdet3d uses (an (M * P, F) view lost ~1e-3 of the canvas and ~4e-4 of the
+    running variance here; this layout ~3e-7 and ~7e-8)."""
+    canvas_error, running_var_error = _bn_precision(synthetic_cloud, "cpu")
+    assert canvas_error < 1e-5, canvas_error
+    assert running_var_error < 1e-6, running_var_error
+
+
+@requires_cuda
+@pytest.mark.cuda
+def test_pillar_encoder_batch_norm_precision_cuda(synthetic_cloud):
+    canvas_error, running_var_error = _bn_precision(synthetic_cloud, "cuda")
+    assert canvas_error < 1e-5, canvas_error
+    assert running_var_error < 1e-6, running_var_error

@@ -80,8 +80,12 @@ class PillarEncoder(nn.Module):
         voxels, coors, num_points = impl.hard_voxelize(points, self.voxel_size, self.point_cloud_range,
                                                        self.max_points, self.max_voxels)
         features = impl.pillar_features(voxels, num_points, coors, self.voxel_size, self.point_cloud_range)
-        m, p, width = features.shape
-        x = self.norm(self.linear(features).view(m * p, self.linear.out_features)).view(m, p, self.linear.out_features)
-        pillars = F.relu(x).amax(dim=1)
+        # BatchNorm over (M, F, P), the layout mmdet3d normalizes, not an (M * P, F) view: torch's CPU
+        # batch norm accumulates the (M * P, F) layout in float32 and loses ~1e-3 of the canvas and
+        # ~1e-4 of the running variance against a float64 truth at a paper-size cloud, against ~1e-6
+        # for this layout. CUDA reduces either layout with a parallel reduction (no such drift);
+        # this layout is mmdet3d's there too. Both are tested against the float64 truth.
+        x = self.norm(self.linear(features).permute(0, 2, 1).contiguous())  # (M, F, P)
+        pillars = F.relu(x).amax(dim=2)
         batch_size = 1 if isinstance(points, torch.Tensor) else len(clouds)
         return impl.pillar_scatter(pillars, coors, self.grid_size, batch_size)
