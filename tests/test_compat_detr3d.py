@@ -439,3 +439,92 @@ def test_runs_on_the_multi_camera_sample_op_in_sigmoid_mode(monkeypatch, np_rng)
     assert logits.shape == (2, 30, 4 * 3) and points is ref and list(pc_range) == PC_RANGE
     assert image_size == (float(IMAGE_SIZE[0]), float(IMAGE_SIZE[1]))
     assert torch.equal(matrices, lidar2img) and all(a is b for a, b in zip(mlvl_feats, feats))
+
+
+# ------------------------------------------------------------------- initialization and order
+class TinyTransformer(TinyDecoder):
+    """TinyDecoder with DETR3D's ``Detr3DTransformer.init_weights`` logic: Xavier on every matrix,
+    then ``init_weight()`` on the modules that are instances of DETR3D's class."""
+
+    def init_weights(self):
+        for p in self.parameters():
+            if p.dim() > 1:
+                nn.init.xavier_uniform_(p)
+        for m in self.modules():
+            if isinstance(m, original.Detr3DCrossAtten):
+                m.init_weight()
+
+
+def _assert_detr3d_initialized(attn):
+    assert not attn.attention_weights.weight.any() and not attn.attention_weights.bias.any()
+    assert not attn.output_proj.bias.any()
+    w = attn.output_proj.weight
+    bound = math.sqrt(6.0 / (w.shape[0] + w.shape[1]))  # xavier_uniform_, gain 1
+    assert w.abs().max() <= bound and w.std() > bound / 4
+
+
+def test_init_weights_is_detr3ds_init_weight():
+    torch.manual_seed(0)
+    ours = compat.Detr3DCrossAtten(embed_dims=16, num_heads=4, num_levels=2, num_points=3, num_cams=2)
+    with torch.no_grad():
+        for p in ours.parameters():
+            p.normal_()
+    torch.manual_seed(1)
+    ours.init_weights()
+    torch.manual_seed(1)
+    theirs = original.Detr3DCrossAtten(embed_dims=16, num_heads=4, num_levels=2, num_points=3, num_cams=2)
+    theirs.load_state_dict(ours.state_dict())
+    torch.manual_seed(1)
+    theirs.init_weight()
+    for (name, a), b in zip(theirs.state_dict().items(), ours.state_dict().values()):
+        assert torch.equal(a, b), name
+    _assert_detr3d_initialized(ours)
+
+
+def test_swap_then_init_weights():
+    """Swapped before the model's init_weights: DETR3D's transformer init misses ours (it tests
+    isinstance of its own class); init_cross_attention afterwards gives DETR3D's initialization."""
+    model = TinyTransformer()
+    assert compat.swap_cross_attention(model) == 2
+    model.init_weights()
+    assert all(layer["attn"].attention_weights.weight.any() for layer in model.layers)  # the pitfall
+    head = model.head.weight.clone()
+    assert compat.init_cross_attention(model) == 2
+    for layer in model.layers:
+        _assert_detr3d_initialized(layer["attn"])
+    assert torch.equal(model.head.weight, head)  # nothing else touched
+
+
+def test_swap_under_an_mmengine_parent_is_initialized_by_its_init_weights():
+    mmengine_model = pytest.importorskip("mmengine.model", reason="mmengine is not installed")
+
+    class Parent(mmengine_model.BaseModule):
+        def __init__(self):
+            super().__init__()
+            self.attn = original.Detr3DCrossAtten(embed_dims=8, num_heads=2, num_levels=1, num_points=2, num_cams=1)
+
+    model = Parent()
+    assert compat.swap_cross_attention(model) == 1
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_()
+    model.init_weights()
+    _assert_detr3d_initialized(model.attn)
+
+
+def test_swap_after_checkpoint_load_keeps_the_loaded_weights(np_rng):
+    source = randomize(TinyTransformer().double(), np_rng)
+    checkpoint = copy.deepcopy(source.state_dict())
+    model = TinyTransformer().double()
+    model.init_weights()
+    model.load_state_dict(checkpoint)
+    assert compat.swap_cross_attention(model) == 2
+    assert list(model.state_dict()) == list(checkpoint)
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, checkpoint[key]), key
+    # ... and the checkpoint loads strictly into a model swapped first, too.
+    swapped_first = TinyTransformer().double()
+    compat.swap_cross_attention(swapped_first)
+    swapped_first.load_state_dict(checkpoint, strict=True)
+    for key, value in swapped_first.state_dict().items():
+        assert torch.equal(value, checkpoint[key]), key

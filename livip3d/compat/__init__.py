@@ -3,6 +3,6 @@
 `livip3d.compat.detr3d`: DETR3D's ``feature_sampling`` and ``Detr3DCrossAtten``, and
 ``swap_cross_attention(model)`` that puts ours in place of DETR3D's in an existing model.
 """
-from .detr3d import Detr3DCrossAtten, feature_sampling, swap_cross_attention
+from .detr3d import Detr3DCrossAtten, feature_sampling, init_cross_attention, swap_cross_attention
 
-__all__ = ["Detr3DCrossAtten", "feature_sampling", "swap_cross_attention"]
+__all__ = ["Detr3DCrossAtten", "feature_sampling", "init_cross_attention", "swap_cross_attention"]

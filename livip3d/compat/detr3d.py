@@ -48,7 +48,7 @@ import torch.nn.functional as F
 
 from .. import ops
 
-__all__ = ["Detr3DCrossAtten", "feature_sampling", "inverse_sigmoid", "swap_cross_attention"]
+__all__ = ["Detr3DCrossAtten", "feature_sampling", "init_cross_attention", "inverse_sigmoid", "swap_cross_attention"]
 
 EPS = 1e-5
 
@@ -182,11 +182,18 @@ class Detr3DCrossAtten(nn.Module):
         self.init_weight()
 
     def init_weight(self) -> None:
-        """DETR3D's initialization: zero attention weights, Xavier-uniform output projection."""
+        """DETR3D's initialization (DETR3D's method name): attention_weights' weight and bias zero,
+        output_proj's weight Xavier-uniform (gain 1) and its bias zero. position_encoder keeps
+        torch's default initialization, as in DETR3D."""
         nn.init.zeros_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
         nn.init.xavier_uniform_(self.output_proj.weight)
         nn.init.zeros_(self.output_proj.bias)
+
+    def init_weights(self) -> None:
+        """The same as `init_weight`, under mmengine's name, so that an mmengine ``BaseModule``
+        parent's default ``init_weights()`` reaches it."""
+        self.init_weight()
 
     @classmethod
     def from_module(cls, module: nn.Module) -> "Detr3DCrossAtten":
@@ -266,6 +273,17 @@ def swap_cross_attention(model: nn.Module) -> int:
     (DETR3D's, from any package; ours are left alone) by ours, with its configuration and weights
     (`Detr3DCrossAtten.from_module`). A module shared by several parents stays shared.
 
+    When to call it:
+
+    * after loading a checkpoint (or after the model's ``init_weights()``): the weights are carried
+      over as they are, and the state_dict keys do not change, so the same checkpoint also loads
+      into the swapped model;
+    * before the model's ``init_weights()``: DETR3D's ``Detr3DTransformer.init_weights`` Xavier-
+      initializes every matrix and then re-initializes only the modules that are instances of
+      DETR3D's class, which ours is not, so ours would keep Xavier attention weights instead of
+      zeros. Call `init_cross_attention(model)` after the model's ``init_weights()`` (an mmengine
+      ``BaseModule`` parent that does not override ``init_weights`` reaches ours by itself).
+
     Returns:
         the number of modules replaced. `model` itself cannot be replaced in place: for a bare
         DETR3D module use ``Detr3DCrossAtten.from_module(module)``.
@@ -284,3 +302,13 @@ def swap_cross_attention(model: nn.Module) -> int:
                     replaced[id(child)] = Detr3DCrossAtten.from_module(child)
                 setattr(parent, name, replaced[id(child)])
     return len(replaced)
+
+
+def init_cross_attention(model: nn.Module) -> int:
+    """Runs DETR3D's initialization (`Detr3DCrossAtten.init_weights`) on every one of our
+    ``Detr3DCrossAtten`` modules in `model` (`model` included); returns how many. For a model
+    swapped before its ``init_weights()``: call this after it (see `swap_cross_attention`)."""
+    modules = [m for m in model.modules() if isinstance(m, Detr3DCrossAtten)]
+    for module in modules:
+        module.init_weights()
+    return len(modules)
