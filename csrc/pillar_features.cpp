@@ -32,7 +32,7 @@ GridSpec check_pillar_features(const at::Tensor& voxels, const at::Tensor& num_p
 TORCH_LIBRARY_FRAGMENT(livip3d, m) {
   m.def(
       "pillar_features(Tensor voxels, Tensor num_points, Tensor coors, float[] voxel_size, "
-      "float[] point_cloud_range) -> Tensor");
+      "float[] point_cloud_range, bool with_center_z=False, bool with_distance=False) -> Tensor");
 }
 
 }  // namespace livip3d

@@ -389,3 +389,142 @@ def test_pillar_encoder_batch_norm_precision_cuda(synthetic_cloud):
     canvas_error, running_var_error = _bn_precision(synthetic_cloud, "cuda")
     assert canvas_error < 1e-5, canvas_error
     assert running_var_error < 1e-6, running_var_error
+
+
+# ------------------------------------------------- optional decorations: f_center z, distance
+ENCODE_OPTIONS = [dict(with_center_z=True), dict(with_distance=True), dict(with_center_z=True, with_distance=True)]
+ENCODE_OPTION_IDS = ["center_z", "distance", "both"]
+
+
+def _weights_for(gen, out_channels, channels, options, dtype=torch.float32):
+    extra = int(options.get("with_center_z", False)) + int(options.get("with_distance", False))
+    weight, bias = make_weights(gen, out_channels, channels + extra, dtype)
+    return weight, bias
+
+
+@pytest.mark.parametrize("options", ENCODE_OPTIONS, ids=ENCODE_OPTION_IDS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_options_match_reference(synthetic_cloud, gen, dtype, options):
+    weight, bias = _weights_for(gen, 24, 5, options, dtype)
+    points = synthetic_cloud[:60000].to(dtype)
+    args = (weight, bias, PAPER_VOXEL_SIZE, PAPER_RANGE, 20, 30000)
+    fused = ops.pillar_encode([points[:25000], points[25000:]], *args, **options)
+    expected = reference.pillar_encode([points[:25000], points[25000:]], *args, **options)
+    assert_canvas_close(fused, expected, str(options))
+
+
+@pytest.mark.parametrize("options", ENCODE_OPTIONS, ids=ENCODE_OPTION_IDS)
+def test_options_random(gen, seed, options):
+    points = random_points(800, SMALL_RANGE, num_features=4, seed=seed)
+    weight, bias = _weights_for(gen, 20, 4, options)
+    for max_points in (1, 3, 32):
+        args = (weight, bias, SMALL_SIZE, SMALL_RANGE, max_points, 60)
+        assert_canvas_close(ops.pillar_encode(points, *args, **options),
+                            reference.pillar_encode(points, *args, **options), f"max_points {max_points}")
+
+
+@pytest.mark.parametrize("options", ENCODE_OPTIONS, ids=ENCODE_OPTION_IDS)
+def test_options_weight_width_checked(gen, options):
+    weight, bias = make_weights(gen, 6, 5)  # C + 5 columns: too few with an option on
+    width = 10 + len(options)
+    with pytest.raises(ValueError, match=rf"weight must have shape \(F, {width}\)"):
+        ops.pillar_encode(_P, weight, bias, SMALL_SIZE, SMALL_RANGE, 4, 20, **options)
+
+
+@pytest.mark.parametrize("device", devices)
+@pytest.mark.parametrize("options", ENCODE_OPTIONS, ids=ENCODE_OPTION_IDS)
+def test_opcheck_options(device, options, gen, seed):
+    points = random_points(300, SMALL_RANGE, num_features=4, seed=seed).to(device)
+    weight, bias = _weights_for(gen, 6, 4, options)
+    args = (points, [120, 180], list(SMALL_SIZE), list(SMALL_RANGE), 5, 40, weight.to(device), bias.to(device),
+            options.get("with_center_z", False), options.get("with_distance", False))
+    torch.library.opcheck(torch.ops.livip3d.pillar_encode, args)
+
+
+# ----------------------------------------------------------------------- non-finite inputs
+NON_FINITE = [float("nan"), float("inf"), float("-inf")]
+
+
+def _assert_same_non_finite(fused, expected, context):
+    """Non-finite where the reference is, with the same value (NaN, +inf or -inf); the rest close."""
+    f, e = fused.detach().cpu(), expected.detach().cpu()
+    assert torch.equal(torch.isnan(f), torch.isnan(e)), f"NaN positions differ [{context}]"
+    assert torch.equal(torch.isposinf(f), torch.isposinf(e)), f"+inf positions differ [{context}]"
+    assert torch.equal(torch.isneginf(f), torch.isneginf(e)), f"-inf positions differ [{context}]"
+    finite = torch.isfinite(e)
+    assert_canvas_close(f[finite], e[finite], context)
+
+
+def _non_finite_cases(points, weight, bias, value):
+    channels = points.shape[1]
+    for channel in range(channels):  # a value in every point channel (x, y, z: outside the grid)
+        bad = points.clone()
+        bad[::7, channel] = value
+        yield f"points channel {channel}", bad, weight, bias
+    for row, column in ((0, 0), (3, channels + 2), (5, channels + 4)):  # a raw, f_cluster and f_center weight
+        bad = weight.clone()
+        bad[row, column] = value
+        yield f"weight[{row}, {column}]", points, bad, bias
+    bad = bias.clone()
+    bad[2] = value
+    yield "bias[2]", points, weight, bad
+
+
+def _check_non_finite(points, weight, bias, value, voxel_size, point_cloud_range, max_points, options=None,
+                      device="cpu"):
+    options = options or {}
+    for name, p, w, b in _non_finite_cases(points, weight, bias, value):
+        args = (w.to(device), b.to(device), voxel_size, point_cloud_range, max_points, 500)
+        fused = ops.pillar_encode(to_device(p, device), *args, **options)
+        expected = reference.pillar_encode(p, w, b, voxel_size, point_cloud_range, max_points, 500, **options)
+        _assert_same_non_finite(fused, expected, f"{name} = {value}")
+        if not bool(torch.isfinite(expected).all()):
+            assert not bool(torch.isfinite(fused).all())
+
+
+@pytest.mark.parametrize("options", [{}, dict(with_center_z=True, with_distance=True)], ids=["default", "both"])
+@pytest.mark.parametrize("value", NON_FINITE, ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_non_finite_match_reference(gen, seed, dtype, value, options):
+    """NaN and +-inf in every floating input (each point channel, weights, bias): the fused op
+    gives the reference's non-finite values (the PFN max and ReLU propagate NaN), with full and
+    padded voxels (max_points 2 and 32)."""
+    points = random_points(600, SMALL_RANGE, num_features=5, seed=seed).to(dtype)
+    weight, bias = _weights_for(gen, 20, 5, options, dtype)
+    for max_points in (2, 32):
+        _check_non_finite(points, weight, bias, value, SMALL_SIZE, SMALL_RANGE, max_points, options)
+
+
+def test_nan_intensity_is_not_dropped(gen):
+    """The case that went wrong: one NaN intensity in a voxel made `y > best` false and the max
+    kept the other points' value; now the pillar is NaN, as the reference and the training path."""
+    points = torch.tensor([[0.1, 0.1, 0.0, 1.0], [0.2, 0.2, 0.0, float("nan")], [1.1, 1.1, 0.0, 2.0]])
+    weight = torch.ones(3, 9)
+    bias = torch.zeros(3)
+    canvas = ops.pillar_encode(points, weight, bias, (1.0, 1.0, 2.0), (0.0, 0.0, -1.0, 2.0, 2.0, 1.0), 4, 10)
+    expected = reference.pillar_encode(points, weight, bias, (1.0, 1.0, 2.0), (0.0, 0.0, -1.0, 2.0, 2.0, 1.0), 4, 10)
+    assert torch.isnan(canvas[0, :, 0, 0]).all() and torch.isnan(expected[0, :, 0, 0]).all()
+    assert torch.isfinite(canvas[0, :, 1, 1]).all()
+    assert_same(canvas, expected, "canvas")
+
+
+@requires_cuda
+@pytest.mark.cuda
+@pytest.mark.parametrize("options", [{}, dict(with_center_z=True, with_distance=True)], ids=["default", "both"])
+@pytest.mark.parametrize("value", NON_FINITE, ids=["nan", "inf", "-inf"])
+def test_non_finite_match_reference_cuda(gen, seed, value, options):
+    points = random_points(600, SMALL_RANGE, num_features=5, seed=seed)
+    weight, bias = _weights_for(gen, 20, 5, options)
+    for max_points in (2, 32):
+        _check_non_finite(points, weight, bias, value, SMALL_SIZE, SMALL_RANGE, max_points, options, device="cuda")
+
+
+@requires_cuda
+@pytest.mark.cuda
+@pytest.mark.parametrize("options", ENCODE_OPTIONS, ids=ENCODE_OPTION_IDS)
+def test_options_cuda_matches_cpu(synthetic_cloud, gen, options):
+    weight, bias = _weights_for(gen, 64, 5, options)
+    args = (weight, bias, PAPER_VOXEL_SIZE, PAPER_RANGE, 20, 30000)
+    cpu = ops.pillar_encode(synthetic_cloud, *args, **options)
+    gpu = ops.pillar_encode(synthetic_cloud.cuda(), weight.cuda(), bias.cuda(), *args[2:], **options)
+    assert_canvas_close(gpu.cpu(), cpu, str(options))

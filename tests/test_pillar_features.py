@@ -292,3 +292,153 @@ def test_bad_input_cuda_devices():
         ops.pillar_features(_V, n, c, SMALL_SIZE, SMALL_RANGE)
     with pytest.raises(TypeError, match=r"num_points must be int32"):
         ops.pillar_features(v, n.long(), c, SMALL_SIZE, SMALL_RANGE)
+
+
+# ------------------------------------------------- optional decorations: f_center z, distance
+OPTIONS = [dict(with_center_z=True), dict(with_distance=True), dict(with_center_z=True, with_distance=True)]
+OPTION_IDS = ["center_z", "distance", "both"]
+
+
+def check_options(voxels, num_points, coors, voxel_size, point_cloud_range, options, context=""):
+    fused = ops.pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range, **options)
+    expected = reference.pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range, **options)
+    extra = int(options.get("with_center_z", False)) + int(options.get("with_distance", False))
+    assert fused.shape == (voxels.shape[0], voxels.shape[1], voxels.shape[2] + 5 + extra)
+    assert_same(fused, expected, "features", context)
+    # The default channels are unchanged by the options.
+    plain = ops.pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range)
+    assert_same(fused[..., : plain.shape[2]], plain, "default channels", context)
+    return fused
+
+
+def test_options_hand_computed():
+    voxel_size, point_cloud_range = (1.0, 1.0, 0.5), (0.0, 0.0, -1.0, 2.0, 2.0, 1.0)
+    voxels = torch.zeros(1, 3, 4)
+    voxels[0, 0] = torch.tensor([1.5, 0.5, 0.75, 7.0])
+    voxels[0, 1] = torch.tensor([1.25, 0.25, 0.5, 8.0])
+    coors = torch.tensor([[0, 3, 0, 1]], dtype=torch.int32)  # batch 0, z 3, y 0, x 1
+    num_points = torch.tensor([2], dtype=torch.int32)
+    out = ops.pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range, with_center_z=True,
+                              with_distance=True)
+    centre_z = 3 * 0.5 + (0.25 - 1.0)
+    for k in range(2):
+        x, y, z = voxels[0, k, :3].tolist()
+        assert out[0, k, 9].item() == pytest.approx(z - centre_z)
+        assert out[0, k, 10].item() == pytest.approx((x * x + y * y + z * z) ** 0.5)
+    assert not out[0, 2].any()
+
+
+@pytest.mark.parametrize("options", OPTIONS, ids=OPTION_IDS)
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_options_random_voxelization(seed, dtype, options):
+    points = random_points(900, SMALL_RANGE, num_features=5, seed=seed).to(dtype)
+    voxels, coors, num_points = voxelize([points[:400], points[400:]])
+    check_options(voxels, num_points, coors, SMALL_SIZE, SMALL_RANGE, options, str(dtype))
+    voxels, coors, num_points = voxelize(points)  # 3-column coors
+    check_options(voxels, num_points, coors, SMALL_SIZE, SMALL_RANGE, options, f"{dtype} unbatched")
+
+
+@pytest.mark.parametrize("options", OPTIONS, ids=OPTION_IDS)
+def test_options_3d_grid_and_random_grids(options):
+    rng = np.random.default_rng(stable_seed("options grids"))
+    for i in range(30):
+        case = random_voxelize_case(rng, max_z_cells=4)
+        voxels, coors, num_points = ops.hard_voxelize(case["points"], case["voxel_size"], case["point_cloud_range"],
+                                                      case["max_points"], case["max_voxels"])
+        check_options(voxels, num_points, coors, case["voxel_size"], case["point_cloud_range"], options, f"case {i}")
+
+
+# ------------------------------------------------------------------------------- backward
+@pytest.mark.parametrize("options", [{}] + OPTIONS, ids=["default"] + OPTION_IDS)
+def test_gradcheck(seed, options):
+    points = random_points(120, SMALL_RANGE, num_features=4, seed=seed).double()
+    voxels, coors, num_points = voxelize([points[:50], points[50:]], max_points=5)
+    voxels = voxels.clone().requires_grad_(True)
+    torch.autograd.gradcheck(
+        lambda v: ops.pillar_features(v, num_points, coors, SMALL_SIZE, SMALL_RANGE, **options), (voxels,))
+
+
+@pytest.mark.parametrize("options", [{}] + OPTIONS, ids=["default"] + OPTION_IDS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_backward_matches_reference(seed, dtype, options):
+    points = random_points(700, SMALL_RANGE, num_features=5, seed=seed).to(dtype)
+    points[:5, :3] = 0.0  # points at the origin: the distance's gradient there is 0, as torch.norm's
+    voxels, coors, num_points = voxelize(points, max_points=6)
+    num_points[:3] = torch.tensor([0, 9, -2], dtype=torch.int32)  # clamped, like the forward
+    voxels = voxels.clone()
+    voxels[num_points.clamp(0, 6) < 6, -1] = 5.0  # garbage in padded slots: no gradient
+    grad = torch.randn(voxels.shape[0], voxels.shape[1], voxels.shape[2] + 5 + len(options), dtype=dtype)
+    results = []
+    for fn in (ops.pillar_features, reference.pillar_features):
+        leaf = voxels.clone().requires_grad_(True)
+        (fn(leaf, num_points, coors, SMALL_SIZE, SMALL_RANGE, **options) * grad).sum().backward()
+        results.append(leaf.grad)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(results[0], results[1], rtol=tol, atol=tol)
+    padded = torch.arange(6)[None, :] >= num_points.clamp(0, 6)[:, None]
+    assert not results[0][padded].any()
+
+
+# ----------------------------------------------------------------------- non-finite inputs
+@pytest.mark.parametrize("options", [{}, dict(with_center_z=True, with_distance=True)], ids=["default", "both"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")], ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_non_finite_voxels_match_reference(seed, dtype, value, options):
+    """NaN and +-inf in every channel of used and padded slots: the same values as the
+    reference, forward (bitwise, NaN where it has NaN) and backward."""
+    points = random_points(300, SMALL_RANGE, num_features=4, seed=seed).to(dtype)
+    voxels, coors, num_points = voxelize(points, max_points=5)
+    for channel in range(voxels.shape[2]):
+        for slot in (0, 4):  # a used slot of every voxel; slot 4 is padded in most
+            bad = voxels.clone()
+            bad[::3, slot, channel] = value
+            check_options(bad, num_points, coors, SMALL_SIZE, SMALL_RANGE, options, f"channel {channel} slot {slot}")
+            grads = []
+            for fn in (ops.pillar_features, reference.pillar_features):
+                leaf = bad.clone().requires_grad_(True)
+                out = fn(leaf, num_points, coors, SMALL_SIZE, SMALL_RANGE, **options)
+                out.backward(torch.ones_like(out))
+                grads.append(leaf.grad)
+            torch.testing.assert_close(grads[0], grads[1], rtol=1e-5, atol=1e-5, equal_nan=True)
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_non_finite_grid_is_refused(value):
+    voxels, coors, num_points = voxelize(random_points(50, SMALL_RANGE, num_features=4, seed=1))
+    for i in range(3):
+        size = list(SMALL_SIZE)
+        size[i] = value
+        with pytest.raises(ValueError, match="voxel_size"):
+            ops.pillar_features(voxels, num_points, coors, size, SMALL_RANGE, with_center_z=True)
+        bounds = list(SMALL_RANGE)
+        bounds[i] = value
+        with pytest.raises(ValueError, match="point_cloud_range"):
+            ops.pillar_features(voxels, num_points, coors, SMALL_SIZE, bounds, with_distance=True)
+
+
+@pytest.mark.parametrize("device", devices)
+@pytest.mark.parametrize("options", OPTIONS, ids=OPTION_IDS)
+def test_opcheck_options(device, options, seed):
+    points = random_points(200, SMALL_RANGE, num_features=4, seed=seed).double()
+    voxels, coors, num_points = voxelize([points[:80], points[80:]], max_points=4)
+    args = (voxels.to(device).requires_grad_(True), num_points.to(device), coors.to(device), list(SMALL_SIZE),
+            list(SMALL_RANGE), options.get("with_center_z", False), options.get("with_distance", False))
+    torch.library.opcheck(torch.ops.livip3d.pillar_features, args)
+
+
+@requires_cuda
+@pytest.mark.cuda
+@pytest.mark.parametrize("options", OPTIONS, ids=OPTION_IDS)
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_options_cuda_matches_cpu(seed, dtype, options):
+    points = random_points(3000, PAPER_RANGE, num_features=5, seed=seed).to(dtype)
+    voxels, coors, num_points = voxelize([points[:1000], points[1000:]], PAPER_VOXEL_SIZE, PAPER_RANGE, 10, 5000)
+    cpu = ops.pillar_features(voxels, num_points, coors, PAPER_VOXEL_SIZE, PAPER_RANGE, **options)
+    gpu = ops.pillar_features(voxels.cuda(), num_points.cuda(), coors.cuda(), PAPER_VOXEL_SIZE, PAPER_RANGE, **options)
+    assert_same(gpu.cpu(), cpu, "features", str(dtype))
+    bad = voxels.clone()
+    bad[::4, 0, 3] = float("nan")
+    bad[1::4, 0, 0] = float("inf")
+    assert_same(ops.pillar_features(bad.cuda(), num_points.cuda(), coors.cuda(), PAPER_VOXEL_SIZE, PAPER_RANGE,
+                                    **options).cpu(),
+                ops.pillar_features(bad, num_points, coors, PAPER_VOXEL_SIZE, PAPER_RANGE, **options), "non-finite")

@@ -78,6 +78,23 @@ LIVIP3D_UNROLL
   for (int d = 0; d < 3; ++d) mean[d] = n > 0 ? sum[d] / static_cast<acc_t>(n) : acc_t(0);
 }
 
+// The optional decorations after the C + 5 default ones, in mmdet3d's order: z minus the voxel's
+// z centre (f_center z), then the distance sqrt((x*x + y*y) + z*z) of the raw point from the
+// origin (mmdet3d's with_distance). The z centre is index * size_z + (size_z / 2 + z_lo), grouped
+// and rounded as the x and y centres.
+template <typename acc_t>
+struct Decorations {
+  bool centre_z = false;
+  bool distance = false;
+  acc_t size_z = 0;
+  acc_t offset_z = 0;  // size_z / 2 + z_lo, rounded once from double on the host
+
+  C10_HOST_DEVICE inline int extra() const { return (centre_z ? 1 : 0) + (distance ? 1 : 0); }
+  C10_HOST_DEVICE inline acc_t centre(int64_t index) const {
+    return mul_rn(static_cast<acc_t>(index), size_z) + offset_z;
+  }
+};
+
 // The C + 5 decorated channels of one point, in mmdet3d's order: the C raw channels, xyz minus
 // the voxel mean (f_cluster), xy minus the pillar centre (f_center). emit(channel, value).
 template <typename acc_t, typename scalar_t, typename Emit>
@@ -90,24 +107,56 @@ LIVIP3D_UNROLL
   emit(channels + 4, static_cast<acc_t>(point[1]) - centre_y);
 }
 
+// The same, then the optional decorations of `extra` (channels C + 5 on); centre_z is the z centre
+// of the point's voxel (extra.centre(z index)). Reads only the point's raw channels, so emit may
+// write the decorations in place after them.
+template <typename acc_t, typename scalar_t, typename Emit>
+C10_HOST_DEVICE inline void decorate_point(const scalar_t* point, int channels, const acc_t mean[3],
+                                           acc_t centre_x, acc_t centre_y, const Decorations<acc_t>& extra,
+                                           acc_t centre_z, Emit emit) {
+  decorate_point<acc_t>(point, channels, mean, centre_x, centre_y, emit);
+  int c = channels + 5;
+  const acc_t x = static_cast<acc_t>(point[0]), y = static_cast<acc_t>(point[1]),
+              z = static_cast<acc_t>(point[2]);
+  if (extra.centre_z) emit(c++, z - centre_z);
+  if (extra.distance) emit(c, static_cast<acc_t>(::sqrt((mul_rn(x, x) + mul_rn(y, y)) + mul_rn(z, z))));
+}
+
 // The Pillar Feature Net with BatchNorm folded into (w, b): per output channel, the max over the
 // voxel's slots of ReLU(b + sum_f w_f * feature_f), summed in f order. Padded slots hold zero
-// features and so give ReLU(b); they take part in the max as in mmdet3d. This is where the max
-// starts: ReLU output is never below 0.
+// features and so give ReLU(b + sum_f w_f * 0) (= ReLU(b) for finite weights, NaN where a weight
+// is NaN or infinite, as the unfused chain gives); they take part in the max as in mmdet3d.
+// ReLU and max propagate NaN as torch.relu and torch.amax do: a NaN anywhere in a voxel's sums
+// makes that channel NaN (a plain `y > best` test would drop it). The max starts at 0, the
+// ReLU floor.
 template <typename acc_t>
-C10_HOST_DEVICE inline acc_t pfn_start(acc_t b, bool padded) {
-  return padded && b > acc_t(0) ? b : acc_t(0);
+C10_HOST_DEVICE inline acc_t pfn_max(acc_t y, acc_t best) {
+  return (y > best || y != y) ? y : best;  // y != y: NaN wins, and a NaN best stays
+}
+
+// Where the max starts: ReLU of the padded-slot value when the voxel has padded slots, else 0.
+template <typename acc_t>
+C10_HOST_DEVICE inline acc_t pfn_start(acc_t padded_value, bool padded) {
+  return padded ? pfn_max(padded_value, acc_t(0)) : acc_t(0);
+}
+
+// b + sum_f w_f * 0 in f order: what a padded (all-zero) slot gives before the ReLU.
+template <typename acc_t, typename W>
+C10_HOST_DEVICE inline acc_t pfn_padded_value(int width, W w, acc_t b) {
+  acc_t y = b;
+  for (int f = 0; f < width; ++f) y += static_cast<acc_t>(w(f)) * acc_t(0);
+  return y;
 }
 
 // One output channel over `count` slots; features is count x width, row-major; w(f) the weights.
 template <typename acc_t, typename W>
 C10_HOST_DEVICE inline acc_t pfn_channel(const acc_t* features, int count, int width, bool padded,
                                          W w, acc_t b) {
-  acc_t best = pfn_start(b, padded);
+  acc_t best = pfn_start(padded ? pfn_padded_value<acc_t>(width, w, b) : acc_t(0), padded);
   for (int k = 0; k < count; ++k) {
     acc_t y = b;
     for (int f = 0; f < width; ++f) y += static_cast<acc_t>(w(f)) * features[k * width + f];
-    best = y > best ? y : best;
+    best = pfn_max(y, best);
   }
   return best;
 }

@@ -24,28 +24,34 @@ struct Block {
 at::Tensor pillar_encode_cpu(const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes,
                              at::ArrayRef<double> voxel_size, at::ArrayRef<double> point_cloud_range,
                              int64_t max_points, int64_t max_voxels, const at::Tensor& weight_in,
-                             const at::Tensor& bias_in) {
+                             const at::Tensor& bias_in, bool with_center_z, bool with_distance) {
   const auto problem = check_pillar_encode(points_in, sample_sizes, voxel_size, point_cloud_range,
-                                           max_points, max_voxels, weight_in, bias_in);
+                                           max_points, max_voxels, weight_in, bias_in, with_center_z,
+                                           with_distance);
   const at::Tensor points = points_in.contiguous();
   const at::Tensor weight = weight_in.contiguous();
   const at::Tensor bias = bias_in.contiguous();
   const auto a = cpu::assign_voxels(points, problem);
-  const int64_t channels = points.size(1), width = channels + 5, out_channels = weight.size(0);
+  const int64_t channels = points.size(1), out_channels = weight.size(0);
+  const int64_t width = decorated_width(channels, with_center_z, with_distance);
   const int64_t nx = problem.grid.dims[0], ny = problem.grid.dims[1], plane = nx * ny;
   at::Tensor canvas = at::zeros({problem.num_samples(), out_channels, ny, nx}, points.options());
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "pillar_encode_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const auto grid = problem.grid.as<acc_t>();
+    const auto extra = make_decorations<acc_t>(problem.grid, with_center_z, with_distance);
+    const acc_t cz = extra.centre(0);  // a pillar grid: every voxel is in z cell 0
     // Weights transposed to (width, F), F padded to whole blocks: the inner loop then runs over a
     // block of output channels held in registers; each channel still sums its features in f
     // order, as pfn_channel does.
     const int64_t padded_channels = (out_channels + kBlock - 1) / kBlock * kBlock;
     std::vector<acc_t> wt(width * padded_channels, acc_t(0)), b(padded_channels, acc_t(0));
+    std::vector<acc_t> padded_value(padded_channels, acc_t(0));
     const scalar_t* w = weight.const_data_ptr<scalar_t>();
     for (int64_t o = 0; o < out_channels; ++o) {
       b[o] = static_cast<acc_t>(bias.const_data_ptr<scalar_t>()[o]);
       for (int64_t f = 0; f < width; ++f) wt[f * padded_channels + o] = static_cast<acc_t>(w[o * width + f]);
+      padded_value[o] = pfn_padded_value<acc_t>(static_cast<int>(width), [&](int f) { return w[o * width + f]; }, b[o]);
     }
     const scalar_t* p = points.const_data_ptr<scalar_t>();
     std::vector<scalar_t> pillars(a.num_rows * out_channels);
@@ -59,9 +65,9 @@ at::Tensor pillar_encode_cpu(const at::Tensor& points_in, c10::SymIntArrayRef sa
         voxel_mean<acc_t>(slot, count, mean);
         const int64_t cell = a.row_cell[r];  // one z cell: the cell is y * nx + x
         const acc_t cx = grid.centre(0, cell % nx), cy = grid.centre(1, cell / nx);
-        for (int64_t o = 0; o < padded_channels; ++o) best[o] = pfn_start(b[o], count < max_points);
+        for (int64_t o = 0; o < padded_channels; ++o) best[o] = pfn_start(padded_value[o], count < max_points);
         for (int k = 0; k < count; ++k) {
-          decorate_point<acc_t>(slot(k), static_cast<int>(channels), mean, cx, cy,
+          decorate_point<acc_t>(slot(k), static_cast<int>(channels), mean, cx, cy, extra, cz,
                                 [&](int ch, acc_t value) { feature[ch] = value; });
           for (int64_t o0 = 0; o0 < padded_channels; o0 += kBlock) {
             Block<acc_t> y, best_block, w;
@@ -72,7 +78,10 @@ at::Tensor pillar_encode_cpu(const at::Tensor& points_in, c10::SymIntArrayRef sa
               for (int j = 0; j < kVectors; ++j) y.v[j] += w.v[j] * x;
             }
             std::memcpy(&best_block, best.data() + o0, sizeof(best_block));
-            for (int j = 0; j < kVectors; ++j) best_block.v[j] = y.v[j] > best_block.v[j] ? y.v[j] : best_block.v[j];
+            // pfn_max, lane-wise: NaN wins (y != y), as torch.amax and torch.relu propagate it.
+            for (int j = 0; j < kVectors; ++j) {
+              best_block.v[j] = ((y.v[j] > best_block.v[j]) | (y.v[j] != y.v[j])) ? y.v[j] : best_block.v[j];
+            }
             std::memcpy(best.data() + o0, &best_block, sizeof(best_block));
           }
         }

@@ -29,7 +29,8 @@ __global__ void __launch_bounds__(kWarpsPerBlock * 32)
     encode_pillars(const scalar_t* __restrict__ points, const uint32_t* __restrict__ sorted_rows,
                    const int32_t* __restrict__ sorted_index, int64_t n, const int32_t* __restrict__ row_start,
                    const int32_t* __restrict__ row_key,
-                   const int32_t* __restrict__ total_rows, VoxelGrid<at::opmath_type<scalar_t>> grid, PfnShape shape,
+                   const int32_t* __restrict__ total_rows, VoxelGrid<at::opmath_type<scalar_t>> grid,
+                   Decorations<at::opmath_type<scalar_t>> extra, PfnShape shape,
                    const scalar_t* __restrict__ weight, const scalar_t* __restrict__ bias,
                    scalar_t* __restrict__ pillars) {
   using acc_t = at::opmath_type<scalar_t>;
@@ -59,9 +60,10 @@ __global__ void __launch_bounds__(kWarpsPerBlock * 32)
     voxel_mean<acc_t>([&](int k) { return features + k * shape.width; }, count, mean);
     const int64_t cell = static_cast<uint32_t>(row_key[r]) % shape.num_cells;  // one z cell: y * nx + x
     const acc_t cx = grid.centre(0, cell % shape.nx), cy = grid.centre(1, cell / shape.nx);
+    const acc_t cz = extra.centre(0);  // a pillar grid: every voxel is in z cell 0
     for (int k = lane; k < count; k += 32) {
       acc_t* row = features + k * shape.width;  // decorations go after the raw channels they read
-      decorate_point<acc_t>(row, shape.channels, mean, cx, cy, [&](int c, acc_t value) { row[c] = value; });
+      decorate_point<acc_t>(row, shape.channels, mean, cx, cy, extra, cz, [&](int c, acc_t value) { row[c] = value; });
     }
     __syncwarp();
     for (int o = lane; o < shape.out_channels; o += 32) {
@@ -76,9 +78,10 @@ __global__ void __launch_bounds__(kWarpsPerBlock * 32)
 at::Tensor pillar_encode_cuda(const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes,
                               at::ArrayRef<double> voxel_size, at::ArrayRef<double> point_cloud_range,
                               int64_t max_points, int64_t max_voxels, const at::Tensor& weight_in,
-                              const at::Tensor& bias_in) {
+                              const at::Tensor& bias_in, bool with_center_z, bool with_distance) {
   const auto problem = check_pillar_encode(points_in, sample_sizes, voxel_size, point_cloud_range, max_points,
-                                           max_voxels, weight_in, bias_in);  // names a device mismatch first
+                                           max_voxels, weight_in, bias_in, with_center_z,
+                                           with_distance);  // names a device mismatch first
   TORCH_CHECK_VALUE(points_in.is_cuda(), "points must be a CUDA tensor here, got ", points_in.device());
   const c10::cuda::CUDAGuard guard(points_in.device());
   const at::Tensor points = points_in.contiguous();
@@ -96,7 +99,8 @@ at::Tensor pillar_encode_cuda(const at::Tensor& points_in, c10::SymIntArrayRef s
   const VoxelOrder order = order_voxels(points, problem, &cell_rows);
 
   at::Tensor pillars = at::empty({rows, out_channels}, points.options());
-  const PfnShape shape{static_cast<int>(points.size(1)), static_cast<int>(points.size(1) + 5),
+  const PfnShape shape{static_cast<int>(points.size(1)),
+                       static_cast<int>(decorated_width(points.size(1), with_center_z, with_distance)),
                        static_cast<int>(out_channels), static_cast<int>(max_points), nx, problem.grid.num_cells()};
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "pillar_encode_cuda", [&] {
     using acc_t = at::opmath_type<scalar_t>;
@@ -113,7 +117,8 @@ at::Tensor pillar_encode_cuda(const at::Tensor& points_in, c10::SymIntArrayRef s
           order.sorted_index.const_data_ptr<int32_t>(), points.size(0), order.row_start.const_data_ptr<int32_t>(),
           order.row_key.const_data_ptr<int32_t>(),
           order.sample_rows.const_data_ptr<int32_t>() + problem.num_samples(),
-          problem.grid.as<acc_t>(), shape, weight.const_data_ptr<scalar_t>(), bias.const_data_ptr<scalar_t>(),
+          problem.grid.as<acc_t>(), make_decorations<acc_t>(problem.grid, with_center_z, with_distance), shape,
+          weight.const_data_ptr<scalar_t>(), bias.const_data_ptr<scalar_t>(),
           pillars.mutable_data_ptr<scalar_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     }

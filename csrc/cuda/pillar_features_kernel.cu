@@ -15,9 +15,10 @@ namespace {
 template <typename scalar_t>
 __global__ void decorate(const scalar_t* __restrict__ voxels, const int32_t* __restrict__ num_points,
                          const int32_t* __restrict__ coors, int64_t rows, int max_points, int channels,
-                         int coor_columns, VoxelGrid<at::opmath_type<scalar_t>> grid, scalar_t* __restrict__ out) {
+                         int coor_columns, VoxelGrid<at::opmath_type<scalar_t>> grid,
+                         Decorations<at::opmath_type<scalar_t>> extra, scalar_t* __restrict__ out) {
   using acc_t = at::opmath_type<scalar_t>;
-  const int width = channels + 5;
+  const int width = channels + 5 + extra.extra();
   LIVIP3D_KERNEL_LOOP(t, rows * max_points) {
     const int64_t r = t / max_points;
     const int k = static_cast<int>(t - r * max_points);
@@ -32,14 +33,15 @@ __global__ void decorate(const scalar_t* __restrict__ voxels, const int32_t* __r
     voxel_mean<acc_t>([&](int j) { return voxel + j * channels; }, count, mean);
     const int32_t* coor = coors + r * coor_columns;
     decorate_point<acc_t>(voxel + k * channels, channels, mean, grid.centre(0, coor[coor_columns - 1]),
-                          grid.centre(1, coor[coor_columns - 2]),
+                          grid.centre(1, coor[coor_columns - 2]), extra, extra.centre(coor[coor_columns - 3]),
                           [&](int c, acc_t value) { dst[c] = static_cast<scalar_t>(value); });
   }
 }
 
 at::Tensor pillar_features_cuda(const at::Tensor& voxels_in, const at::Tensor& num_points_in,
                                 const at::Tensor& coors_in, at::ArrayRef<double> voxel_size,
-                                at::ArrayRef<double> point_cloud_range) {
+                                at::ArrayRef<double> point_cloud_range, bool with_center_z,
+                                bool with_distance) {
   const GridSpec spec = check_pillar_features(voxels_in, num_points_in, coors_in, voxel_size, point_cloud_range);
   TORCH_CHECK_VALUE(voxels_in.is_cuda(), "voxels must be a CUDA tensor here, got ", voxels_in.device());
   const c10::cuda::CUDAGuard guard(voxels_in.device());
@@ -47,14 +49,16 @@ at::Tensor pillar_features_cuda(const at::Tensor& voxels_in, const at::Tensor& n
   const at::Tensor num_points = num_points_in.contiguous();
   const at::Tensor coors = coors_in.contiguous();
   const int64_t rows = voxels.size(0), max_points = voxels.size(1), channels = voxels.size(2);
-  at::Tensor out = at::empty({rows, max_points, channels + 5}, voxels.options());
+  at::Tensor out =
+      at::empty({rows, max_points, decorated_width(channels, with_center_z, with_distance)}, voxels.options());
   if (out.numel() == 0) return out;
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, voxels.scalar_type(), "pillar_features_cuda", [&] {
     decorate<scalar_t><<<blocks_for(rows * max_points), kThreads, 0, stream>>>(
         voxels.const_data_ptr<scalar_t>(), num_points.const_data_ptr<int32_t>(), coors.const_data_ptr<int32_t>(),
         rows, static_cast<int>(max_points), static_cast<int>(channels), static_cast<int>(coors.size(1)),
-        spec.as<at::opmath_type<scalar_t>>(), out.mutable_data_ptr<scalar_t>());
+        spec.as<at::opmath_type<scalar_t>>(),
+        make_decorations<at::opmath_type<scalar_t>>(spec, with_center_z, with_distance), out.mutable_data_ptr<scalar_t>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   return out;

@@ -16,6 +16,9 @@ def pillar_encode(
     point_cloud_range: Sequence[float],
     max_points: int = 32,
     max_voxels: int = 20000,
+    *,
+    with_center_z: bool = False,
+    with_distance: bool = False,
 ) -> torch.Tensor:
     """Points to BEV canvas in one pass: `hard_voxelize`, `pillar_features`, the Pillar Feature
     Net ``ReLU(weight @ feature + bias)`` max-pooled over each voxel's max_points slots (padded slots
@@ -23,31 +26,43 @@ def pillar_encode(
 
     Args:
         points: (N, C) tensor or a list of clouds, as for `hard_voxelize`.
-        weight: (F, C + 5) PFN weight with the BatchNorm folded in (dtype and device of points).
+        weight: (F, W) PFN weight with the BatchNorm folded in (dtype and device of points); W is
+            C + 5, plus one for each option on, in `pillar_features`' channel order.
         bias: (F,) folded BatchNorm shift.
         voxel_size, point_cloud_range: a pillar grid (one z cell), in metres.
         max_points, max_voxels: as for `hard_voxelize`.
+        with_center_z, with_distance: `pillar_features`' optional decorations (keyword only).
 
     Returns:
         (B, F, ny, nx) canvas, B = 1 for a tensor, else the number of clouds. Not differentiable:
         train with `livip3d.models.PillarEncoder`, which uses the differentiable ops.
+
+    Non-finite values give what the unfused reference `livip3d.reference.pillar_encode` gives
+    (ReLU and the max propagate NaN as ``torch.relu`` and ``torch.amax``): a NaN or inf in a
+    point's extra channels (intensity, time), a NaN weight or bias, or an inf weight (through
+    ``inf * 0`` of a padded slot) makes the affected channels of that pillar NaN or inf instead of
+    being dropped by the max; a point with a non-finite x, y or z lies outside the grid and is not
+    voxelized. Cells without a pillar stay 0. There is no backward to compare (see above).
     """
     flat, sample_sizes = flatten_clouds(points)
     return torch.ops.livip3d.pillar_encode(
         flat, sample_sizes, float_list(voxel_size, "voxel_size", 3),
         float_list(point_cloud_range, "point_cloud_range", 6), int(max_points), int(max_voxels), weight, bias,
+        bool(with_center_z), bool(with_distance),
     )
 
 
 @torch.library.register_fake("livip3d::pillar_encode")
-def _pillar_encode_fake(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels, weight, bias):
+def _pillar_encode_fake(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels, weight, bias,
+                        with_center_z=False, with_distance=False):
     check_points(points)
     check_limits(max_points, max_voxels)
     nx, ny, nz = grid_dims(voxel_size, point_cloud_range)
     if nz != 1:
         raise ValueError(f"pillar_encode needs a pillar grid (one z cell), got {nz} z cells")
-    if weight.dim() != 2 or weight.shape[1] != points.shape[1] + 5:
-        raise ValueError(f"weight must have shape (F, {points.shape[1] + 5}), got {tuple(weight.shape)}")
+    width = points.shape[1] + 5 + int(with_center_z) + int(with_distance)
+    if weight.dim() != 2 or weight.shape[1] != width:
+        raise ValueError(f"weight must have shape (F, {width}), got {tuple(weight.shape)}")
     if bias.dim() != 1 or bias.shape[0] != weight.shape[0]:
         raise ValueError(f"bias must have shape ({weight.shape[0]},), got {tuple(bias.shape)}")
     for name, tensor in (("weight", weight), ("bias", bias)):

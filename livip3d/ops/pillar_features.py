@@ -5,7 +5,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import float_list, grid_dims, not_differentiable
+from ._common import float_list, grid_dims
 
 
 def pillar_features(
@@ -14,32 +14,47 @@ def pillar_features(
     coors: torch.Tensor,
     voxel_size: Sequence[float],
     point_cloud_range: Sequence[float],
+    *,
+    with_center_z: bool = False,
+    with_distance: bool = False,
 ) -> torch.Tensor:
-    """Decorates each voxel's points to C + 5 channels, as PointPillars' feature net expects.
+    """Decorates each voxel's points to C + 5 channels (plus the options), as PointPillars' feature
+    net expects.
 
-    Per point, in this order: the C raw channels; ``f_cluster`` = x, y, z minus the mean x, y, z of
-    the voxel's points (its first ``num_points`` slots, summed in slot order); ``f_center`` = x, y
-    minus the pillar centre ``index * size + size / 2 + lo``. Slots from ``num_points`` on are zero.
+    Per point, in this order (mmdet3d's): the C raw channels; ``f_cluster`` = x, y, z minus the mean
+    x, y, z of the voxel's points (its first ``num_points`` slots, summed in slot order);
+    ``f_center`` = x, y minus the pillar centre ``index * size + (size / 2 + lo)``; then, when
+    asked, z minus the voxel's z centre (``with_center_z``, the z index from coors) and the
+    distance ``sqrt((x*x + y*y) + z*z)`` of the raw point (``with_distance``). Slots from
+    ``num_points`` on are zero (whatever they held).
 
     Args:
         voxels: (M, P, C), C >= 3, as from `hard_voxelize`.
         num_points: (M,) int32 points per voxel; values are clamped to [0, P].
         coors: (M, 3) (z, y, x) or (M, 4) (batch, z, y, x) int32.
         voxel_size, point_cloud_range: the grid `hard_voxelize` used, in metres.
+        with_center_z, with_distance: the optional decorations (keyword only; off by default, and
+            the output is then bitwise what it was without them).
 
     Returns:
-        (M, P, C + 5), dtype of voxels (computed in float32, or float64 for float64).
+        (M, P, C + 5 + with_center_z + with_distance), dtype of voxels (computed in float32, or
+        float64 for float64).
 
-    Not differentiable: the decoration is data preparation; the PFN after it trains.
+    Differentiable with respect to voxels (CPU and CUDA; the backward is written in torch ops):
+    the decoration is linear in the points but for the distance, whose gradient is taken as 0 at
+    the origin, as ``torch.norm``'s. Non-finite values propagate as in the pure-torch reference
+    `livip3d.reference.pillar_features` (a NaN or inf x, y or z of a used slot reaches its voxel's
+    whole f_cluster; padded slots stay 0).
     """
     return torch.ops.livip3d.pillar_features(
         voxels, num_points, coors, float_list(voxel_size, "voxel_size", 3),
-        float_list(point_cloud_range, "point_cloud_range", 6),
+        float_list(point_cloud_range, "point_cloud_range", 6), bool(with_center_z), bool(with_distance),
     )
 
 
 @torch.library.register_fake("livip3d::pillar_features")
-def _pillar_features_fake(voxels, num_points, coors, voxel_size, point_cloud_range):
+def _pillar_features_fake(voxels, num_points, coors, voxel_size, point_cloud_range, with_center_z=False,
+                          with_distance=False):
     if voxels.dim() != 3 or voxels.shape[2] < 3:
         raise ValueError(f"voxels must be a 3-D tensor (M, max_points, C >= 3), got shape {tuple(voxels.shape)}")
     if not voxels.dtype.is_floating_point:
@@ -54,10 +69,39 @@ def _pillar_features_fake(voxels, num_points, coors, voxel_size, point_cloud_ran
         if tensor.device != voxels.device:
             raise ValueError(f"{name} ({tensor.device}) must be on the device of voxels ({voxels.device})")
     grid_dims(voxel_size, point_cloud_range)
-    return voxels.new_empty(voxels.shape[0], voxels.shape[1], voxels.shape[2] + 5)
+    width = voxels.shape[2] + 5 + int(with_center_z) + int(with_distance)
+    return voxels.new_empty(voxels.shape[0], voxels.shape[1], width)
 
 
-torch.library.register_autograd(
-    "livip3d::pillar_features",
-    not_differentiable("pillar_features", "decorate detached voxels; the PFN after it is what trains"),
-)
+def _setup_context(ctx, inputs, output):
+    voxels, num_points, coors, voxel_size, point_cloud_range, *options = inputs
+    with_center_z, with_distance = (list(options) + [False, False])[:2]
+    ctx.with_center_z, ctx.with_distance = bool(with_center_z), bool(with_distance)
+    ctx.channels = voxels.shape[2]
+    ctx.save_for_backward(voxels if with_distance else None, num_points,
+                          output[..., -1] if with_distance else None)
+
+
+def _backward(ctx, grad):
+    voxels, num_points, distance = ctx.saved_tensors
+    c = ctx.channels
+    m, max_points, _ = grad.shape
+    used = torch.arange(max_points, device=grad.device)[None, :] < num_points.long().clamp(0, max_points)[:, None]
+    grad = torch.where(used[:, :, None], grad, 0)  # padded slots are constant zeros
+    count = used.sum(dim=1, keepdim=True).to(grad.dtype).clamp(min=1)  # (M, 1); no used slot: no gradient
+    g_cluster = grad[:, :, c : c + 3]
+    xyz = g_cluster - torch.where(used[:, :, None], (g_cluster.sum(dim=1) / count)[:, None, :], 0)
+    xyz = xyz + torch.nn.functional.pad(grad[:, :, c + 3 : c + 5], (0, 1))
+    column = c + 5
+    if ctx.with_center_z:
+        xyz = xyz + torch.nn.functional.pad(grad[:, :, column : column + 1], (2, 0))
+        column += 1
+    if ctx.with_distance:
+        scale = (grad[:, :, column] / distance).masked_fill(distance == 0, 0)  # torch.norm's rule at 0
+        xyz = xyz + voxels[:, :, :3].to(grad.dtype) * scale[:, :, None]
+    grad_voxels = grad[:, :, :c].clone()
+    grad_voxels[:, :, :3] += xyz
+    return grad_voxels, None, None, None, None, None, None
+
+
+torch.library.register_autograd("livip3d::pillar_features", _backward, setup_context=_setup_context)

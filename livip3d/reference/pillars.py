@@ -97,8 +97,13 @@ def pillar_features(
     coors: torch.Tensor,
     voxel_size: Sequence[float],
     point_cloud_range: Sequence[float],
+    *,
+    with_center_z: bool = False,
+    with_distance: bool = False,
 ) -> torch.Tensor:
-    """Reference of `livip3d.ops.pillar_features`: the mean is summed slot by slot, in order."""
+    """Reference of `livip3d.ops.pillar_features` (same arguments): the mean is summed slot by
+    slot, in order; differentiable through torch autograd (the distance's gradient is 0 at the
+    origin, as ``torch.norm``'s)."""
     voxel_size = float_list(voxel_size, "voxel_size", 3)
     point_cloud_range = float_list(point_cloud_range, "point_cloud_range", 6)
     acc = _accumulate_dtype(voxels.dtype)
@@ -117,7 +122,19 @@ def pillar_features(
         offset = torch.tensor(voxel_size[axis] / 2 + point_cloud_range[axis], dtype=acc)
         centre.append(coors[:, column].to(acc) * size + offset)
     f_center = v[:, :, :2] - torch.stack(centre, dim=1)[:, None, :]
-    out = torch.cat([v, f_cluster, f_center], dim=2)
+    parts = [v, f_cluster, f_center]
+    if with_center_z:
+        size = torch.tensor(voxel_size[2], dtype=acc)
+        offset = torch.tensor(voxel_size[2] / 2 + point_cloud_range[2], dtype=acc)
+        centre_z = coors[:, -3].to(acc) * size + offset
+        parts.append(v[:, :, 2:3] - centre_z[:, None, None])
+    if with_distance:
+        x, y, z = v[:, :, 0], v[:, :, 1], v[:, :, 2]
+        squared = (x * x + y * y) + z * z
+        positive = squared > 0  # sqrt's gradient is infinite at 0: take torch.norm's 0 there
+        distance = torch.where(positive, torch.sqrt(torch.where(positive, squared, 1)), squared)
+        parts.append(distance[:, :, None])
+    out = torch.cat(parts, dim=2)
     return torch.where(slot_used[:, :, None], out, 0).to(voxels.dtype)
 
 
@@ -149,10 +166,14 @@ def pillar_encode(
     point_cloud_range: Sequence[float],
     max_points: int = 32,
     max_voxels: int = 20000,
+    *,
+    with_center_z: bool = False,
+    with_distance: bool = False,
 ) -> torch.Tensor:
     """Reference of `livip3d.ops.pillar_encode`: the unfused chain, materializing everything."""
     voxels, coors, num_points = hard_voxelize(points, voxel_size, point_cloud_range, max_points, max_voxels)
-    features = pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range)
+    features = pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range,
+                               with_center_z=with_center_z, with_distance=with_distance)
     pillars = F.relu(F.linear(features, weight, bias)).amax(dim=1)
     nx, ny, _ = grid_dims(float_list(voxel_size, "voxel_size", 3), float_list(point_cloud_range, "point_cloud_range", 6))
     batch_size = 1 if isinstance(points, torch.Tensor) else len(points)
