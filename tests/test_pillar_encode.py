@@ -505,7 +505,7 @@ def test_nan_intensity_is_not_dropped(gen):
     expected = reference.pillar_encode(points, weight, bias, (1.0, 1.0, 2.0), (0.0, 0.0, -1.0, 2.0, 2.0, 1.0), 4, 10)
     assert torch.isnan(canvas[0, :, 0, 0]).all() and torch.isnan(expected[0, :, 0, 0]).all()
     assert torch.isfinite(canvas[0, :, 1, 1]).all()
-    assert_same(canvas, expected, "canvas")
+    _assert_same_non_finite(canvas, expected, "canvas")
 
 
 @requires_cuda

@@ -98,7 +98,7 @@ def _backward(ctx, grad):
         column += 1
     if ctx.with_distance:
         scale = (grad[:, :, column] / distance).masked_fill(distance == 0, 0)  # torch.norm's rule at 0
-        xyz = xyz + voxels[:, :, :3].to(grad.dtype) * scale[:, :, None]
+        xyz = xyz + torch.where(used[:, :, None], voxels[:, :, :3].to(grad.dtype) * scale[:, :, None], 0)
     grad_voxels = grad[:, :, :c].clone()
     grad_voxels[:, :, :3] += xyz
     return grad_voxels, None, None, None, None, None, None

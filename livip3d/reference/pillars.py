@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -16,6 +17,23 @@ from ..ops._common import Clouds, flatten_clouds, float_list, grid_dims
 
 def _accumulate_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+class _RoundedSqrt(torch.autograd.Function):
+    """sqrt rounded as IEEE 754 prescribes, as the kernels' ``sqrt``: torch's CPU ``sqrt`` (MKL's
+    vector math) is one ulp off for ~0.7% of float32 and float64 inputs. numpy's on the CPU,
+    torch's on CUDA (correctly rounded there); the gradient is torch's, grad / (2 sqrt(x))."""
+
+    @staticmethod
+    def forward(ctx, x):
+        out = torch.from_numpy(np.sqrt(x.detach().numpy())) if x.device.type == "cpu" else torch.sqrt(x)
+        ctx.save_for_backward(out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        (out,) = ctx.saved_tensors
+        return grad / (2 * out)
 
 
 def voxel_cells(points: torch.Tensor, voxel_size: Sequence[float], point_cloud_range: Sequence[float]) -> torch.Tensor:
@@ -111,6 +129,7 @@ def pillar_features(
     m, max_points, _ = v.shape
     count = num_points.long().clamp(0, max_points)
     slot_used = torch.arange(max_points, device=v.device)[None, :] < count[:, None]
+    v = torch.where(slot_used[:, :, None], v, 0)  # padded slots take no part (nor their gradient)
     total = v.new_zeros(m, 3)
     for k in range(max_points):
         total = torch.where(slot_used[:, k : k + 1], total + v[:, k, :3], total)
@@ -131,8 +150,8 @@ def pillar_features(
     if with_distance:
         x, y, z = v[:, :, 0], v[:, :, 1], v[:, :, 2]
         squared = (x * x + y * y) + z * z
-        positive = squared > 0  # sqrt's gradient is infinite at 0: take torch.norm's 0 there
-        distance = torch.where(positive, torch.sqrt(torch.where(positive, squared, 1)), squared)
+        zero = squared == 0  # sqrt's gradient is infinite at 0: take torch.norm's 0 there
+        distance = torch.where(zero, 0, _RoundedSqrt.apply(torch.where(zero, 1, squared)))
         parts.append(distance[:, :, None])
     out = torch.cat(parts, dim=2)
     return torch.where(slot_used[:, :, None], out, 0).to(voxels.dtype)
