@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -16,6 +17,23 @@ from ..ops._common import Clouds, flatten_clouds, float_list, grid_dims
 
 def _accumulate_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+class _RoundedSqrt(torch.autograd.Function):
+    """sqrt rounded as IEEE 754 prescribes, as the kernels' ``sqrt``: torch's CPU ``sqrt`` (MKL's
+    vector math) is one ulp off for ~0.7% of float32 and float64 inputs. numpy's on the CPU,
+    torch's on CUDA (correctly rounded there); the gradient is torch's, grad / (2 sqrt(x))."""
+
+    @staticmethod
+    def forward(ctx, x):
+        out = torch.from_numpy(np.sqrt(x.detach().numpy())) if x.device.type == "cpu" else torch.sqrt(x)
+        ctx.save_for_backward(out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        (out,) = ctx.saved_tensors
+        return grad / (2 * out)
 
 
 def voxel_cells(points: torch.Tensor, voxel_size: Sequence[float], point_cloud_range: Sequence[float]) -> torch.Tensor:
@@ -97,8 +115,13 @@ def pillar_features(
     coors: torch.Tensor,
     voxel_size: Sequence[float],
     point_cloud_range: Sequence[float],
+    *,
+    with_center_z: bool = False,
+    with_distance: bool = False,
 ) -> torch.Tensor:
-    """Reference of `livip3d.ops.pillar_features`: the mean is summed slot by slot, in order."""
+    """Reference of `livip3d.ops.pillar_features` (same arguments): the mean is summed slot by
+    slot, in order; differentiable through torch autograd (the distance's gradient is 0 at the
+    origin, as ``torch.norm``'s)."""
     voxel_size = float_list(voxel_size, "voxel_size", 3)
     point_cloud_range = float_list(point_cloud_range, "point_cloud_range", 6)
     acc = _accumulate_dtype(voxels.dtype)
@@ -106,6 +129,7 @@ def pillar_features(
     m, max_points, _ = v.shape
     count = num_points.long().clamp(0, max_points)
     slot_used = torch.arange(max_points, device=v.device)[None, :] < count[:, None]
+    v = torch.where(slot_used[:, :, None], v, 0)  # padded slots take no part (nor their gradient)
     total = v.new_zeros(m, 3)
     for k in range(max_points):
         total = torch.where(slot_used[:, k : k + 1], total + v[:, k, :3], total)
@@ -117,7 +141,19 @@ def pillar_features(
         offset = torch.tensor(voxel_size[axis] / 2 + point_cloud_range[axis], dtype=acc)
         centre.append(coors[:, column].to(acc) * size + offset)
     f_center = v[:, :, :2] - torch.stack(centre, dim=1)[:, None, :]
-    out = torch.cat([v, f_cluster, f_center], dim=2)
+    parts = [v, f_cluster, f_center]
+    if with_center_z:
+        size = torch.tensor(voxel_size[2], dtype=acc)
+        offset = torch.tensor(voxel_size[2] / 2 + point_cloud_range[2], dtype=acc)
+        centre_z = coors[:, -3].to(acc) * size + offset
+        parts.append(v[:, :, 2:3] - centre_z[:, None, None])
+    if with_distance:
+        x, y, z = v[:, :, 0], v[:, :, 1], v[:, :, 2]
+        squared = (x * x + y * y) + z * z
+        zero = squared == 0  # sqrt's gradient is infinite at 0: take torch.norm's 0 there
+        distance = torch.where(zero, 0, _RoundedSqrt.apply(torch.where(zero, 1, squared)))
+        parts.append(distance[:, :, None])
+    out = torch.cat(parts, dim=2)
     return torch.where(slot_used[:, :, None], out, 0).to(voxels.dtype)
 
 
@@ -149,10 +185,14 @@ def pillar_encode(
     point_cloud_range: Sequence[float],
     max_points: int = 32,
     max_voxels: int = 20000,
+    *,
+    with_center_z: bool = False,
+    with_distance: bool = False,
 ) -> torch.Tensor:
     """Reference of `livip3d.ops.pillar_encode`: the unfused chain, materializing everything."""
     voxels, coors, num_points = hard_voxelize(points, voxel_size, point_cloud_range, max_points, max_voxels)
-    features = pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range)
+    features = pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range,
+                               with_center_z=with_center_z, with_distance=with_distance)
     pillars = F.relu(F.linear(features, weight, bias)).amax(dim=1)
     nx, ny, _ = grid_dims(float_list(voxel_size, "voxel_size", 3), float_list(point_cloud_range, "point_cloud_range", 6))
     batch_size = 1 if isinstance(points, torch.Tensor) else len(points)
