@@ -42,7 +42,8 @@ import torch
 
 from .models import LiViP3D, build_model, clip_loss
 from .training import distributed
-from .training.checkpoint import model_from_checkpoint, read_checkpoint, save_checkpoint, set_rng_state
+from .training.checkpoint import (model_from_checkpoint, read_checkpoint, remove_stale_temporaries, save_checkpoint,
+                                  set_rng_state)
 from .training.prefetch import first_frames, prefetched
 from .training.progress import ProgressBar
 from .training.schedule import learning_rate
@@ -204,6 +205,8 @@ def train(argv: Sequence[str] | None = None) -> TrainResult:
 def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistInfo) -> TrainResult:
     out = Path(args.out) if args.out else (Path(args.resume).parent if args.resume else Path("runs") / settings["config"])
     scenes = dataclasses.replace(scene_config(settings["config"]), **parse_overrides(settings["scene_set"]))
+    if info.is_main:
+        remove_stale_temporaries(out)  # the .tmp of a save that was interrupted
     torch.manual_seed(settings["seed"])
     if checkpoint is None:
         model, optimizer = _build(settings, info.device)

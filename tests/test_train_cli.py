@@ -10,6 +10,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from livip3d import train as train_cli
+from livip3d.training.checkpoint import read_checkpoint
 from livip3d.training.prefetch import prefetched
 from livip3d.training.progress import ProgressBar, format_duration
 from livip3d.training.schedule import learning_rate
@@ -22,7 +23,7 @@ FAST = ["--config", "tiny", "--device", "cpu", "--threads", "1", "--set", "num_q
 
 
 def _state(path):
-    return torch.load(path, map_location="cpu", weights_only=False)
+    return read_checkpoint(path)
 
 
 def _assert_bitwise(a: dict, b: dict, what: str) -> None:
