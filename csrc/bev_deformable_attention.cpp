@@ -1,5 +1,6 @@
 // Schemas of bev_deformable_attention and its backward, and the checks both backends share.
 #include "bev_deformable_attention.h"
+#include "checks.h"
 
 #include <torch/autograd.h>
 #include <torch/library.h>
@@ -10,10 +11,10 @@ namespace livip3d {
 
 namespace {
 void check_like(const at::Tensor& t, const char* name, int64_t dim, const at::Tensor& value) {
-  TORCH_CHECK_TYPE(at::isFloatingType(t.scalar_type()), name, " must have a floating dtype, got ", t.scalar_type());
+  TORCH_CHECK_TYPE(at::isFloatingType(t.scalar_type()), name, " must have a floating dtype, got ", dtype_name(t.scalar_type()));
   TORCH_CHECK_VALUE(t.dim() == dim, name, " must be a ", dim, "-D tensor, got shape ", t.sizes());
-  TORCH_CHECK_TYPE(t.scalar_type() == value.scalar_type(), name, " is ", t.scalar_type(), " but value is ",
-                   value.scalar_type(), "; pass every tensor in one dtype");
+  TORCH_CHECK_TYPE(t.scalar_type() == value.scalar_type(), name, " is ", dtype_name(t.scalar_type()), " but value is ",
+                   dtype_name(value.scalar_type()), "; pass every tensor in one dtype");
   TORCH_CHECK_VALUE(t.device() == value.device(), name, " is on ", t.device(), " but value is on ", value.device());
 }
 }  // namespace
@@ -23,7 +24,7 @@ void check_bev_deformable_attention(const at::Tensor& value, const at::Tensor& r
                                     const at::Tensor& b1, const at::Tensor& w2, const at::Tensor& b2,
                                     int64_t num_heads, double offset_scale, double temperature) {
   TORCH_CHECK_TYPE(at::isFloatingType(value.scalar_type()), "value must have a floating dtype, got ",
-                   value.scalar_type());
+                   dtype_name(value.scalar_type()));
   TORCH_CHECK_VALUE(value.dim() == 4, "value must be a 4-D tensor (B, E, H, W), got shape ", value.sizes());
   TORCH_CHECK_VALUE(num_heads >= 1, "num_heads must be at least 1, got ", num_heads);
   const int64_t batch = value.size(0), channels = value.size(1);
@@ -59,6 +60,9 @@ void check_bev_deformable_attention(const at::Tensor& value, const at::Tensor& r
   TORCH_CHECK_VALUE(w2.size(0) == 1 && w2.size(1) == hidden, "w2 must be (1, hidden) = (1, ", hidden,
                     ") to match w1, got shape ", w2.sizes());
   TORCH_CHECK_VALUE(b2.size(0) == 1, "b2 must be (1,), got shape ", b2.sizes());
+  // The kernels count points and hidden units in int (indices themselves are int64).
+  TORCH_CHECK_VALUE(offsets.size(3) <= kInt32Max && hidden <= kInt32Max, "P (", offsets.size(3),
+                    ") and hidden (", hidden, ") must be at most 2^31 - 1");
   TORCH_CHECK_VALUE(std::isfinite(offset_scale) && offset_scale >= 0,
                     "offset_scale must be finite and >= 0 (BEV cells), got ", offset_scale);
   TORCH_CHECK_VALUE(std::isfinite(temperature) && temperature > 0, "temperature must be finite and > 0, got ",

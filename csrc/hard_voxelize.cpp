@@ -1,6 +1,8 @@
 // Schemas of hard_voxelize and hard_voxelize_static, and the argument checks both backends share.
 #include "hard_voxelize.h"
 
+#include "checks.h"
+
 #include <torch/library.h>
 
 #include <limits>
@@ -16,9 +18,12 @@ VoxelizeProblem check_hard_voxelize(const at::Tensor& points, c10::SymIntArrayRe
   TORCH_CHECK_VALUE(points.size(1) >= 3, "points must have at least 3 channels (x, y, z), got ",
                     points.size(1));
   TORCH_CHECK_TYPE(at::isFloatingType(points.scalar_type()),
-                   "points must have a floating dtype, got ", points.scalar_type());
+                   "points must have a floating dtype, got ", dtype_name(points.scalar_type()));
   TORCH_CHECK_VALUE(max_points >= 1, "max_points must be at least 1, got ", max_points);
   TORCH_CHECK_VALUE(max_voxels >= 1, "max_voxels must be at least 1, got ", max_voxels);
+  // num_points and the slot counts are int32.
+  TORCH_CHECK_VALUE(max_points <= kInt32Max, "max_points must be at most 2^31 - 1 (", kInt32Max, "), got ",
+                    max_points);
   VoxelizeProblem problem;
   problem.grid = make_grid_spec(voxel_size, point_cloud_range);
   problem.max_points = max_points;
@@ -29,6 +34,9 @@ VoxelizeProblem check_hard_voxelize(const at::Tensor& points, c10::SymIntArrayRe
     for (size_t b = 0; b < sample_sizes.size(); ++b) {
       const int64_t size = sample_sizes[b].expect_int();
       TORCH_CHECK_VALUE(size >= 0, "sample_sizes[", b, "] must be non-negative, got ", size);
+      // Compared before adding, so that no sum of huge sizes can wrap around to points' rows.
+      TORCH_CHECK_VALUE(size <= points.size(0) - problem.offsets.back(), "sample_sizes add up to more than the ",
+                        points.size(0), " rows of points (sample_sizes[", b, "] = ", size, ")");
       problem.offsets.push_back(problem.offsets.back() + size);
     }
     TORCH_CHECK_VALUE(problem.offsets.back() == points.size(0), "sample_sizes add up to ",
@@ -37,12 +45,23 @@ VoxelizeProblem check_hard_voxelize(const at::Tensor& points, c10::SymIntArrayRe
     problem.offsets.push_back(points.size(0));
   }
   // Voxel keys (sample, cell) are 32-bit on the GPU, with one value kept for "no voxel".
-  const int64_t keys = problem.num_samples() * problem.grid.num_cells();
-  TORCH_CHECK_VALUE(keys < std::numeric_limits<uint32_t>::max(), "the grid has ",
-                    problem.grid.num_cells(), " cells, which times ", problem.num_samples(),
-                    " samples exceeds 2^32 - 1 voxel keys: voxelize fewer clouds per call");
-  TORCH_CHECK_VALUE(points.size(0) < std::numeric_limits<int32_t>::max(),
-                    "points has more than 2^31 - 1 rows: ", points.size(0));
+  const int64_t key_limit = static_cast<int64_t>(std::numeric_limits<uint32_t>::max()) - 1;
+  const int64_t cells = problem.grid.num_cells();
+  const int64_t samples = problem.num_samples();
+  uint64_t keys = 0;
+  TORCH_CHECK_VALUE(!c10::mul_overflows(static_cast<uint64_t>(cells), static_cast<uint64_t>(samples), &keys) &&
+                        keys <= static_cast<uint64_t>(key_limit),
+                    "the grid has ", problem.grid.dims[0], " x ", problem.grid.dims[1], " x ", problem.grid.dims[2],
+                    " = ", cells, " cells, which times ", samples, " samples exceeds the 2^32 - 2 (", key_limit,
+                    ") voxel keys hard_voxelize supports: use larger voxels or voxelize fewer clouds per call");
+  TORCH_CHECK_VALUE(points.size(0) < kInt32Max, "points has ", points.size(0),
+                    " rows, more than the 2^31 - 2 hard_voxelize supports");
+  // Output rows (int32 row indices on both backends): B x max_voxels.
+  checked_product({samples, max_voxels}, "B x max_voxels (output rows of hard_voxelize_static)", kInt32Max,
+                  "the 2^31 - 1 rows hard_voxelize supports");
+  // The voxels of B x max_voxels rows (hard_voxelize_static; the CUDA kernels lay every variant out so).
+  checked_product({samples * max_voxels, max_points, points.size(1)}, "B x max_voxels x max_points x C", kInt64Max,
+                  "the int64 element count of a tensor, 2^63 - 1");
   return problem;
 }
 

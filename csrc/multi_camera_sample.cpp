@@ -1,5 +1,6 @@
 // Schemas of multi_camera_sample and its backward, and the checks both backends share.
 #include "multi_camera_sample.h"
+#include "checks.h"
 
 #include <torch/autograd.h>
 #include <torch/library.h>
@@ -12,7 +13,7 @@ namespace livip3d {
 namespace {
 void check_floating_on(const at::Tensor& t, const char* name, const at::Tensor& first) {
   TORCH_CHECK_TYPE(at::isFloatingType(t.scalar_type()), name, " must have a floating-point dtype, got ",
-                   t.scalar_type());
+                   dtype_name(t.scalar_type()));
   TORCH_CHECK_VALUE(t.device() == first.device(), name, " is on ", t.device(), " but mlvl_feats[0] is on ",
                     first.device(), "; all tensor arguments must be on one device");
 }
@@ -29,9 +30,9 @@ void check_multi_camera_inputs(at::TensorList mlvl_feats, const at::Tensor& refe
     TORCH_CHECK_VALUE(feat.dim() == 5, "mlvl_feats[", level, "] must be 5-D (B, Ncam, C, H_l, W_l), got shape ",
                       feat.sizes());
     TORCH_CHECK_TYPE(at::isFloatingType(feat.scalar_type()), "mlvl_feats[", level,
-                     "] must have a floating-point dtype, got ", feat.scalar_type());
+                     "] must have a floating-point dtype, got ", dtype_name(feat.scalar_type()));
     TORCH_CHECK_TYPE(feat.scalar_type() == first.scalar_type(), "mlvl_feats[", level, "] has dtype ",
-                     feat.scalar_type(), " but mlvl_feats[0] has ", first.scalar_type(),
+                     dtype_name(feat.scalar_type()), " but mlvl_feats[0] has ", dtype_name(first.scalar_type()),
                      "; all levels must share one dtype");
     TORCH_CHECK_VALUE(feat.device() == first.device(), "mlvl_feats[", level, "] is on ", feat.device(),
                       " but mlvl_feats[0] is on ", first.device(), "; all tensor arguments must be on one device");
@@ -56,7 +57,7 @@ void check_multi_camera_inputs(at::TensorList mlvl_feats, const at::Tensor& refe
                       "z_max), got ", pc_range);
   }
   TORCH_CHECK_TYPE(image_size.scalar_type() != at::kBool && !at::isComplexType(image_size.scalar_type()),
-                   "image_size must hold real numbers, got dtype ", image_size.scalar_type());
+                   "image_size must hold real numbers, got dtype ", dtype_name(image_size.scalar_type()));
   TORCH_CHECK_VALUE(image_size.device() == first.device(), "image_size is on ", image_size.device(),
                     " but mlvl_feats[0] is on ", first.device(), "; all tensor arguments must be on one device");
   TORCH_CHECK_VALUE(image_size.dim() == 3 && image_size.size(0) == batch && image_size.size(1) == cams &&
@@ -93,8 +94,8 @@ camera::WeightMode check_multi_camera_sample_backward(const at::Tensor& grad_out
   const camera::WeightMode mode = check_multi_camera_sample(mlvl_feats, reference_points, lidar2img, logits,
                                                             pc_range, image_size, weight_mode, eps);
   const at::Tensor& first = mlvl_feats[0];
-  TORCH_CHECK_TYPE(grad_out.scalar_type() == first.scalar_type(), "grad_out is ", grad_out.scalar_type(),
-                   " but mlvl_feats[0] is ", first.scalar_type());
+  TORCH_CHECK_TYPE(grad_out.scalar_type() == first.scalar_type(), "grad_out is ", dtype_name(grad_out.scalar_type()),
+                   " but mlvl_feats[0] is ", dtype_name(first.scalar_type()));
   TORCH_CHECK_VALUE(grad_out.device() == first.device(), "grad_out is on ", grad_out.device(),
                     " but mlvl_feats[0] is on ", first.device());
   TORCH_CHECK_VALUE(grad_out.dim() == 3 && grad_out.size(0) == first.size(0) &&
@@ -110,7 +111,7 @@ void check_multi_camera_gather_backward(const at::Tensor& grad_sampled, at::Tens
   check_multi_camera_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps);
   const at::Tensor& first = mlvl_feats[0];
   TORCH_CHECK_TYPE(grad_sampled.scalar_type() == first.scalar_type(), "grad_sampled is ",
-                   grad_sampled.scalar_type(), " but mlvl_feats[0] is ", first.scalar_type());
+                   dtype_name(grad_sampled.scalar_type()), " but mlvl_feats[0] is ", dtype_name(first.scalar_type()));
   TORCH_CHECK_VALUE(grad_sampled.device() == first.device(), "grad_sampled is on ", grad_sampled.device(),
                     " but mlvl_feats[0] is on ", first.device());
   const std::vector<int64_t> expected = {first.size(0), reference_points.size(1), first.size(1),

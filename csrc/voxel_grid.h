@@ -6,9 +6,13 @@
 
 #include <cmath>
 
+#include "checks.h"
 #include "common/pillar_math.h"
 
 namespace livip3d {
+
+// The most cells one axis of a grid may have (cell indices are int32, and 2^31 - 1 is kept free).
+constexpr int64_t kMaxAxisCells = 2147483646;
 
 struct GridSpec {
   double lo[3];
@@ -54,13 +58,20 @@ inline GridSpec make_grid_spec(at::ArrayRef<double> voxel_size, at::ArrayRef<dou
     const double cells = (g.hi[d] - g.lo[d]) / g.size[d];
     const double rounded = std::round(cells);
     // The tolerance covers the rounding of the inputs (float32 sizes too), not a partial cell.
-    TORCH_CHECK_VALUE(rounded >= 1 && std::abs(cells - rounded) <= 1e-6 * std::max(1.0, rounded) &&
-                          rounded < 2147483647.0,
+    // Cell indices per axis are int32 (coors), so an axis has at most kMaxAxisCells cells.
+    TORCH_CHECK_VALUE(std::isfinite(cells) && cells < static_cast<double>(kMaxAxisCells) + 0.5,
+                      "voxel_size: the ", axis[d], " axis of the grid has ", cells, " cells (extent ",
+                      g.hi[d] - g.lo[d], " / voxel size ", g.size[d], "), more than the ", kMaxAxisCells,
+                      " (2^31 - 2) cells an axis may have");
+    TORCH_CHECK_VALUE(rounded >= 1 && std::abs(cells - rounded) <= 1e-6 * std::max(1.0, rounded),
                       "voxel_size: the ", axis[d], " extent of point_cloud_range (", g.hi[d] - g.lo[d],
                       ") must be a whole multiple of the voxel size (", g.size[d], "), got ", cells,
                       " cells");
     g.dims[d] = static_cast<int64_t>(rounded);
   }
+  // Flat cell indices (z * ny + y) * nx + x are int64.
+  checked_product({g.dims[0], g.dims[1], g.dims[2]}, "the grid's cell count nx x ny x nz", kInt64Max,
+                  "the int64 range of cell indices, 2^63 - 1");
   return g;
 }
 

@@ -2,6 +2,9 @@
 // copy into voxels run in parallel around it).
 #include <torch/library.h>
 
+#include <new>
+#include <stdexcept>
+
 #include "voxel_assign.h"
 
 namespace livip3d {
@@ -43,7 +46,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> voxelize(
   const auto problem =
       check_hard_voxelize(points_in, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels);
   const at::Tensor points = points_in.contiguous();
-  const auto a = cpu::assign_voxels(points, problem);
+  cpu::VoxelAssignment a;
+  try {
+    a = cpu::assign_voxels(points, problem);
+  } catch (const std::bad_alloc&) {
+    TORCH_CHECK(false, "hard_voxelize: out of memory for the voxel table of up to ",
+                std::min<int64_t>(problem.capacity(), points.size(0)), " voxels x max_points = ", max_points,
+                " slots");
+  } catch (const std::length_error&) {
+    TORCH_CHECK(false, "hard_voxelize: the voxel table of up to ",
+                std::min<int64_t>(problem.capacity(), points.size(0)), " voxels x max_points = ", max_points,
+                " slots is too large");
+  }
   const int64_t rows = fixed_size ? problem.capacity() : a.num_rows;
   const auto i32 = points.options().dtype(at::kInt);
   at::Tensor voxels = at::empty({rows, max_points, points.size(1)}, points.options());

@@ -118,7 +118,9 @@ class LiViP3D(nn.Module):
     assignment (training); else the score thresholds decide. ``modalities`` may drop "camera" or
     "lidar" (that branch's feature is zero: the paper's single-modality ablations). Degraded
     input: a frame's missing cameras are marked by ``frame.camera_valid`` (never read, see
-    `sensors`); an empty point cloud gives an all-zero pillar canvas; a wrong image count, a mis-shaped
+    `sensors`), and a camera whose image holds NaN / inf counts as missing; an empty point cloud
+    gives an all-zero pillar canvas; images that are None or not floating (uint8: divide by 255)
+    raise a TypeError naming ``images``; a wrong image count, a mis-shaped
     calibration or points with too few channels raise a ValueError naming the field.
     """
 
@@ -187,6 +189,13 @@ class LiViP3D(nn.Module):
         return self.config.channels_last and x.is_cuda
 
     def _check_images(self, images: torch.Tensor) -> None:
+        if not isinstance(images, torch.Tensor):
+            raise TypeError(f"images must be a float tensor ({self.config.num_cameras}, 3, H, W) in [0, 1], got "
+                            f"{type(images).__name__}; for a frame without cameras keep zero images and set "
+                            "Frame.camera_valid all False, or run with modalities=('lidar',)")
+        if not images.dtype.is_floating_point:
+            hint = " (divide 8-bit images by 255)" if images.dtype == torch.uint8 else ""
+            raise TypeError(f"images must be a floating tensor in [0, 1], got {images.dtype}{hint}")
         if images.dim() != 4 or images.shape[0] != self.config.num_cameras or images.shape[1] != 3:
             raise ValueError(f"images must be ({self.config.num_cameras}, 3, H, W), got shape {tuple(images.shape)}; "
                              "for a missing camera keep its slot (any content) and set Frame.camera_valid")
@@ -204,7 +213,10 @@ class LiViP3D(nn.Module):
         images are replaced by zeros before the backbone (whatever the frame holds there, NaN
         included, is never read) and their projection by one that sees nothing (depth -1 for every
         point), so no query samples them and the camera weights are a softmax over the cameras
-        that remain; with every camera missing the image branch contributes zeros.
+        that remain; with every camera missing the image branch contributes zeros. A camera marked
+        valid whose image holds a NaN or an infinity is treated as missing too (a mask computed on
+        the device, no host synchronization). ``frame.images`` must be a floating tensor in [0, 1]:
+        None or an integer tensor (uint8: divide by 255) is a TypeError naming ``images``.
         """
         unknown = set(modalities) - {"camera", "lidar"}
         if unknown:
@@ -223,19 +235,23 @@ class LiViP3D(nn.Module):
         return out
 
     def _present_cameras(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
-        """The frame's images and lidar2img with its missing cameras (`camera_valid`) blanked."""
+        """The frame's images and lidar2img with its missing cameras blanked: those marked so by
+        `camera_valid` and those whose image holds a NaN or an infinity (a broken camera stream is
+        a missing camera, never NaN outputs). The non-finite test is a mask on the images' device,
+        never read on the host: no synchronization."""
+        images = frame.images
+        self._check_images(images)  # before the mask is broadcast over it
         valid = getattr(frame, "camera_valid", None)
-        if valid is None:
-            return frame.images, frame.lidar2img
         cams = self.config.num_cameras
-        if not isinstance(valid, torch.Tensor) or valid.dtype != torch.bool or tuple(valid.shape) != (cams,):
+        if valid is not None and (not isinstance(valid, torch.Tensor) or valid.dtype != torch.bool
+                                  or tuple(valid.shape) != (cams,)):
             raise ValueError(f"camera_valid must be a ({cams},) bool tensor (False: the camera is missing), got "
                              f"{getattr(valid, 'dtype', type(valid).__name__)} of shape {tuple(getattr(valid, 'shape', ()))}")
-        if bool(valid.all()):
-            return frame.images, frame.lidar2img
-        self._check_images(frame.images)  # before the mask is broadcast over it
-        missing = ~valid.to(frame.images.device)
-        images = frame.images.masked_fill(missing[:, None, None, None], 0.0)
+        present = torch.isfinite(images).flatten(1).all(1)  # (Ncam,) on the images' device
+        if valid is not None:
+            present = present & valid.to(images.device)
+        missing = ~present
+        images = images.masked_fill(missing[:, None, None, None], 0.0)
         sees_nothing = torch.zeros(4, 4, dtype=frame.lidar2img.dtype, device=frame.lidar2img.device)
         sees_nothing[2, 3] = -1.0  # depth -1 < eps for every point: invalid in the projection mask
         lidar2img = torch.where(missing.to(frame.lidar2img.device)[:, None, None], sees_nothing, frame.lidar2img)

@@ -9,7 +9,7 @@ import math
 
 import torch
 
-from ._common import float32_under_autocast, not_differentiable
+from ._common import float32_under_autocast, float_arg, int_arg, not_differentiable
 
 
 def bev_deformable_attention(
@@ -42,9 +42,9 @@ def bev_deformable_attention(
         query: (B, Nq, E); head h uses channels h*D .. (h+1)*D - 1.
         w1, b1: (hidden, 2D + 2), (hidden,): first Linear of the attention MLP.
         w2, b2: (1, hidden), (1,): second Linear.
-        num_heads: Hh (>= 1, divides E).
-        offset_scale: the largest offset in BEV cells (finite, >= 0).
-        temperature: softmax temperature (finite, > 0).
+        num_heads: Hh, an int (>= 1, divides E; 2.5 or "2" is a TypeError).
+        offset_scale: the largest offset in BEV cells (a real number, finite, >= 0).
+        temperature: softmax temperature (a real number, finite, > 0).
 
     Every tensor must share the dtype and device of value.
 
@@ -52,9 +52,16 @@ def bev_deformable_attention(
         centre: (B, Nq, E), the sample at the clamped reference point.
         context: (B, Nq, E), the attention-weighted sum of the P offset samples.
         Gradients flow to all eight tensors (zero through active clamps, as grid_sample gives).
+
+    Non-finite input: the contract is the reference's IEEE arithmetic (torch.tanh, clamp,
+    grid_sample, relu, softmax), forward and backward: NaN in value, query, the MLP weights or
+    the raw offsets propagates into the outputs it reaches (the hidden ReLU keeps NaN, as
+    torch.relu does); a NaN sampling coordinate (NaN reference_xy) samples the first row / column
+    as `bev_sample` does. P and hidden are at most 2^31 - 1.
     """
     return torch.ops.livip3d.bev_deformable_attention(
-        value, reference_xy, offsets, query, w1, b1, w2, b2, int(num_heads), float(offset_scale), float(temperature)
+        value, reference_xy, offsets, query, w1, b1, w2, b2, int_arg(num_heads, "num_heads"),
+        float_arg(offset_scale, "offset_scale"), float_arg(temperature, "temperature")
     )
 
 

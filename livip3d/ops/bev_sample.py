@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import torch
 
-from ._common import float32_under_autocast, not_differentiable
+from ._common import INT64_MAX, checked_product, float32_under_autocast, int_arg, not_differentiable
 
 
 def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch.Tensor:
@@ -23,7 +23,7 @@ def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch
             (``align_corners=False``); x along W, y along H. Values outside [-1, 1] sample the
             border (``padding_mode='border'``); NaN samples the first row / column. Same dtype
             and device as value.
-        num_heads: number of heads (>= 1, divides E).
+        num_heads: number of heads, an int (>= 1, divides E; 2.5 is a TypeError).
 
     Returns:
         (B, Nq, num_heads, P, D): ``out[b, q, h, p, d]`` = bilinear sample of channel h*D + d of
@@ -31,8 +31,13 @@ def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch
         padding_mode='border', align_corners=False)`` per head. Gradients flow to value and grid
         (zero along an axis where the border is active, as grid_sample gives); the value gradient
         has the layout of value.
+
+    Non-finite input (as the reference): a NaN or -inf grid coordinate samples the first column
+    (x) / row (y), +inf the last, with a zero grid gradient (an active border clamp); NaN / inf in
+    value propagate into the samples whose bilinear taps include them, and into the gradients.
+    Largest supported size: B * Nq * num_heads * P * D <= 2^63 - 1 output elements.
     """
-    return torch.ops.livip3d.bev_sample(value, grid, int(num_heads))
+    return torch.ops.livip3d.bev_sample(value, grid, int_arg(num_heads, "num_heads"))
 
 
 def _check(value, grid, num_heads):
@@ -55,6 +60,10 @@ def _check(value, grid, num_heads):
     if grid.dim() != 5 or grid.shape[0] != batch or grid.shape[2] != num_heads or grid.shape[4] != 2:
         raise ValueError(f"grid must be (B, Nq, num_heads, P, 2) = ({batch}, Nq, {num_heads}, P, 2), "
                          f"got shape {tuple(grid.shape)}")
+    sizes = (grid.shape[0], grid.shape[1], num_heads, grid.shape[3], channels // num_heads)
+    if all(isinstance(v, int) for v in sizes):
+        checked_product(sizes, "the samples B x Nq x num_heads x P x D", INT64_MAX,
+                        "the int64 element count of a tensor, 2^63 - 1")
     return channels // num_heads
 
 

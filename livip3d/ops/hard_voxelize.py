@@ -5,7 +5,8 @@ from typing import Sequence
 
 import torch
 
-from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, not_differentiable
+from ._common import (Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, int_arg,
+                      not_differentiable)
 
 
 def hard_voxelize(
@@ -28,8 +29,8 @@ def hard_voxelize(
             cloud, voxels ordered cloud by cloud.
         voxel_size: (x, y, z) cell size in metres; it must tile the range exactly.
         point_cloud_range: (x_min, y_min, z_min, x_max, y_max, z_max) in metres.
-        max_points: slots per voxel (>= 1).
-        max_voxels: voxels kept per cloud (>= 1).
+        max_points: slots per voxel (an int >= 1; a float or a string is a TypeError).
+        max_voxels: voxels kept per cloud (an int >= 1).
 
     Returns:
         voxels: (M, max_points, C), dtype of points, unused slots zero.
@@ -37,11 +38,21 @@ def hard_voxelize(
         num_points: (M,) int32, points held by each voxel (1..max_points).
 
     The CUDA version synchronizes once, to learn M; `hard_voxelize_static` does not.
+
+    Non-finite input: a point with a NaN or infinite x, y or z lies in no cell and is dropped (as
+    in the reference); NaN / inf in the other channels are copied into the voxels unchanged.
+
+    Largest supported sizes (a ValueError naming the size beyond them, never a wrapped integer):
+    at most 2^31 - 2 cells per grid axis and nx * ny * nz <= 2^63 - 1; B * nx * ny * nz <= 2^32 - 2
+    (the 32-bit voxel keys of the CUDA kernels); N <= 2^31 - 2 points; max_points <= 2^31 - 1;
+    B * max_voxels <= 2^31 - 1 rows; B * max_voxels * max_points * C <= 2^63 - 1 elements (on CUDA
+    the outputs are laid out in B * max_voxels rows, so size max_voxels to what memory holds).
     """
     flat, sample_sizes = flatten_clouds(points)
     return torch.ops.livip3d.hard_voxelize(
         flat, sample_sizes, float_list(voxel_size, "voxel_size", 3),
-        float_list(point_cloud_range, "point_cloud_range", 6), int(max_points), int(max_voxels),
+        float_list(point_cloud_range, "point_cloud_range", 6), int_arg(max_points, "max_points"),
+        int_arg(max_voxels, "max_voxels"),
     )
 
 
@@ -56,6 +67,7 @@ def hard_voxelize_static(
 
     Same voxels in the same order as `hard_voxelize`, written into B * max_voxels rows (B = 1 for a
     single tensor, else the number of clouds), so the call can be captured in a CUDA graph.
+    Arguments, non-finite points and the largest supported sizes are those of `hard_voxelize`.
 
     Returns:
         voxels: (B * max_voxels, max_points, C); rows past the voxel count are zero.
@@ -67,14 +79,18 @@ def hard_voxelize_static(
     flat, sample_sizes = flatten_clouds(points)
     return torch.ops.livip3d.hard_voxelize_static(
         flat, sample_sizes, float_list(voxel_size, "voxel_size", 3),
-        float_list(point_cloud_range, "point_cloud_range", 6), int(max_points), int(max_voxels),
+        float_list(point_cloud_range, "point_cloud_range", 6), int_arg(max_points, "max_points"),
+        int_arg(max_voxels, "max_voxels"),
     )
 
 
 def _check(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels) -> int:
     check_points(points)
     check_limits(max_points, max_voxels)
-    grid_dims(voxel_size, point_cloud_range)
+    nx, ny, nz = grid_dims(voxel_size, point_cloud_range)
+    channels = points.shape[1]
+    check_limits(max_points, max_voxels, num_samples=max(len(sample_sizes), 1), num_cells=nx * ny * nz,
+                 channels=channels if isinstance(channels, int) else None, num_points=points.shape[0])
     return 4 if len(sample_sizes) else 3
 
 

@@ -43,6 +43,10 @@ def multi_camera_gather(
         mask: (B, Nq, Ncam) bool.
         Gradients flow to every level and to `reference_points` (zero where invalid);
         `lidar2img` and `image_size` are treated as constants.
+
+    Non-finite input: as in `multi_camera_sample` (NaN / inf points and cameras whose `lidar2img`
+    rows 0-2 hold NaN / inf are invalid, invalid pairs read nothing; NaN / inf features propagate
+    into the samples whose bilinear taps include them).
     """
     feats = _levels(mlvl_feats)
     for value, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img")):

@@ -66,6 +66,13 @@ def multi_camera_sample(
         mask: (B, Nq, Ncam) bool, the validity of each (query, camera).
         Gradients flow to every level, to `logits` and to `reference_points` (zero where a query
         is valid in no camera); `lidar2img` and `image_size` are treated as constants.
+
+    Non-finite input (as the reference): a NaN / inf reference point is invalid in every camera
+    (zero output row, zero gradient); a NaN / inf in rows 0-2 of a camera's `lidar2img` makes that
+    camera invalid for every query; the features and logits of invalid pairs are never read (no
+    NaN from them, zero gradient). NaN / inf in what a valid pair reads propagate with IEEE
+    arithmetic: a feature value into the samples whose bilinear taps include it, a NaN logit into
+    its query's softmax (all its weights) or its own sigmoid weight.
     """
     feats = _levels(mlvl_feats)
     for value, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img"), (logits, "logits")):

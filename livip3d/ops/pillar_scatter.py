@@ -5,6 +5,8 @@ from typing import Sequence
 
 import torch
 
+from ._common import INT32_MAX, INT64_MAX, checked_product, int_arg, int_tuple
+
 
 def pillar_scatter(
     pillar_features: torch.Tensor,
@@ -19,17 +21,19 @@ def pillar_scatter(
         coors: (M, 3) (z, y, x) or (M, 4) (batch, z, y, x) int32; z is not used. Rows whose cell
             lies outside the canvas (the -1 padding rows of `hard_voxelize_static`) are skipped.
             Cells should be unique; where two rows share one, the later row wins on every backend.
-        grid_size: (ny, nx) canvas size in cells.
-        batch_size: B; 3-column coors put every pillar in batch 0.
+        grid_size: (ny, nx) canvas size in cells, two ints ((8.5, 8.9) is a TypeError).
+        batch_size: B, an int; 3-column coors put every pillar in batch 0.
 
     Returns:
         (B, F, ny, nx) canvas, dtype of pillar_features. Gradients flow to pillar_features.
+
+    Non-finite features (NaN, +-inf) are copied into their cells unchanged, and their gradients
+    flow back unchanged, as in the reference. pillar_features and coors must be on one device (a
+    meta tensor among real ones is an error). Largest supported sizes: M <= 2^31 - 1 pillars (the
+    rows are kept as int32), B * F * ny * nx <= 2^63 - 1 canvas elements.
     """
-    grid = list(grid_size)
-    if len(grid) != 2:
-        raise ValueError(f"grid_size must be (ny, nx), got {grid_size!r}")
-    ny, nx = (int(v) for v in grid)
-    canvas, _ = torch.ops.livip3d.pillar_scatter(pillar_features, coors, ny, nx, int(batch_size))
+    ny, nx = int_tuple(grid_size, "grid_size", 2)
+    canvas, _ = torch.ops.livip3d.pillar_scatter(pillar_features, coors, ny, nx, int_arg(batch_size, "batch_size"))
     return canvas
 
 
@@ -43,8 +47,18 @@ def _check(pillar_features, coors, ny, nx, batch_size):
         raise TypeError(f"coors must be int32, got {coors.dtype}")
     if not pillar_features.dtype.is_floating_point:
         raise TypeError(f"pillar_features must have a floating dtype, got {pillar_features.dtype}")
+    if coors.device != pillar_features.device:
+        raise ValueError(f"coors ({coors.device}) must be on the device of pillar_features "
+                         f"({pillar_features.device})")
     if ny < 1 or nx < 1 or batch_size < 1:
         raise ValueError(f"grid_size ({ny}, {nx}) and batch_size ({batch_size}) must be positive")
+    rows, channels = pillar_features.shape
+    if isinstance(rows, int) and rows > INT32_MAX:
+        raise ValueError(f"pillar_features has {rows} rows, more than the 2^31 - 1 pillar_scatter supports")
+    checked_product((batch_size, ny, nx), "the canvas cells batch_size x ny x nx", INT64_MAX, "2^63 - 1")
+    if isinstance(channels, int):
+        checked_product((batch_size, channels, ny, nx), "the canvas size batch_size x F x ny x nx", INT64_MAX,
+                        "2^63 - 1")
 
 
 @torch.library.register_fake("livip3d::pillar_scatter")

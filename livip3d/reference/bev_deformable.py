@@ -160,6 +160,11 @@ def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch
     Returns:
         (B, Nq, num_heads, P, D): sample[b, q, h, p, d] = bilinear sample of channel h*D + d of
         value[b] at grid[b, q, h, p], ``padding_mode='border'``, ``align_corners=False``.
+
+    Non-finite input: a NaN or -inf grid coordinate samples the first column (x) / row (y), +inf the
+    last, as the border clamp of grid_sample's forward does; their grid gradient is zero (the
+    clamp is active). NaN / inf in value propagate (IEEE arithmetic) into the samples whose four
+    bilinear neighbours include that pixel.
     """
     _check_tensor(value, "value", 4)
     num_heads = _check_int(num_heads, "num_heads", 1)
@@ -173,6 +178,10 @@ def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch
     head_dim = channels // num_heads
     num_query, num_points = grid.shape[1], grid.shape[3]
     per_head_value = value.reshape(batch * num_heads, head_dim, height, width)
+    # grid_sample's forward samples the first row / column at a NaN coordinate (as at -inf), but
+    # its CPU backward indexes memory with it (a crash): a NaN coordinate becomes -2, which samples
+    # the same border pixels, and gets the zero gradient of an active border clamp.
+    grid = torch.where(torch.isnan(grid), torch.full_like(grid, -2.0), grid)
     per_head_grid = grid.permute(0, 2, 1, 3, 4).reshape(batch * num_heads, num_query, num_points, 2)
     sampled = F.grid_sample(per_head_value, per_head_grid, mode="bilinear", padding_mode="border",
                             align_corners=False)  # (B*Hh, D, Nq, P)

@@ -170,7 +170,8 @@ def project_reference_points(
     Args:
         reference_points: (B, Nq, 3), normalized to [0, 1] over `pc_range` (any values accepted;
             NaN / inf points are invalid in every camera).
-        lidar2img: (B, Ncam, 4, 4), LiDAR frame (metres) to homogeneous image pixels.
+        lidar2img: (B, Ncam, 4, 4), LiDAR frame (metres) to homogeneous image pixels; a camera
+            with a NaN / inf in rows 0-2 is invalid for every point (projected as zeros).
         pc_range: (x_min, y_min, z_min, x_max, y_max, z_max) in metres.
         image_size: (H, W) in pixels, or a tensor (B, Ncam, 2) of (H, W) per camera: the size the
             pixel coordinates are normalized by (DETR3D: the unpadded image).
@@ -199,6 +200,12 @@ def project_reference_points(
         point.append((ref[..., axis] * extent + low)[:, None, :])  # (B, 1, Nq)
     x, y, z = point
     m = lidar2img.to(dtype)[..., None]  # (B, Ncam, 4, 4, 1): m[:, :, r, c] broadcasts over Nq
+    # A NaN / inf in rows 0-2 of a camera's matrix makes every projection of that camera NaN or
+    # infinite, so every pair of it invalid (the arithmetic below would say so too); such a
+    # matrix is projected as zeros, so that its NaN stays out of the gradients of the points (the
+    # zero gradient of an invalid pair times NaN would be NaN).
+    camera_finite = torch.isfinite(m[:, :, :3]).all(dim=2).all(dim=2).all(dim=2)  # (B, Ncam)
+    m = torch.where(camera_finite[:, :, None, None, None], m, torch.zeros((), dtype=dtype, device=m.device))
     rows = []
     for r in range(3):
         rows.append(((m[:, :, r, 0] * x + m[:, :, r, 1] * y) + m[:, :, r, 2] * z) + m[:, :, r, 3])
@@ -208,7 +215,8 @@ def project_reference_points(
     height, width = _image_size_tensors(image_size, lidar2img.shape[0], lidar2img.shape[1], ref.device, dtype)
     gx = u / denominator / width * 2 - 1
     gy = v / denominator / height * 2 - 1
-    valid = (depth > eps_t) & (gx > -1) & (gx < 1) & (gy > -1) & (gy < 1) & finite[:, None, :]
+    valid = (depth > eps_t) & (gx > -1) & (gx < 1) & (gy > -1) & (gy < 1) & finite[:, None, :] \
+        & camera_finite[:, :, None]
     return torch.stack([gx, gy], dim=-1), depth, valid
 
 
@@ -296,7 +304,9 @@ def multi_camera_sample(
         masked = torch.where(any_valid, masked, torch.zeros((), dtype=dtype, device=device))
         alpha = torch.softmax(masked, dim=-1)
     else:
-        alpha = torch.sigmoid(z)
+        # Invalid entries are not read (a NaN logit there must not reach the gradient through
+        # sigmoid's derivative times the zero of the mask).
+        alpha = torch.sigmoid(torch.where(entry_mask, z, torch.zeros((), dtype=dtype, device=device)))
     alpha = torch.where(entry_mask, alpha, torch.zeros((), dtype=dtype, device=device))
 
     out = torch.zeros(batch, queries, channels, dtype=dtype, device=device)
