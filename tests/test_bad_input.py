@@ -60,6 +60,16 @@ def test_voxelize_integer_like_arguments_are_accepted(fn):
             assert torch.equal(a, b)
 
 
+@pytest.mark.parametrize("name, value", [("max_points", 2.7), ("max_points", "5"), ("max_voxels", 20.5)])
+def test_pillar_encode_integer_arguments(name, value):
+    kwargs = dict(max_points=4, max_voxels=20)
+    kwargs[name] = value
+    weight, bias = torch.randn(3, 4 + 5), torch.randn(3)
+    pillar_range = (-2.0, -2.0, -1.0, 2.0, 2.0, 1.0)
+    with pytest.raises(TypeError, match=name):
+        ops.pillar_encode(_points(), weight, bias, SIZE, pillar_range, **kwargs)
+
+
 @pytest.mark.parametrize("name, value", [("voxel_size", (0.25, "0.25", 2.0)), ("voxel_size", "0.25"),
                                          ("voxel_size", 0.25), ("point_cloud_range", (-2, -2, -1, 2, 2, None)),
                                          ("voxel_size", (0.25, True, 2.0))])

@@ -5,7 +5,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, not_differentiable
+from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, int_arg, not_differentiable
 
 
 def pillar_encode(
@@ -35,7 +35,8 @@ def pillar_encode(
     flat, sample_sizes = flatten_clouds(points)
     return torch.ops.livip3d.pillar_encode(
         flat, sample_sizes, float_list(voxel_size, "voxel_size", 3),
-        float_list(point_cloud_range, "point_cloud_range", 6), int(max_points), int(max_voxels), weight, bias,
+        float_list(point_cloud_range, "point_cloud_range", 6), int_arg(max_points, "max_points"),
+        int_arg(max_voxels, "max_voxels"), weight, bias,
     )
 
 
