@@ -9,6 +9,10 @@
 
 namespace livip3d {
 
+namespace {
+constexpr int64_t kMaxVoxelizePoints = int64_t{1} << 30;
+}  // namespace
+
 VoxelizeProblem check_hard_voxelize(const at::Tensor& points, c10::SymIntArrayRef sample_sizes,
                                     at::ArrayRef<double> voxel_size,
                                     at::ArrayRef<double> point_cloud_range, int64_t max_points,
@@ -54,8 +58,9 @@ VoxelizeProblem check_hard_voxelize(const at::Tensor& points, c10::SymIntArrayRe
                     "the grid has ", problem.grid.dims[0], " x ", problem.grid.dims[1], " x ", problem.grid.dims[2],
                     " = ", cells, " cells, which times ", samples, " samples exceeds the 2^32 - 2 (", key_limit,
                     ") voxel keys hard_voxelize supports: use larger voxels or voxelize fewer clouds per call");
-  TORCH_CHECK_VALUE(points.size(0) < kInt32Max, "points has ", points.size(0),
-                    " rows, more than the 2^31 - 2 hard_voxelize supports");
+  // The GPU hash table has 2^ceil(log2(2N)) slots, indexed in int32: N <= 2^30.
+  TORCH_CHECK_VALUE(points.size(0) <= kMaxVoxelizePoints, "points has ", points.size(0),
+                    " rows, more than the 2^30 (", kMaxVoxelizePoints, ") hard_voxelize supports");
   // Output rows (int32 row indices on both backends): B x max_voxels.
   checked_product({samples, max_voxels}, "B x max_voxels (output rows of hard_voxelize_static)", kInt32Max,
                   "the 2^31 - 1 rows hard_voxelize supports");

@@ -168,7 +168,7 @@ def test_voxel_key_limit_just_past():
     # (2^31 - 2) x 1 x 1 cells: 2 clouds make 2^32 - 4 keys (fine), 3 clouds 3 * (2^31 - 2) (too many)
     cells = 2 ** 31 - 2
     rng = (0.0, 0.0, 0.0, float(cells), 1.0, 1.0)
-    points = torch.tensor([[0.5, 0.5, 0.5], [float(cells) - 0.5, 0.5, 0.5]])
+    points = torch.tensor([[0.5, 0.5, 0.5], [float(cells) - 0.5, 0.5, 0.5]], dtype=torch.float64)
     voxels, coors, num = ops.hard_voxelize([points, points], (1.0, 1.0, 1.0), rng, max_points=2, max_voxels=4)
     assert coors.tolist() == [[0, 0, 0, 0], [0, 0, 0, cells - 1], [1, 0, 0, 0], [1, 0, 0, cells - 1]]
     for call in _op_and_fake(ops.hard_voxelize, [points] * 3, (1.0, 1.0, 1.0), rng, max_points=2, max_voxels=4):
@@ -182,7 +182,10 @@ def test_axis_of_2_31_cells_is_reported_as_such():
         rng = (0.0, 0.0, 0.0, extent, 1.0, 1.0)
         for call in _op_and_fake(ops.hard_voxelize, points, (1.0, 1.0, 1.0), rng, max_points=1, max_voxels=1):
             if ok:
-                call()
+                try:
+                    call()
+                except RuntimeError as error:  # the checks passed; meta tensors cannot give M
+                    assert "data-dependent shape" in str(error)
             else:
                 with pytest.raises(ValueError, match=r"the x axis of the grid has .* cells .* more than the "
                                                      r"2147483646 \(2\^31 - 2\) cells an axis may have"):
@@ -220,9 +223,17 @@ def test_max_points_past_int32_is_a_clear_error(fn):
             with pytest.raises(ValueError, match=r"max_points must be at most 2\^31 - 1 \(2147483647\), got " + str(value)):
                 call()
     # max_points * C past int64 with a legal max_points (the static rows are allocated up front)
-    wide = torch.zeros(1, 3).expand(1, 2 ** 40)
-    for call in _op_and_fake(fn, [wide, wide], SIZE, RANGE, max_points=2 ** 31 - 1, max_voxels=2 ** 20):
+    wide = torch.zeros(1, 1).expand(1, 2 ** 40)
+    for call in _op_and_fake(fn, wide, SIZE, RANGE, max_points=2 ** 31 - 1, max_voxels=2 ** 20):
         with pytest.raises(ValueError, match=r"B x max_voxels x max_points x C"):
+            call()
+
+
+@pytest.mark.parametrize("fn", VOXELIZERS)
+def test_points_past_2_30_are_an_error(fn):
+    many = torch.zeros(1, 3).expand(2 ** 30 + 1, 3)  # never copied: the check comes first
+    for call in _op_and_fake(fn, many, SIZE, RANGE, max_points=1, max_voxels=1):
+        with pytest.raises(ValueError, match=r"points has 1073741825 rows, more than the 2\^30"):
             call()
 
 
@@ -239,8 +250,8 @@ def test_pillar_scatter_canvas_past_int64():
     for call in _op_and_fake(ops.pillar_scatter, features, coors, (2 ** 32, 2 ** 32), 2 ** 10):
         with pytest.raises(ValueError, match=r"canvas cells batch_size x ny x nx = 1024 x 4294967296 x 4294967296"):
             call()
-    for call in _op_and_fake(ops.pillar_scatter, features, coors, (2 ** 31, 2 ** 31), 2):
-        with pytest.raises(ValueError, match=r"canvas size batch_size x F x ny x nx = 2 x 2 x 2147483648"):
+    for call in _op_and_fake(ops.pillar_scatter, features, coors, (2 ** 31 - 1, 2 ** 31 - 1), 2):
+        with pytest.raises(ValueError, match=r"canvas size batch_size x F x ny x nx = 2 x 2 x 2147483647 x 2147483647"):
             call()
 
 

@@ -17,6 +17,8 @@ INT64_MAX = 2**63 - 1
 MAX_AXIS_CELLS = 2**31 - 2
 #: hard_voxelize's (sample, cell) keys are 32-bit, one value kept for "no voxel".
 VOXEL_KEY_LIMIT = 2**32 - 2
+#: hard_voxelize's GPU hash table indexes its 2^ceil(log2(2N)) slots in int32.
+MAX_VOXELIZE_POINTS = 2**30
 
 
 def int_arg(value, name: str) -> int:
@@ -162,8 +164,9 @@ def check_limits(max_points: int, max_voxels: int, num_samples: int | None = Non
         raise ValueError(f"the grid has {num_cells} cells, which times {num_samples} samples exceeds the 2^32 - 2 "
                          f"({VOXEL_KEY_LIMIT}) voxel keys hard_voxelize supports: use larger voxels or voxelize "
                          "fewer clouds per call")
-    if isinstance(num_points, int) and num_points >= INT32_MAX:
-        raise ValueError(f"points has {num_points} rows, more than the 2^31 - 2 hard_voxelize supports")
+    if isinstance(num_points, int) and num_points > MAX_VOXELIZE_POINTS:
+        raise ValueError(f"points has {num_points} rows, more than the 2^30 ({MAX_VOXELIZE_POINTS}) hard_voxelize "
+                         "supports")
     checked_product((num_samples, max_voxels), "B x max_voxels (output rows of hard_voxelize_static)", INT32_MAX,
                     "the 2^31 - 1 rows hard_voxelize supports")
     if channels is not None:

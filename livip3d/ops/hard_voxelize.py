@@ -44,7 +44,7 @@ def hard_voxelize(
 
     Largest supported sizes (a ValueError naming the size beyond them, never a wrapped integer):
     at most 2^31 - 2 cells per grid axis and nx * ny * nz <= 2^63 - 1; B * nx * ny * nz <= 2^32 - 2
-    (the 32-bit voxel keys of the CUDA kernels); N <= 2^31 - 2 points; max_points <= 2^31 - 1;
+    (the 32-bit voxel keys of the CUDA kernels); N <= 2^30 points (its hash table); max_points <= 2^31 - 1;
     B * max_voxels <= 2^31 - 1 rows; B * max_voxels * max_points * C <= 2^63 - 1 elements (on CUDA
     the outputs are laid out in B * max_voxels rows, so size max_voxels to what memory holds).
     """
