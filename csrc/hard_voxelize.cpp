@@ -38,6 +38,9 @@ VoxelizeProblem check_hard_voxelize(const at::Tensor& points, c10::SymIntArrayRe
     for (size_t b = 0; b < sample_sizes.size(); ++b) {
       const int64_t size = sample_sizes[b].expect_int();
       TORCH_CHECK_VALUE(size >= 0, "sample_sizes[", b, "] must be non-negative, got ", size);
+    }
+    for (size_t b = 0; b < sample_sizes.size(); ++b) {
+      const int64_t size = sample_sizes[b].expect_int();
       // Compared before adding, so that no sum of huge sizes can wrap around to points' rows.
       TORCH_CHECK_VALUE(size <= points.size(0) - problem.offsets.back(), "sample_sizes add up to more than the ",
                         points.size(0), " rows of points (sample_sizes[", b, "] = ", size, ")");
