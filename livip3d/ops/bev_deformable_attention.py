@@ -9,7 +9,7 @@ import math
 
 import torch
 
-from ._common import float32_under_autocast, not_differentiable
+from ._common import float32_under_autocast, float_arg, int_arg, not_differentiable
 
 
 def bev_deformable_attention(
@@ -45,9 +45,9 @@ def bev_deformable_attention(
         query: (B, Nq, E); head h uses channels h*D .. (h+1)*D - 1.
         w1, b1: (hidden, 2D + 2), (hidden,): first Linear of the attention MLP.
         w2, b2: (1, hidden), (1,): second Linear.
-        num_heads: Hh (>= 1, divides E).
-        offset_scale: the largest offset in BEV cells (finite, >= 0).
-        temperature: softmax temperature (finite, > 0).
+        num_heads: Hh, an int (>= 1, divides E; 2.5 or "2" is a TypeError).
+        offset_scale: the largest offset in BEV cells (a real number, finite, >= 0).
+        temperature: softmax temperature (a real number, finite, > 0).
 
     Every tensor must share the dtype and device of value.
 
@@ -72,6 +72,8 @@ def bev_deformable_attention(
     results up to float rounding. The CPU runs one code path for every shape (AVX2 + FMA where the
     CPU has both, else portable vectors).
 
+    Largest supported sizes: P and hidden are at most 2^31 - 1.
+
     Example::
 
         >>> import torch
@@ -86,7 +88,8 @@ def bev_deformable_attention(
         (torch.Size([1, 5, 32]), torch.Size([1, 5, 32]))
     """
     return torch.ops.livip3d.bev_deformable_attention(
-        value, reference_xy, offsets, query, w1, b1, w2, b2, int(num_heads), float(offset_scale), float(temperature)
+        value, reference_xy, offsets, query, w1, b1, w2, b2, int_arg(num_heads, "num_heads"),
+        float_arg(offset_scale, "offset_scale"), float_arg(temperature, "temperature")
     )
 
 
