@@ -1,4 +1,4 @@
-// bev_deformable_attention: deformable BEV sampling with offset-attention aggregation (SPEC §5).
+// bev_deformable_attention: deformable BEV sampling with offset-attention aggregation (docs/design.md §9).
 // Shared checks both backends use; the math lives in common/bev_math.h.
 #pragma once
 

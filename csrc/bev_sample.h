@@ -1,5 +1,5 @@
-// bev_sample: the unfused per-head bilinear border sampling of a BEV map (SPEC §5's sampling step,
-// for models with other attention forms). Shared checks; the math is common/bev_math.h's.
+// bev_sample: the unfused per-head bilinear border sampling of a BEV map (docs/design.md §10: the
+// sampling step of §9, for models with other attention forms). Shared checks; the math is common/bev_math.h's.
 #pragma once
 
 #include <ATen/core/Tensor.h>

@@ -1,4 +1,4 @@
-// hard_voxelize: deterministic first-come hard voxelization (SPEC §3). Declarations shared by the
+// hard_voxelize: deterministic first-come hard voxelization (docs/design.md §3). Declarations shared by the
 // schema file and the CPU and CUDA kernels.
 #pragma once
 

@@ -1,4 +1,4 @@
-// multi_camera_sample: multi-camera projection with masked bilinear sampling (SPEC §4), and
+// multi_camera_sample: multi-camera projection with masked bilinear sampling (docs/design.md §7), and
 // multi_camera_gather: the same projection and samples, unweighted, per camera and level.
 // Shared checks both backends use; the math lives in common/camera_math.h.
 #pragma once

@@ -1,4 +1,4 @@
-// pillar_features: the PointPillars point decoration (SPEC §3). Shared checks.
+// pillar_features: the PointPillars point decoration (docs/design.md §4). Shared checks.
 #pragma once
 
 #include <ATen/core/Tensor.h>

@@ -3,8 +3,8 @@
 The model runs in inference mode (tracks born and killed by the score thresholds, not the ground
 truth) on ``--scenes`` held-out scenes (`livip3d.training.seeds.eval_scene_seed`: never a
 training scene), one 3-frame clip per scene, tracking state carried across the clip's frames.
-Every frame is a sample of `livip3d.metrics.end_to_end_metrics` (SPEC §6: 2 m thresholds, K = 6,
-12 steps, agents within 50 m). The table has the layout of the paper's main table (SPEC §7):
+Every frame is a sample of `livip3d.metrics.end_to_end_metrics` (docs/design.md §12.8: 2 m thresholds, K = 6,
+12 steps, agents within 50 m). The table has the layout of the paper's main table (docs/design.md §14):
 minADE, minFDE, MR, EPA, FP ratio, Recall, Precision, mAP, beside the paper's Li-ViP3D++ figures
 on nuScenes val (a different data set: a reference for the layout and scale, not a target), then
 one line per class, the mean LiDAR weight of the modality gate and the inference time per frame.
@@ -58,7 +58,7 @@ __all__ = ["PAPER_RESULTS", "TABLE_ROWS", "build_parser", "ground_truth", "run_s
 TABLE_ROWS = (("minADE", "minADE_k (m)", "m"), ("minFDE", "minFDE_k (m)", "m"), ("MR", "MR", ""),
               ("EPA", "EPA", ""), ("fp_ratio", "FP ratio", ""), ("recall", "Recall", ""),
               ("precision", "Precision", ""), ("mAP", "mAP", ""))
-#: Li-ViP3D++ on nuScenes val, as the paper reports it (SPEC §7).
+#: Li-ViP3D++ on nuScenes val, as the paper reports it (docs/design.md §14).
 #: ModelConfig fields `--set` may change on a trained checkpoint: the track life cycle at inference.
 INFERENCE_FIELDS = ("birth_score", "death_score", "max_misses", "birth_nms_radius", "birth_nms_class_aware")
 PAPER_RESULTS = dict(minADE=1.11, minFDE=1.80, MR=0.209, EPA=0.505, fp_ratio=0.069, recall=0.571, precision=0.931,

@@ -4,7 +4,7 @@ Every step reads one clip per process: the first ``--clip-length`` key frames (d
 synthetic scene made from a seed that depends only on the run seed, the step and the rank
 (`livip3d.training.seeds`: training seeds never collide with the held-out scenes of
 ``livip3d.evaluate``). It runs the model with ground-truth
-track assignment, and takes an AdamW step on the losses of SPEC §6 (`livip3d.models.clip_loss`)
+track assignment, and takes an AdamW step on the losses of docs/design.md §12.7 (`livip3d.models.clip_loss`)
 after gradient clipping. The learning rate warms up linearly and then follows a cosine
 (`livip3d.training.schedule`; the paper: AdamW, 1e-4, cosine annealing). The modality gate's
 temperature / floor schedule reads the step (``model.set_training_step``).

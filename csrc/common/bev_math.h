@@ -1,4 +1,4 @@
-// Math of the deformable BEV attention (SPEC §5) shared by the CPU and CUDA kernels: the bounded
+// Math of the deformable BEV attention (docs/design.md §9) shared by the CPU and CUDA kernels: the bounded
 // offsets, the grid clamp, bilinear border sampling (grid_sample's align_corners=False, border
 // padding) with its gradient, the attention MLP's ReLU and the softmax over the sampling points.
 // The formulas follow livip3d/reference/bev_deformable.py step by step, non-finite values included

@@ -1,4 +1,4 @@
-// Math of the multi-camera projection with masked bilinear sampling (SPEC §4), shared by the CPU
+// Math of the multi-camera projection with masked bilinear sampling (docs/design.md §7), shared by the CPU
 // and CUDA kernels: the projection and its validity mask, grid_sample's bilinear zero-padding
 // sample (align_corners=False) with its gradient wrt the pixel position, and the masked softmax /
 // sigmoid weights. Every step follows livip3d/reference/multi_camera.py operation by operation, so

@@ -23,7 +23,7 @@ import numpy as np
 
 __all__ = ["CLASS_NAMES", "Kinematics", "CLASS_KINEMATICS", "simulate"]
 
-# SPEC §6 order: the label of a class is its index here.
+# The class order of docs/design.md §12.4: the label of a class is its index here.
 CLASS_NAMES = ("car", "truck", "bus", "trailer", "motorcycle", "bicycle", "pedestrian")
 PEDESTRIAN = CLASS_NAMES.index("pedestrian")
 

@@ -1,7 +1,7 @@
 """Seeded synthetic multi-frame driving scenes: the data the Li-ViP3D++ model trains and is tested on.
 
 A scene is an ego vehicle with a 32-beam spinning LiDAR and a ring of 6 cameras driving among
-agents of the 7 classes of SPEC §6 (`CLASS_NAMES`: car, truck, bus, trailer, motorcycle,
+agents of the 7 classes of docs/design.md §12.4 (`CLASS_NAMES`: car, truck, bus, trailer, motorcycle,
 bicycle, pedestrian) and static clutter (walls, poles, barriers). Agents move with per-class
 kinematics (`livip3d.data.kinematics`: a kinematic bicycle model with turns, stops and speed
 changes for vehicles and two-wheelers, a noisy walk for pedestrians), simulated at the LiDAR
@@ -13,7 +13,7 @@ track ids, 6 s of future and 2 s of past positions).
 Usage::
 
     scene = make_scene(tiny_config(), seed=3)        # tiny_config().num_frames == 3
-    frames = clip(scene, start=0, length=3).frames   # one training clip (SPEC §6)
+    frames = clip(scene, start=0, length=3).frames   # one training clip (docs/design.md §12)
     frames[0].points, frames[0].images, frames[0].lidar2img, frames[0].boxes, frames[0].future
 
 Adding a real dataset
@@ -199,8 +199,8 @@ def tiny_config(**overrides) -> SceneConfig:
 
 
 def paper_config(**overrides) -> SceneConfig:
-    """SPEC §2 shapes: 6 images of 900 x 1600, 10 sweeps of 32 x 1090 rays (about 250k points
-    per frame), 13-42 agents, 3 frames. `overrides` replace fields."""
+    """The paper-scale shapes of docs/design.md §1: 6 images of 900 x 1600, 10 sweeps of 32 x 1090
+    rays (about 250k points per frame), 13-42 agents, 3 frames. `overrides` replace fields."""
     return dataclasses.replace(SceneConfig(), **overrides)
 
 
@@ -258,7 +258,7 @@ class Frame:
 
 @dataclass
 class Clip:
-    """Consecutive key frames of one scene, the model's input unit (SPEC §6: 3 frames)."""
+    """Consecutive key frames of one scene, the model's input unit (docs/design.md §12: 3 frames)."""
 
     frames: list[Frame]
     class_names: tuple[str, ...] = CLASS_NAMES

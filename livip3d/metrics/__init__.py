@@ -1,4 +1,4 @@
-"""Evaluation metrics of Li-ViP3D++ (SPEC §6): end-to-end prediction (minADE, minFDE, MR, EPA),
+"""Evaluation metrics of Li-ViP3D++ (docs/design.md §12.8): end-to-end prediction (minADE, minFDE, MR, EPA),
 detection (precision, recall, FP ratio, nuScenes-style centre-distance mAP), and the optimal
 assignment they are built on (also used by the training losses)."""
 from .assignment import bounded_assignment, linear_sum_assignment

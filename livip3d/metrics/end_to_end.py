@@ -1,6 +1,6 @@
-"""End-to-end perception-and-prediction metrics of Li-ViP3D++ (SPEC §6, paper §7 table).
+"""End-to-end perception-and-prediction metrics of Li-ViP3D++ (docs/design.md §12.8; the paper's table: §14).
 
-Definitions follow SPEC §6; where it is silent they follow the evaluators published with ViP3D
+Definitions follow docs/design.md §12.8; where it is silent they follow the evaluators published with ViP3D
 (``tools/prediction_eval.py``) and Li-ViP3D++ (``tools/prediction_eval_advanced.py``), and
 nuScenes detection eval for mAP. The full list is in :func:`end_to_end_metrics`.
 """
@@ -166,8 +166,8 @@ def end_to_end_metrics(
     Pipeline (same for every sample):
 
     1. Range: predictions and ground truths whose centre is farther than ``max_distance`` from the
-       ego (the origin) are dropped (SPEC §6: agents within 50 m; None keeps all).
-    2. mAP (nuScenes-style, SPEC §6): per class and per centre-distance threshold in
+       ego (the origin) are dropped (§12.8: agents within 50 m; None keeps all).
+    2. mAP (nuScenes-style, §12.8): per class and per centre-distance threshold in
        ``ap_thresholds`` (nuScenes' 0.5, 1, 2, 4 m), all in-range predictions (no score
        threshold) are matched greedily by decreasing score to the nearest free ground truth of
        the same class and sample with distance strictly below the threshold; AP is nuScenes'
@@ -175,7 +175,7 @@ def end_to_end_metrics(
        :func:`~livip3d.metrics.detection.average_precision`). A class's ``mAP`` is the mean AP
        over the thresholds; the top-level ``mAP`` (and ``AP[t]``) is the mean over classes that
        have at least one ground truth.
-    3. Matching at the current step (SPEC §6): predictions with ``score >= score_threshold`` are
+    3. Matching at the current step (§12.8): predictions with ``score >= score_threshold`` are
        matched one-to-one to ground truths of the same label by centre distance with an optimal
        (Hungarian) assignment that only pairs agents at most ``match_threshold`` m apart (≤,
        inclusive, as the public evaluators): the largest number of pairs, then the least total
@@ -216,9 +216,9 @@ def end_to_end_metrics(
         clip_epa: clip EPA (overall and per class) at 0.
         max_distance: evaluation radius around the ego (m), or None for no limit.
         score_threshold: predictions scoring below it are dropped before matching (not for mAP);
-            0.0 keeps all, since the tracker's outputs are already thresholded (SPEC §6).
-        num_modes: K of minADE_K / minFDE_K (K = 6, SPEC §6).
-        num_steps: T, the future steps expected in ``trajs`` and ``future`` (12, SPEC §6).
+            0.0 keeps all, since the tracker's outputs are already thresholded (§12.8).
+        num_modes: K of minADE_K / minFDE_K (K = 6, §12.8).
+        num_steps: T, the future steps expected in ``trajs`` and ``future`` (12, §12.8).
         ap_thresholds: centre-distance thresholds (m) of mAP.
         class_names: names for ``per_class``: a sequence indexed by label or a dict label -> name;
             every label must be named, and every named class is reported (NaN where it has no

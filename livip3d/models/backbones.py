@@ -1,4 +1,4 @@
-"""Backbones and necks: the LiDAR BEV backbone + neck of SPEC §3 and the image backbone + FPN.
+"""Backbones and necks: the LiDAR BEV backbone + neck of docs/design.md §12.1 and the image backbone + FPN.
 
 All modules are plain convolutions, BatchNorm and ReLU, so they run unchanged on
 ``torch.channels_last`` inputs (nothing reshapes or views the feature maps).
@@ -21,7 +21,7 @@ def _conv_bn_relu(in_channels: int, out_channels: int, stride: int, eps: float =
 
 
 class BEVBackbone(nn.Module):
-    """SECOND-style BEV backbone (SPEC §3): stages of 3x3 conv (no bias) + BN(eps 1e-3) + ReLU.
+    """SECOND-style BEV backbone (docs/design.md §12.1): stages of 3x3 conv (no bias) + BN(eps 1e-3) + ReLU.
 
     Stage i starts with one conv of stride ``strides[i]`` to ``out_channels[i]`` and adds
     ``blocks[i]`` stride-1 convs (mmdet3d's ``layer_nums`` meaning).
@@ -57,7 +57,7 @@ class BEVBackbone(nn.Module):
 
 
 class BEVNeck(nn.Module):
-    """SECOND FPN neck (SPEC §3): per stage a ConvTranspose2d (kernel = stride, no bias) + BN + ReLU
+    """SECOND FPN neck (docs/design.md §12.1): per stage a ConvTranspose2d (kernel = stride, no bias) + BN + ReLU
     to a common resolution, concatenated along channels.
 
     Input: the `BEVBackbone` outputs. Output: (B, sum(out_channels), H', W'), H' = the first stage's

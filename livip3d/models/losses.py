@@ -1,4 +1,4 @@
-"""Training targets and losses (SPEC §6): Hungarian matching of the learned queries, persistent
+"""Training targets and losses (docs/design.md §12.7): Hungarian matching of the learned queries, persistent
 assignments of the track queries, focal classification, L1 box and min-over-K trajectory losses
 on every decoder layer."""
 from __future__ import annotations

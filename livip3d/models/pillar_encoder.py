@@ -1,4 +1,4 @@
-"""PointPillars front end: points -> BEV pseudo-image (SPEC §3)."""
+"""PointPillars front end: points -> BEV pseudo-image (docs/design.md §12.1)."""
 from __future__ import annotations
 
 from typing import Sequence

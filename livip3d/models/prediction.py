@@ -1,4 +1,4 @@
-"""Map-free trajectory prediction (SPEC §6): an interaction module over the agents' query histories
+"""Map-free trajectory prediction (docs/design.md §12.6): an interaction module over the agents' query histories
 and a multi-modal trajectory decoder (K = 6 modes x 12 steps of 0.5 s, with mode logits)."""
 from __future__ import annotations
 

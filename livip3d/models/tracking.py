@@ -1,4 +1,4 @@
-"""Tracking by queries (ViP3D / MOTR, SPEC §6): learned detection queries plus the queries of the
+"""Tracking by queries (ViP3D / MOTR, docs/design.md §12.5): learned detection queries plus the queries of the
 active tracks, a per-track FIFO memory bank with temporal attention to each track's own history,
 and the birth / death rules.
 
@@ -164,7 +164,7 @@ class Tracker(nn.Module):
         death_score, max_misses: a track with score < 0.35 for 5 consecutive frames is dropped.
         birth_nms_radius: inference only: a learned query is not born as a new track within this
             BEV distance (m) of a track that lives on or of a higher-scored birth of the same frame
-            (`suppress_births`; 0: off, SPEC's rule alone). birth_nms_class_aware: only tracks
+            (`suppress_births`; 0: off, the score rule alone). birth_nms_class_aware: only tracks
             of the same label suppress a birth.
 
     In training the life cycle follows the ground truth instead (MOTR): a learned query matched to

@@ -1,4 +1,4 @@
-"""Deformable BEV sampling with offset-attention aggregation (SPEC §5), fused, differentiable.
+"""Deformable BEV sampling with offset-attention aggregation (docs/design.md §9), fused, differentiable.
 
 CPU and CUDA kernels; the semantics are those of the pure-torch reference
 ``livip3d.reference.bev_deformable.bev_deformable_attention``, non-finite values included.

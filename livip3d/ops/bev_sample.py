@@ -1,7 +1,8 @@
-"""Unfused per-head bilinear border sampling of a BEV map (SPEC §5's sampling step), differentiable.
+"""Unfused per-head bilinear border sampling of a BEV map (docs/design.md §10), differentiable.
 
-For models whose attention over the samples is not SPEC §5's MLP; ``bev_deformable_attention`` fuses
-this sampling with the attention. Semantics: ``livip3d.reference.bev_deformable.bev_sample``.
+For models whose attention over the samples is not the MLP of docs/design.md §9;
+``bev_deformable_attention`` fuses this sampling with the attention. Semantics:
+``livip3d.reference.bev_deformable.bev_sample``.
 """
 from __future__ import annotations
 

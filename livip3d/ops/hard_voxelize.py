@@ -1,4 +1,4 @@
-"""Deterministic first-come hard voxelization (SPEC §3), CPU and CUDA."""
+"""Deterministic first-come hard voxelization (docs/design.md §3), CPU and CUDA."""
 from __future__ import annotations
 
 from typing import Sequence

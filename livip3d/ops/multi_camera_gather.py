@@ -1,4 +1,4 @@
-"""Multi-camera projection with masked bilinear sampling, unweighted (SPEC §4): the per-camera,
+"""Multi-camera projection with masked bilinear sampling, unweighted (docs/design.md §8): the per-camera,
 per-level samples that DETR3D's ``feature_sampling`` returns, from the same fused kernels and
 math as `multi_camera_sample`.
 """

@@ -1,4 +1,4 @@
-"""Multi-camera projection with masked bilinear sampling (SPEC §4), fused, differentiable.
+"""Multi-camera projection with masked bilinear sampling (docs/design.md §7), fused, differentiable.
 
 CPU and CUDA kernels; the semantics are those of the pure-torch reference
 ``livip3d.reference.multi_camera.multi_camera_sample``.

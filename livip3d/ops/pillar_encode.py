@@ -1,4 +1,4 @@
-"""The fused PointPillars front end for inference (SPEC §3), CPU and CUDA."""
+"""The fused PointPillars front end for inference (docs/design.md §6), CPU and CUDA."""
 from __future__ import annotations
 
 from typing import Sequence

@@ -1,4 +1,4 @@
-"""PointPillars point decoration (SPEC §3), CPU and CUDA."""
+"""PointPillars point decoration (docs/design.md §4), CPU and CUDA."""
 from __future__ import annotations
 
 from typing import Sequence

@@ -1,4 +1,4 @@
-"""Pillar features into a dense BEV canvas (SPEC §3), CPU and CUDA, differentiable."""
+"""Pillar features into a dense BEV canvas (docs/design.md §5), CPU and CUDA, differentiable."""
 from __future__ import annotations
 
 from typing import Sequence

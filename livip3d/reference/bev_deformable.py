@@ -1,4 +1,5 @@
-"""Pure-torch reference of Op C (SPEC §5): deformable BEV sampling with offset-attention aggregation.
+"""Pure-torch reference of bev_deformable_attention (docs/design.md §9): deformable BEV sampling
+with offset-attention aggregation.
 
 Written for clarity, not speed: every step is a plain torch call (``torch.tanh``, ``clamp``,
 ``F.grid_sample``, ``F.linear``, ``torch.softmax``), so torch autograd differentiates it with respect
@@ -246,7 +247,7 @@ def bev_deformable_attention(
     offset_scale: float = 1.5,
     temperature: float = 1.5,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Deformable BEV sampling with offset-attention aggregation (SPEC §5), the reference.
+    """Deformable BEV sampling with offset-attention aggregation (docs/design.md §9), the reference.
 
     Args:
         value: (B, E, H, W) BEV value map, E = num_heads * D.

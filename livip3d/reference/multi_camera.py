@@ -1,4 +1,4 @@
-"""Pure-torch reference of the multi-camera projection with masked bilinear sampling (SPEC §4).
+"""Pure-torch reference of the multi-camera projection with masked bilinear sampling (docs/design.md §7).
 
 Written for clarity, not speed: every (query, camera, level) sample is materialized and the
 weighted sum runs entry by entry in a fixed order. The fused CPU/CUDA op is tested against it.
@@ -231,7 +231,7 @@ def multi_camera_sample(
     weight_mode: str = "softmax",
     eps: float = EPS,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Reference of `livip3d.ops.multi_camera_sample` (SPEC §4).
+    """Reference of `livip3d.ops.multi_camera_sample` (docs/design.md §7).
 
     Args:
         mlvl_feats: L feature levels, each (B, Ncam, C, H_l, W_l); levels share B, Ncam, C,

@@ -1,4 +1,4 @@
-"""Pure-torch references of the pillar ops (SPEC §3), written for clarity, not speed.
+"""Pure-torch references of the pillar ops (docs/design.md §3-§6), written for clarity, not speed.
 
 They follow the same formulas in the same precision as the kernels (float32 for float32, float16 and
 bfloat16 points, float64 for float64), so the fused ops match them to the bit where no reduction
