@@ -1,4 +1,4 @@
-"""bev_deformable_attention (SPEC §5): the fused CPU op against the pure-torch reference (forward,
+"""bev_deformable_attention (docs/design.md §9): the fused CPU op against the pure-torch reference (forward,
 all eight gradients, half / bfloat16), gradcheck, opcheck, torch.compile, argument checks and a
 randomized sweep of tiny shapes."""
 from __future__ import annotations
@@ -417,7 +417,7 @@ def test_cuda_float32_matches_cpu(case, gen):
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_cuda_half_and_bfloat16(dtype, gen):
-    """CONVENTIONS.md: the fused op's error against the exact (float64) result is at most ~2x the error
+    """docs/design.md §13.4: the fused op's error against the exact (float64) result is at most ~2x the error
     of the pure-torch reference run in the same precision (plus an ulp of the output's magnitude)."""
     shape = CUDA_CASES["paper_heads_d32_hid32"]
     inputs = [t.to(dtype) for t in make_inputs(shape, "edges", 3.0, generator=gen)]
@@ -447,8 +447,8 @@ def test_cuda_half_and_bfloat16(dtype, gen):
 @requires_cuda
 @pytest.mark.cuda
 def test_cuda_paper_shape(gen):
-    """SPEC §2/§5 shapes: value 1 x 256 x 256 x 256 (channels-last), Nq 900, 8 heads, 4 points, hidden 32:
-    CUDA against the CPU op (float32), forward and the gradients."""
+    """docs/design.md §1 / §9 shapes: value 1 x 256 x 256 x 256 (channels-last), Nq 900, 8 heads,
+    4 points, hidden 32: CUDA against the CPU op (float32), forward and the gradients."""
     shape = (1, 900, 256, 8, 256, 256, 4, 32, 1.5)
     inputs = make_inputs(shape, "edges", 1.0, dtype=torch.float32, generator=gen)
     inputs[0] = inputs[0].contiguous(memory_format=torch.channels_last)

@@ -1,4 +1,4 @@
-"""bev_sample (SPEC §5's sampling step, unfused): the op against the pure-torch reference
+"""bev_sample (docs/design.md §10, unfused): the op against the pure-torch reference
 (F.grid_sample per head) on CPU and CUDA, layouts, gradients, gradcheck, opcheck, torch.compile,
 low precision, argument checks and a randomized sweep."""
 from __future__ import annotations
@@ -133,7 +133,7 @@ def low_precision_error(fused, torch_low, exact):
 @pytest.mark.parametrize("device", devices)
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_half_and_bfloat16(dtype, device, gen):
-    """CONVENTIONS.md: the fused op's error against the exact result is at most ~2x the error of the
+    """docs/design.md §13.4: the fused op's error against the exact result is at most ~2x the error of the
     pure-torch op run in the same precision (plus one ulp of the output's magnitude)."""
     shape = (2, 7, 64, 2, 9, 11, 4)
     value64, grid64 = make(shape, gen=gen)

@@ -1,4 +1,4 @@
-"""hard_voxelize and hard_voxelize_static (SPEC §3): the fused ops against the pure-torch
+"""hard_voxelize and hard_voxelize_static (docs/design.md §3): the fused ops against the pure-torch
 reference, against an independent pure-Python first-come oracle, CUDA against CPU, and the
 argument checks."""
 from __future__ import annotations
@@ -38,7 +38,7 @@ def both(points, voxel_size, point_cloud_range, max_points=32, max_voxels=20000)
 
 # ------------------------------------------------------------------ an independent oracle
 def python_voxelize(points, voxel_size, point_cloud_range, max_points, max_voxels):
-    """First-come hard voxelization as a plain loop over the points (SPEC §3), one cloud or a list.
+    """First-come hard voxelization as a plain loop over the points (docs/design.md §3), one cloud or a list.
 
     Cell indices come from numpy in the precision the kernels use (float64 for float64 points,
     float32 otherwise), so the result must match the ops bit for bit."""
@@ -702,8 +702,8 @@ def test_bad_input(op, call, error, match):
                          ids=["204.8 cells", "511.49 cells", "512.38 cells"])
 def test_near_multiple_voxel_size_rejected(voxel_size):
     """102.4 m / 0.5 m = 204.8 cells is no whole multiple, nor are 511.49 or 512.38 cells: the
-    op must refuse them, as the error message and SPEC ("guard the floor(hi) == grid edge case"
-    for exact tilings) say, rather than clamp the last 0.4, 0.1 or 0.08 m into a wider last cell."""
+    op must refuse them, as the error message and docs/design.md §3 (the grid must tile the range
+    exactly) say, rather than clamp the last 0.4, 0.1 or 0.08 m into a wider last cell."""
     with pytest.raises(ValueError, match=r"voxel_size: the x extent"):
         ops.hard_voxelize(_P, voxel_size, PAPER_RANGE, 4, 10)
 

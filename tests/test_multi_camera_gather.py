@@ -1,5 +1,5 @@
 """multi_camera_gather: the unweighted per-camera, per-level samples of the multi-camera projection
-(SPEC §4) against a pure-torch gather built from the reference projection and F.grid_sample, and
+(docs/design.md §8) against a pure-torch gather built from the reference projection and F.grid_sample, and
 against DETR3D's feature_sampling; gradients, gradcheck, opcheck, fake tensors, bad arguments,
 a randomized sweep, and CUDA tests."""
 from __future__ import annotations

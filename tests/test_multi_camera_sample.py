@@ -1,4 +1,4 @@
-"""multi_camera_sample (SPEC §4): the fused op against the pure-torch reference (forward, mask,
+"""multi_camera_sample (docs/design.md §7): the fused op against the pure-torch reference (forward, mask,
 gradients of every level, the logits and the reference points), edge cases (image edges, points
 behind or outside every camera, NaN / inf), half / bfloat16, gradcheck, opcheck, torch.compile,
 argument checks in real and fake mode, a randomized sweep of tiny shapes, and CUDA tests."""
@@ -296,7 +296,7 @@ def low_precision_errors(fn, inputs64, dtype, weight_mode, grad_out, device="cpu
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_half_and_bfloat16_cpu(dtype, np_rng):
-    """CONVENTIONS rule: error vs the float32 reference at most ~2x that of the pure-torch op run
+    """The rule of docs/design.md §13.4: error vs the float32 reference at most ~2x that of the pure-torch op run
     at the same precision (plus a rounding floor of the output dtype)."""
     inputs = problem(np_rng, 3, torch.float64)
     grad_out = torch.from_numpy(np_rng.normal(size=(1, 25, 3)))

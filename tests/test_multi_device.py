@@ -1,4 +1,4 @@
-"""Every livip3d op on a GPU that is not the current one (issue 6): needs two CUDA devices.
+"""Every livip3d op on a GPU that is not the current one (docs/contributing.md §4): needs two CUDA devices.
 
 For each op, forward (and backward for the differentiable ones) runs with every tensor on
 ``cuda:D`` while the current device is ``cuda:C``, for (D, C) = (1, 0) and the reverse (0, 1):

@@ -1,4 +1,4 @@
-"""pillar_encode (SPEC §3): the fused inference chain points -> canvas against the unfused
+"""pillar_encode (docs/design.md §6): the fused inference chain points -> canvas against the unfused
 reference chain (equal up to the summation order of the Linear), CUDA against CPU, checks."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""pillar_features (SPEC §3): the 10-D (C + 5) point decoration, fused against the reference
+"""pillar_features (docs/design.md §4): the 10-D (C + 5) point decoration, fused against the reference
 (bitwise: both use the same formulas in the same precision), CUDA against CPU, argument checks."""
 from __future__ import annotations
 

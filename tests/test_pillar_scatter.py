@@ -1,4 +1,4 @@
-"""pillar_scatter (SPEC §3): pillar features into a dense BEV canvas and its gradient, fused
+"""pillar_scatter (docs/design.md §5): pillar features into a dense BEV canvas and its gradient, fused
 against the reference (bitwise: pure copies), CUDA against CPU, autograd and compile, checks."""
 from __future__ import annotations
 

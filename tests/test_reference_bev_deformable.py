@@ -1,6 +1,7 @@
-"""Reference of Op C (SPEC §5), livip3d.reference.bev_deformable, against an independent
-implementation written here: explicit Python loops over (b, q, h, p) in float64 with a hand-written
-bilinear border sampler. Also gradcheck of every input, softmax weights, argument checks."""
+"""Reference of bev_deformable_attention (docs/design.md §9), livip3d.reference.bev_deformable,
+against an independent implementation written here: explicit Python loops over (b, q, h, p) in
+float64 with a hand-written bilinear border sampler. Also gradcheck of every input, softmax
+weights, argument checks."""
 from __future__ import annotations
 
 import math

@@ -1,4 +1,4 @@
-"""Reference of the multi-camera projection + masked bilinear sampling (SPEC §4), checked against
+"""Reference of the multi-camera projection + masked bilinear sampling (docs/design.md §7), checked against
 an independent loop implementation (explicit loops over b, q, cam, level with a hand-written
 bilinear zero-padding sampler, float64), against DETR3D's feature_sampling / cross attention
 weighting, with float64 gradcheck, edge cases and argument checks."""

@@ -120,7 +120,7 @@ def test_paper_config_shapes():
 
 
 def test_paper_point_count_per_sweep():
-    # 32 x 1090 rays a sweep as the paper's LiDAR: 10 sweeps make 160k-300k points (SPEC §2).
+    # 32 x 1090 rays a sweep as the paper's LiDAR: 10 sweeps make 160k-300k points (docs/design.md §1).
     small = make_scene(paper_config(num_frames=1, image_size=(8, 16), num_clutter=4,
                                     agents_per_class=((2, 2),) + ((0, 1),) * 6), seed=1)
     assert 160_000 <= small.frames[0].points.shape[0] <= 300_000

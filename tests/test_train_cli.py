@@ -113,7 +113,7 @@ def test_clip_length_is_saved_and_resumed(tmp_path, monkeypatch):
                      "--device", "cpu", "--prefetch", "0"])
     assert lengths == [2, 2]  # the resumed run keeps the checkpoint's clip length
     train_cli.train(FAST + ["--steps", "1", "--out", str(tmp_path / "default"), "--prefetch", "0"])
-    assert lengths == [2, 2, 3]  # SPEC's 3-frame clip by default
+    assert lengths == [2, 2, 3]  # the 3-frame clip of docs/design.md §12 by default
     with pytest.raises(ValueError, match="clip-length"):
         train_cli.train(FAST + ["--steps", "1", "--clip-length", "0", "--out", str(tmp_path / "bad")])
 
