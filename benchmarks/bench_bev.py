@@ -1,6 +1,7 @@
-"""Microbenchmarks of the deformable BEV ops (SPEC §5) at paper scale, fused beside the torch reference.
+"""Microbenchmarks of the deformable BEV ops (docs/design.md §9) at paper scale, fused beside the
+torch reference.
 
-Shapes (SPEC §2): value 1 x 256 x 256 x 256 (the BEV map), 8 heads of D = 32 channels, 1 centre + 4
+Shapes (docs/design.md §1): value 1 x 256 x 256 x 256 (the BEV map), 8 heads of D = 32 channels, 1 centre + 4
 offset points per head, the attention MLP 66 -> 32 -> 1, Nq = 900 queries; float32. Inputs are seeded:
 reference points uniform over the map, raw offsets N(0, 1) (so tanh spreads the points over the
 +-1.5 cell window), weights at nn.Linear-like scales.
@@ -163,7 +164,8 @@ def _bench_attention(device: torch.device, quick: bool) -> list[dict[str, Any]]:
 
 
 class _LidarBranch(nn.Module):
-    """SPEC §6's LiDAR branch input side: value = GroupNorm(Conv1x1(BEV map)), then the attention."""
+    """The LiDAR branch input side of docs/design.md §12.3: value = GroupNorm(Conv1x1(BEV map)),
+    then the attention."""
 
     def __init__(self, attention: Callable):
         super().__init__()

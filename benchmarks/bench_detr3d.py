@@ -1,6 +1,6 @@
 """DETR3D drop-in benchmark: `livip3d.compat.detr3d.Detr3DCrossAtten` (on the fused
 multi_camera_sample op) beside DETR3D's own module in pure torch (tests/detr3d_original.py), at
-paper shape (SPEC §2): B = 1, 6 cameras of a nuScenes-like rig, FPN levels 116x200, 58x100, 29x50,
+paper shape (docs/design.md §1): B = 1, 6 cameras of a nuScenes-like rig, FPN levels 116x200, 58x100, 29x50,
 15x25 (the padded 928 x 1600 input at strides 8..64) with C = E = 256, pixels normalized by the
 unpadded 900 x 1600 image as DETR3D does, DETR3D's num_points = 5, Nq = 900 (and 300).
 

@@ -1,4 +1,4 @@
-"""Per-frame inference latency of the whole Li-ViP3D++ model (issue 5, "On an H100: ...").
+"""Per-frame inference latency of the whole Li-ViP3D++ model (the latency targets of docs/design.md §14).
 
 CUDA: the paper model (``build_model("paper")``: ResNet-50 + FPN, E = 256, 6 decoder layers,
 300 learned queries, 0.2 m pillars), eval mode, ``torch.no_grad``, batch 1, 6 cameras, the

@@ -1,4 +1,4 @@
-"""Microbenchmark of multi_camera_sample (SPEC §4) at paper scale, fused beside the torch reference.
+"""Microbenchmark of multi_camera_sample (docs/design.md §7) at paper scale, fused beside the torch reference.
 
 Shapes: B = 1, 6 cameras, 4 FPN levels 116x200, 58x100, 29x50, 15x25 (strides 8..64 of the
 928 x 1600 padded input), C = 256, float32, Nq = 900 and 300; pixels normalized by the unpadded

@@ -1,4 +1,4 @@
-"""Microbenchmarks of the pillar ops (SPEC §3) at paper scale, fused beside the torch reference.
+"""Microbenchmarks of the pillar ops (docs/design.md §3-§6) at paper scale, fused beside the torch reference.
 
 Data: the seeded synthetic nuScenes-like clouds `synthetic_lidar(10, seed=0)` (~267k points) and
 `synthetic_lidar(5, seed=0)` (~134k), on the paper's pillar grid: 0.2 x 0.2 x 8 m cells over

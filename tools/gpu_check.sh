@@ -15,8 +15,8 @@
 #
 # With the benchmarks, tools/profile_ops.py writes the per-kernel GPU times to profile.txt.
 #
-# Peers for the benchmarks (spconv) are used when .peers/activate.sh exists (see
-# ../shared/tools/pack-peers.sh). Exit status: non-zero when the build or a test step failed.
+# Peers for the benchmarks (spconv) are used when .peers/activate.sh exists (the peer wheels come
+# from it: see docs/contributing.md §4). Exit status: non-zero when the build or a test step failed.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-$PWD/gpu-out}
