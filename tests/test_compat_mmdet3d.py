@@ -423,3 +423,20 @@ def test_import_without_mmengine_says_what_to_install():
                             cwd=str(Path(__file__).resolve().parents[1]))
     assert "IMPORT-ERROR" in result.stdout, result.stderr
     assert "pip install mmengine" in result.stdout
+
+
+@pytest.mark.parametrize("name", ["pointpillars_kitti", "centerpoint_pillar_nus"])
+def test_eval_without_grad_folds_the_norm_and_agrees(name):
+    """In eval mode under no_grad the single 'max' layer runs with its BatchNorm folded in; with
+    gradients asked for it runs unfolded (mmdet3d's rounding); both give upstream's output."""
+    cfg, max_points = CONFIGS[name]
+    theirs, ours = _pair(cfg, seed=5)
+    theirs.eval(), ours.eval()
+    voxels, coors, num_points = _voxels(cfg, max_points, seed=6)
+    assert ours._eval_fold() is not None
+    with torch.no_grad():
+        folded = ours(voxels, num_points, coors)
+        want = theirs(voxels.clone(), num_points, coors)
+    unfolded = ours(voxels.clone().requires_grad_(True), num_points, coors)
+    _close(folded, want, 1e-10, f"{name} folded")
+    _close(unfolded.detach(), want, 1e-10, f"{name} unfolded")

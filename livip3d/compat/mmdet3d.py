@@ -154,8 +154,10 @@ class PillarFeatureNet(nn.Module):
       f_center, which the op does not compute)
       and for a grid the op refuses (a range that is not a whole number of voxels).
     * The PFN layers are torch layers, the BatchNorm over (M, F, P) as in mmdet3d. In eval mode
-      with one ``mode='max'`` layer the BatchNorm is folded into the linear layer (one pass
-      fewer).
+      with one ``mode='max'`` layer and no gradient asked for (``torch.no_grad``, or nothing
+      requiring grad) the BatchNorm is folded into the linear layer (one pass fewer); when
+      gradients are asked for, the layer runs unfolded, as mmdet3d's does, so that they carry
+      mmdet3d's float32 rounding (the folded scale adds a rounding step to the weight gradient).
     * `forward_points` (ours; mmdet3d has no such method) goes from points to the BEV canvas; in
       eval mode with one 'max' layer on a pillar grid it is the fused `livip3d.ops.pillar_encode`
       (no (M, P, C) tensor at all), otherwise voxelize -> forward -> scatter.
@@ -313,7 +315,8 @@ class PillarFeatureNet(nn.Module):
                 x = pfn(x, num_points)
             return x.squeeze(1)
         x = self._decorate(features, num_points, coors)
-        folded = self._eval_fold()
+        wants_grad = torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.parameters()))
+        folded = None if wants_grad else self._eval_fold()
         if folded is not None:
             weight, bias = folded
             return torch.max(F.relu(F.linear(x, weight.to(x.dtype), bias.to(x.dtype))), dim=1)[0]
