@@ -161,7 +161,8 @@ def _ddp_worker(rank: int, world_size: int, port: int, out: str) -> None:
 @pytest.mark.skipif(not (dist.is_available() and dist.is_gloo_available()), reason="torch.distributed gloo unavailable")
 def test_ddp_two_cpu_processes_stay_in_sync(tmp_path):
     mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
-    r0, r1 = _state(tmp_path / "rank0.pt"), _state(tmp_path / "rank1.pt")
+    # the workers' own torch.save files (not checkpoints of livip3d.train)
+    r0, r1 = (torch.load(tmp_path / f"rank{rank}.pt", weights_only=True) for rank in (0, 1))
     assert r0["in_sync"] and r1["in_sync"]
     assert not set(r0["seeds"]) & set(r1["seeds"])  # the ranks read different scenes
     _assert_bitwise(r0["params"], r1["params"], "rank 0 vs rank 1 parameters")
