@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import stable_seed
+from conftest import devices, stable_seed
 from livip3d import ops, reference
 from livip3d.reference.bev_deformable import bev_deformable_attention as reference_bev_attention
 from livip3d.reference.multi_camera import multi_camera_sample as reference_multi_camera
@@ -136,17 +136,27 @@ def test_dtype_errors_use_torch_names():
 
 
 # ---------------------------------------------------------------------------------- size limits
-def _op_and_fake(fn, *args, **kwargs):
-    """Runs fn on the CPU tensors of args, then on their meta copies (the fake kernels' checks)."""
-    yield lambda: fn(*args, **kwargs)
-    meta = [a.to("meta") if isinstance(a, torch.Tensor) else
-            [t.to("meta") for t in a] if isinstance(a, list) and a and isinstance(a[0], torch.Tensor) else a
-            for a in args]
-    yield lambda: fn(*meta, **kwargs)
+def _moved(t: torch.Tensor, device: str) -> torch.Tensor:
+    """t on device; a broadcast (stride-0) view stays one: only its one-element slice is copied."""
+    if t.device.type == device:
+        return t
+    base = t[tuple(slice(0, 1) if stride == 0 else slice(None) for stride in t.stride())]
+    return base.to(device).expand(t.shape)
+
+
+def _op_and_fake(fn, *args, _device="cpu", **kwargs):
+    """Runs fn on the tensors of args moved to _device, then on their meta copies (the fake
+    kernels' checks)."""
+    for device in (_device, "meta"):
+        moved = [_moved(a, device) if isinstance(a, torch.Tensor) else
+                 [_moved(t, device) for t in a] if isinstance(a, list) and a and isinstance(a[0], torch.Tensor) else a
+                 for a in args]
+        yield lambda moved=moved: fn(*moved, **kwargs)
 
 
 @pytest.mark.parametrize("fn", VOXELIZERS)
-def test_grid_cell_count_past_int64_is_an_error(fn):
+@pytest.mark.parametrize("device", devices)
+def test_grid_cell_count_past_int64_is_an_error(fn, device):
     side = 2.0 ** 22  # 2^66 cells: wrapped to 0 before
     points = torch.tensor([[0.5, 0.5, 0.5], [1.5, 0.5, 0.5]])
     for call in _op_and_fake(fn, points, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0, side, side, side), max_points=4,
@@ -164,14 +174,17 @@ def test_grid_cell_count_past_int64_is_an_error(fn):
             call()
 
 
-def test_voxel_key_limit_just_past():
+@pytest.mark.parametrize("device", devices)
+def test_voxel_key_limit_just_past(device):
     # (2^31 - 2) x 1 x 1 cells: 2 clouds make 2^32 - 4 keys (fine), 3 clouds 3 * (2^31 - 2) (too many)
     cells = 2 ** 31 - 2
     rng = (0.0, 0.0, 0.0, float(cells), 1.0, 1.0)
     points = torch.tensor([[0.5, 0.5, 0.5], [float(cells) - 0.5, 0.5, 0.5]], dtype=torch.float64)
-    voxels, coors, num = ops.hard_voxelize([points, points], (1.0, 1.0, 1.0), rng, max_points=2, max_voxels=4)
+    on_device = points.to(device)
+    voxels, coors, num = ops.hard_voxelize([on_device, on_device], (1.0, 1.0, 1.0), rng, max_points=2, max_voxels=4)
     assert coors.tolist() == [[0, 0, 0, 0], [0, 0, 0, cells - 1], [1, 0, 0, 0], [1, 0, 0, cells - 1]]
-    for call in _op_and_fake(ops.hard_voxelize, [points] * 3, (1.0, 1.0, 1.0), rng, max_points=2, max_voxels=4):
+    for call in _op_and_fake(ops.hard_voxelize, [points] * 3, (1.0, 1.0, 1.0), rng, max_points=2, max_voxels=4,
+                             _device=device):
         with pytest.raises(ValueError, match=r"times 3 samples exceeds the 2\^32 - 2"):
             call()
 
@@ -196,13 +209,14 @@ def test_axis_of_2_31_cells_is_reported_as_such():
 
 
 @pytest.mark.parametrize("fn", VOXELIZERS)
-def test_rows_past_2_31_are_an_error(fn):
+@pytest.mark.parametrize("device", devices)
+def test_rows_past_2_31_are_an_error(fn, device):
     points = _points()
     # 4 clouds x 2^62 wrapped to 0 rows before
-    for call in _op_and_fake(fn, [points] * 4, SIZE, RANGE, max_points=4, max_voxels=2 ** 62):
+    for call in _op_and_fake(fn, [points] * 4, SIZE, RANGE, max_points=4, max_voxels=2 ** 62, _device=device):
         with pytest.raises(ValueError, match=r"B x max_voxels .* = 4 x 4611686018427387904 exceeds"):
             call()
-    for call in _op_and_fake(fn, [points] * 2, SIZE, RANGE, max_points=4, max_voxels=2 ** 30):
+    for call in _op_and_fake(fn, [points] * 2, SIZE, RANGE, max_points=4, max_voxels=2 ** 30, _device=device):
         with pytest.raises(ValueError, match=r"= 2 x 1073741824 exceeds the 2\^31 - 1 rows"):
             call()
     with pytest.raises(ValueError, match=r"2 x 4611686018427387904 exceeds"):
@@ -217,22 +231,24 @@ def test_largest_dynamic_max_voxels_works():
 
 
 @pytest.mark.parametrize("fn", VOXELIZERS)
-def test_max_points_past_int32_is_a_clear_error(fn):
+@pytest.mark.parametrize("device", devices)
+def test_max_points_past_int32_is_a_clear_error(fn, device):
     for value in (2 ** 31, 2 ** 40, 2 ** 63 - 1):
-        for call in _op_and_fake(fn, _points(), SIZE, RANGE, max_points=value, max_voxels=10):
+        for call in _op_and_fake(fn, _points(), SIZE, RANGE, max_points=value, max_voxels=10, _device=device):
             with pytest.raises(ValueError, match=r"max_points must be at most 2\^31 - 1 \(2147483647\), got " + str(value)):
                 call()
     # max_points * C past int64 with a legal max_points (the static rows are allocated up front)
     wide = torch.zeros(1, 1).expand(1, 2 ** 40)
-    for call in _op_and_fake(fn, wide, SIZE, RANGE, max_points=2 ** 31 - 1, max_voxels=2 ** 20):
+    for call in _op_and_fake(fn, wide, SIZE, RANGE, max_points=2 ** 31 - 1, max_voxels=2 ** 20, _device=device):
         with pytest.raises(ValueError, match=r"B x max_voxels x max_points x C"):
             call()
 
 
 @pytest.mark.parametrize("fn", VOXELIZERS)
-def test_points_past_2_30_are_an_error(fn):
+@pytest.mark.parametrize("device", devices)
+def test_points_past_2_30_are_an_error(fn, device):
     many = torch.zeros(1, 3).expand(2 ** 30 + 1, 3)  # never copied: the check comes first
-    for call in _op_and_fake(fn, many, SIZE, RANGE, max_points=1, max_voxels=1):
+    for call in _op_and_fake(fn, many, SIZE, RANGE, max_points=1, max_voxels=1, _device=device):
         with pytest.raises(ValueError, match=r"points has 1073741825 rows, more than the 2\^30"):
             call()
 
@@ -245,20 +261,22 @@ def test_sample_sizes_cannot_wrap():
         torch.ops.livip3d.hard_voxelize(torch.zeros(5, 3), [3, 2 ** 63 - 1, 2], list(SIZE), list(RANGE), 4, 10)
 
 
-def test_pillar_scatter_canvas_past_int64():
+@pytest.mark.parametrize("device", devices)
+def test_pillar_scatter_canvas_past_int64(device):
     features, coors = _scatter_inputs()
-    for call in _op_and_fake(ops.pillar_scatter, features, coors, (2 ** 32, 2 ** 32), 2 ** 10):
+    for call in _op_and_fake(ops.pillar_scatter, features, coors, (2 ** 32, 2 ** 32), 2 ** 10, _device=device):
         with pytest.raises(ValueError, match=r"canvas cells batch_size x ny x nx = 1024 x 4294967296 x 4294967296"):
             call()
-    for call in _op_and_fake(ops.pillar_scatter, features, coors, (2 ** 31 - 1, 2 ** 31 - 1), 2):
+    for call in _op_and_fake(ops.pillar_scatter, features, coors, (2 ** 31 - 1, 2 ** 31 - 1), 2, _device=device):
         with pytest.raises(ValueError, match=r"canvas size batch_size x F x ny x nx = 2 x 2 x 2147483647 x 2147483647"):
             call()
 
 
-def test_bev_sample_output_past_int64():
+@pytest.mark.parametrize("device", devices)
+def test_bev_sample_output_past_int64(device):
     value = torch.zeros(1, 1, 1, 1).expand(1, 2 ** 33, 1, 1)
     grid = torch.zeros(1, 1, 1, 1, 2).expand(1, 2 ** 31, 1, 1, 2)
-    for call in _op_and_fake(ops.bev_sample, value, grid, 1):
+    for call in _op_and_fake(ops.bev_sample, value, grid, 1, _device=device):
         with pytest.raises(ValueError, match=r"B x Nq x num_heads x P x D = 1 x 2147483648 x 1 x 1 x 8589934592"):
             call()
 
@@ -408,7 +426,7 @@ def _scatter_case(rng, dtype):
                                        rng.integers(0, 7, m)], 1)).int()
     features = torch.from_numpy(rng.normal(size=(m, f))).to(dtype)
     return dict(tensors=[features], names=["pillar_features"], differentiable=[True],
-                fused=lambda x: ops.pillar_scatter(x, coors, (6, 7), batch),
+                fused=lambda x: ops.pillar_scatter(x, coors.to(x.device), (6, 7), batch),
                 reference=lambda x: reference.pillar_scatter(x, coors, (6, 7), batch), kwargs={})
 
 
@@ -461,9 +479,25 @@ SWEEP_OPS = {
 }
 
 
+def _on(device, fn):
+    """fn run on copies of its tensor arguments on device, its outputs brought back to the CPU
+    (autograd flows through both copies, so the CPU leaves get the device's gradients)."""
+    if device == "cpu":
+        return fn
+
+    def moved(*tensors):
+        args = [t.to(device) if isinstance(t, torch.Tensor) else [x.to(device) for x in t] for t in tensors]
+        outputs = fn(*args)
+        return tuple(o.cpu() for o in outputs) if isinstance(outputs, tuple) else outputs.cpu()
+    return moved
+
+
+@pytest.mark.parametrize("device", devices)
 @pytest.mark.parametrize("kind", ["nan", "inf", "-inf", "mixed"])
 @pytest.mark.parametrize("op", list(SWEEP_OPS))
-def test_non_finite_sweep(op, kind):
+def test_non_finite_sweep(op, kind, device):
+    """The fused op on device against the reference on the CPU, NaN / +-inf in each floating input
+    in turn: same NaN and infinity positions, forward and backward."""
     failures = []
     for trial in range(12):
         rng = np.random.default_rng(stable_seed(f"non-finite {op} {kind} {trial}"))
@@ -479,7 +513,7 @@ def test_non_finite_sweep(op, kind):
             what = f"{op} {kind} in {name} (trial {trial}, {dtype})"
             tol = dict(rtol=1e-9, atol=1e-9) if dtype == torch.float64 else dict(rtol=1e-4, atol=1e-5)
             try:
-                got = _grads(case["fused"], tensors, case["differentiable"], trial, case["kwargs"])
+                got = _grads(_on(device, case["fused"]), tensors, case["differentiable"], trial, case["kwargs"])
                 expected = _grads(case["reference"], tensors, case["differentiable"], trial, case["kwargs"])
                 _close(got[0], expected[0], what + " forward", **tol)
                 _close(got[1], expected[1], what + " backward", **tol)
@@ -488,8 +522,9 @@ def test_non_finite_sweep(op, kind):
     assert not failures, f"{len(failures)} mismatches, e.g.\n" + "\n".join(failures[:8])
 
 
+@pytest.mark.parametrize("device", devices)
 @pytest.mark.parametrize("op", list(SWEEP_OPS))
-def test_empty_inputs(op):
+def test_empty_inputs(op, device):
     """Zero points / pillars / queries: empty outputs of the reference's shapes, and a backward."""
     rng = np.random.default_rng(stable_seed(f"empty {op}"))
     case = SWEEP_OPS[op](rng, torch.float64)
@@ -497,7 +532,8 @@ def test_empty_inputs(op):
     if op == "hard_voxelize":
         tensors[0] = tensors[0][:0]
     elif op == "pillar_scatter":
-        case = dict(case, fused=lambda x: ops.pillar_scatter(x, torch.zeros(0, 4, dtype=torch.int32), (6, 7), 2),
+        case = dict(case, fused=lambda x: ops.pillar_scatter(x, torch.zeros(0, 4, dtype=torch.int32, device=x.device),
+                                                             (6, 7), 2),
                     reference=lambda x: reference.pillar_scatter(x, torch.zeros(0, 4, dtype=torch.int32), (6, 7), 2))
         tensors[0] = tensors[0][:0]
     elif op.startswith("multi_camera"):
@@ -508,7 +544,7 @@ def test_empty_inputs(op):
         tensors[1] = tensors[1][:, :0]
     else:
         tensors[1], tensors[2], tensors[3] = tensors[1][:, :0], tensors[2][:, :0], tensors[3][:, :0]
-    got = _grads(case["fused"], tensors, case["differentiable"], 0, case["kwargs"])
+    got = _grads(_on(device, case["fused"]), tensors, case["differentiable"], 0, case["kwargs"])
     expected = _grads(case["reference"], tensors, case["differentiable"], 0, case["kwargs"])
     _close(got[0], expected[0], f"{op} empty forward")
     _close(got[1], expected[1], f"{op} empty backward")
