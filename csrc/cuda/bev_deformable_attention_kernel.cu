@@ -76,6 +76,7 @@ bev_deformable_attention_backward_cuda(const at::Tensor& grad_centre_in, const a
                                        double temperature) {
   check_bev_deformable_attention_backward(grad_centre_in, grad_context_in, value_in, ref_in, offsets_in, query_in,
                                           w1_in, b1_in, w2_in, b2_in, num_heads, offset_scale, temperature);
+  alert_atomic_backward("livip3d.ops.bev_deformable_attention backward (CUDA)");
   const c10::cuda::CUDAGuard guard(value_in.device());
   const at::Tensor value = bev_map_layout(value_in), ref = ref_in.contiguous(), offsets = offsets_in.contiguous(),
                    query = query_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(),

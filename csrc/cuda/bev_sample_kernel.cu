@@ -116,6 +116,7 @@ at::Tensor bev_sample_cuda(const at::Tensor& value_in, const at::Tensor& grid_in
 std::tuple<at::Tensor, at::Tensor> bev_sample_backward_cuda(const at::Tensor& grad_in, const at::Tensor& value_in,
                                                             const at::Tensor& grid_in, int64_t num_heads) {
   check_bev_sample_backward(grad_in, value_in, grid_in, num_heads);
+  alert_atomic_backward("livip3d.ops.bev_sample backward (CUDA)");
   const c10::cuda::CUDAGuard guard(value_in.device());
   const at::Tensor value = bev_map_layout(value_in), grid = grid_in.contiguous(), grad = grad_in.contiguous();
   const SampleShape s = sample_shape(value, grid, num_heads);

@@ -23,6 +23,12 @@ inline unsigned int blocks_for(int64_t work, int threads = kThreads) {
   for (int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; i < (n); \
        i += static_cast<int64_t>(blockDim.x) * gridDim.x)
 
+// For the backwards that scatter gradients with float atomicAdd (the order of the additions, and so
+// the rounding, varies from run to run): under torch.use_deterministic_algorithms(True) they raise,
+// or warn with warn_only=True, as torch's own grid_sampler_2d_backward does on CUDA. `op` names the
+// op as users call it (docs/design.md §13.6).
+inline void alert_atomic_backward(const char* op) { at::globalContext().alertNotDeterministic(op); }
+
 // Scratch memory from torch's caching allocator (capture-safe, stream-ordered).
 inline at::Tensor scratch(int64_t bytes, const at::Tensor& like) {
   return at::empty({std::max<int64_t>(bytes, 1)}, like.options().dtype(at::kByte));

@@ -400,6 +400,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> multi_camera_sample_
   const std::string mode_name(weight_mode);
   const camera::WeightMode mode = check_multi_camera_sample_backward(
       grad_out_in, mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, mode_name, eps);
+  alert_atomic_backward("livip3d.ops.multi_camera_sample backward (CUDA)");
   const c10::cuda::CUDAGuard guard(mlvl_feats[0].device());
   const std::vector<at::Tensor> feats = prepare_levels(mlvl_feats, reference_points, lidar2img, logits, image_size);
   check_cuda(grad_out_in, "grad_out");
@@ -470,6 +471,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor> multi_camera_gather_backward_cud
     const at::Tensor& lidar2img, at::ArrayRef<double> pc_range, const at::Tensor& image_size, double eps) {
   check_multi_camera_gather_backward(grad_sampled_in, mlvl_feats, reference_points, lidar2img, pc_range, image_size,
                                      eps);
+  alert_atomic_backward("livip3d.ops.multi_camera_gather backward (CUDA)");
   const c10::cuda::CUDAGuard guard(mlvl_feats[0].device());
   const std::vector<at::Tensor> feats =
       prepare_levels(mlvl_feats, reference_points, lidar2img, at::Tensor(), image_size);
