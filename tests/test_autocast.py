@@ -4,10 +4,8 @@ dtypes."""
 import pytest
 import torch
 
-from conftest import devices
+from helpers import CAMERA_RANGE as SMALL_RANGE, camera_problem as problem, devices
 from livip3d import ops
-from test_multi_camera_sample import problem
-from test_reference_multi_camera import SMALL_RANGE
 
 
 def _bev_inputs(device, generator):

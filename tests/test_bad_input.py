@@ -15,14 +15,17 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import devices, stable_seed
+from helpers import (
+    CAMERA_RANGE,
+    bev_attention_inputs as bev_inputs,
+    devices,
+    random_camera_problem as random_problem,
+    reference_gather,
+    stable_seed,
+)
 from livip3d import ops, reference
 from livip3d.reference.bev_deformable import bev_deformable_attention as reference_bev_attention
 from livip3d.reference.multi_camera import multi_camera_sample as reference_multi_camera
-from test_multi_camera_gather import reference_gather
-from test_reference_bev_deformable import make_inputs as bev_inputs
-from test_reference_multi_camera import SMALL_RANGE as CAMERA_RANGE
-from test_reference_multi_camera import random_problem
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = (0.25, 0.25, 2.0)

@@ -10,8 +10,13 @@ import torch
 from livip3d import ops
 from livip3d.reference.bev_deformable import bev_deformable_attention as reference
 
-from conftest import devices, requires_cuda
-from test_reference_bev_deformable import make_inputs, pixel_coordinates, smooth_inputs
+from helpers import (
+    bev_attention_inputs as make_inputs,
+    bev_pixel_coordinates as pixel_coordinates,
+    bev_smooth_inputs as smooth_inputs,
+    devices,
+    requires_cuda,
+)
 
 TOL = {torch.float32: dict(rtol=1e-5, atol=1e-6), torch.float64: dict(rtol=1e-12, atol=1e-12)}
 NAMES = ("value", "reference_xy", "offsets", "query", "w1", "b1", "w2", "b2")

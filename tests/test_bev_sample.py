@@ -10,7 +10,7 @@ import torch
 from livip3d import ops
 from livip3d.reference.bev_deformable import bev_sample as reference
 
-from conftest import devices, requires_cuda
+from helpers import bev_sample_inputs as make, devices, requires_cuda
 
 TOL = {torch.float32: dict(rtol=1e-5, atol=1e-6), torch.float64: dict(rtol=1e-12, atol=1e-12)}
 
@@ -23,16 +23,6 @@ CASES = {
     "b1_h8_d32": (1, 3, 256, 8, 4, 5, 2),  # the paper's head dim: more than one warp of channels? no: 32
     "b1_h2_d40": (1, 3, 80, 2, 5, 4, 3),  # D > 32: lanes loop on CUDA
 }
-
-
-def make(shape, spread=1.5, dtype=torch.float64, device="cpu", gen=None):
-    batch, nq, channels, heads, height, width, points = shape
-    value = torch.randn(batch, channels, height, width, generator=gen, dtype=torch.float64)
-    # Most points inside, many outside the map (border padding), some on the edges exactly.
-    grid = spread * (2 * torch.rand(batch, nq, heads, points, 2, generator=gen, dtype=torch.float64) - 1)
-    edge = torch.rand(grid.shape, generator=gen) < 0.1
-    grid = torch.where(edge, torch.sign(grid), grid)
-    return value.to(device, dtype), grid.to(device, dtype)
 
 
 def layouts(value):

@@ -21,7 +21,7 @@ import detr3d_original as original
 from livip3d import ops
 from livip3d.compat import detr3d as compat
 from livip3d.reference import multi_camera as reference_op
-from test_reference_multi_camera import SMALL_RANGE, random_problem
+from helpers import CAMERA_RANGE as SMALL_RANGE, random_camera_problem as random_problem
 
 FUSED = hasattr(ops, "multi_camera_sample")
 PC_RANGE = list(SMALL_RANGE)

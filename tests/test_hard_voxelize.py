@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import (
+from helpers import (
     FLOAT_DTYPES,
     PAPER_RANGE,
     PAPER_VOXEL_SIZE,

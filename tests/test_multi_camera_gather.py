@@ -9,51 +9,27 @@ import math
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from livip3d import ops
-from livip3d.reference.multi_camera import detr3d_feature_sampling, detr3d_img_metas, project_reference_points
+from livip3d.reference.multi_camera import detr3d_feature_sampling, detr3d_img_metas
 
-from test_multi_camera_sample import GRAD_TOL, TOL, assert_out_close, problem, to_cuda
-from test_reference_multi_camera import (
-    BAD,
-    CONFIGS,
+from helpers import (
+    CAMERA_BAD as BAD,
+    CAMERA_CONFIGS as CONFIGS,
+    CAMERA_GRAD_TOL as GRAD_TOL,
+    CAMERA_RANGE as SMALL_RANGE,
+    CAMERA_TOL as TOL,
     NUSCENES_RANGE,
-    SMALL_RANGE,
-    base_args,
-    gradcheck_problem,
+    assert_camera_out_close as assert_out_close,
+    camera_base_args as base_args,
+    camera_gradcheck_problem as gradcheck_problem,
+    camera_problem as problem,
+    gather_backward,
     nuscenes_rig,
-    random_problem,
+    random_camera_problem as random_problem,
+    reference_gather,
+    to_cuda,
 )
-
-
-def reference_gather(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps=1e-5):
-    """Pure torch: the reference projection, one F.grid_sample per level, zeros where invalid."""
-    dtype = torch.float64 if torch.float64 in (mlvl_feats[0].dtype, reference_points.dtype, lidar2img.dtype) \
-        else torch.float32
-    grid, _, valid = project_reference_points(reference_points.to(dtype), lidar2img.to(dtype), pc_range, image_size,
-                                              eps)  # (B, Ncam, Nq, 2), (B, Ncam, Nq)
-    zero = torch.zeros((), dtype=dtype, device=grid.device)
-    grid = torch.where(valid[..., None], grid, zero)
-    batch, cams, queries = valid.shape
-    samples = []
-    for feat in mlvl_feats:
-        channels, height, width = feat.shape[2:]
-        flat = feat.to(dtype).reshape(batch * cams, channels, height, width)
-        s = F.grid_sample(flat, grid.reshape(batch * cams, queries, 1, 2), mode="bilinear", padding_mode="zeros",
-                          align_corners=False)
-        samples.append(s.reshape(batch, cams, channels, queries).permute(0, 3, 1, 2))  # (B, Nq, Ncam, C)
-    mask = valid.permute(0, 2, 1)
-    sampled = torch.where(mask[..., None, None], torch.stack(samples, dim=3), zero)
-    return sampled.to(mlvl_feats[0].dtype), mask
-
-
-def gather_backward(fn, feats, ref, lidar2img, pc_range, image_size, grad):
-    leaves = [f.detach().clone().requires_grad_() for f in feats]
-    ref = ref.detach().clone().requires_grad_()
-    sampled, mask = fn(leaves, ref, lidar2img, pc_range, image_size)
-    grads = torch.autograd.grad((sampled * grad).sum(), [*leaves, ref])
-    return sampled.detach(), mask, grads
 
 
 def assert_all_close(got, expected, tol):

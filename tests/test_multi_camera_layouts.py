@@ -6,10 +6,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-from conftest import devices
+from helpers import (
+    CAMERA_RANGE as SMALL_RANGE,
+    WEIGHT_MODES,
+    camera_forward_backward as forward_backward,
+    camera_problem as problem,
+    devices,
+)
 from livip3d import ops
-from test_multi_camera_sample import WEIGHT_MODES, forward_backward, problem
-from test_reference_multi_camera import SMALL_RANGE
 
 
 def channels_last(level: torch.Tensor) -> torch.Tensor:

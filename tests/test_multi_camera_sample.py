@@ -14,47 +14,27 @@ import torch
 from livip3d import ops
 from livip3d.reference.multi_camera import multi_camera_sample as reference
 
-from test_reference_multi_camera import (
-    BAD,
-    CONFIGS,
+from helpers import (
+    CAMERA_BAD as BAD,
+    CAMERA_CONFIGS as CONFIGS,
+    CAMERA_GRAD_TOL as GRAD_TOL,
+    CAMERA_RANGE as SMALL_RANGE,
     EDGE_CAMERAS,
     EDGE_RANGE,
     NUSCENES_RANGE,
-    SMALL_RANGE,
-    base_args,
+    WEIGHT_MODES,
+    assert_camera_out_close as assert_out_close,
+    camera_base_args as base_args,
+    camera_forward_backward as forward_backward,
+    camera_gradcheck_problem as gradcheck_problem,
+    camera_problem as problem,
     edge_queries,
-    gradcheck_problem,
     nuscenes_rig,
-    random_problem,
+    random_camera_problem as random_problem,
+    to_cuda,
 )
 
-TOL = {torch.float32: dict(rtol=1e-5, atol=1e-6), torch.float64: dict(rtol=1e-12, atol=1e-12)}
-GRAD_TOL = {torch.float32: dict(rtol=1e-4, atol=1e-5), torch.float64: dict(rtol=1e-10, atol=1e-11)}
-WEIGHT_MODES = ["softmax", "sigmoid"]
 H, W = 8.0, 16.0  # the image size of the exact-edge cameras
-
-
-def assert_out_close(out, expected, dtype, **kwargs):
-    """Forward tolerance: float32 sums up to Ncam * L weighted samples, in the same order as the
-    reference but with weights that may differ by an ulp (exp, sigmoid): a few ulps of the largest
-    output value."""
-    scale = max(1.0, float(expected.abs().max())) if expected.numel() else 1.0
-    torch.testing.assert_close(out, expected, rtol=TOL[dtype]["rtol"], atol=TOL[dtype]["atol"] * 4 * scale, **kwargs)
-
-
-def problem(np_rng, config, dtype):
-    cfg = {k: v for k, v in CONFIGS[config].items() if k != "weight_mode"}
-    return random_problem(np_rng, dtype=dtype, **cfg)
-
-
-def forward_backward(fn, feats, ref, lidar2img, logits, pc_range, image_size, weight_mode, grad_out):
-    """The op's outputs and the gradients of sum(out * grad_out) wrt the levels, ref and logits."""
-    leaves = [f.detach().clone().requires_grad_() for f in feats]
-    ref = ref.detach().clone().requires_grad_()
-    logits = logits.detach().clone().requires_grad_()
-    out, mask = fn(leaves, ref, lidar2img, logits, pc_range, image_size, weight_mode)
-    grads = torch.autograd.grad((out * grad_out).sum(), [*leaves, ref, logits])
-    return out.detach(), mask, grads
 
 
 def assert_grads_close(got, expected, tol, context=""):
@@ -458,11 +438,6 @@ def test_random_sweep(seed):
 
 
 # ----------------------------------------------------------------------------------- CUDA
-def to_cuda(inputs):
-    return [[f.cuda() for f in t] if isinstance(t, list) else (t.cuda() if isinstance(t, torch.Tensor) else t)
-            for t in inputs]
-
-
 @pytest.mark.cuda
 @pytest.mark.parametrize("weight_mode", WEIGHT_MODES)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

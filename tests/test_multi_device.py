@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import CUDA, assert_canvas_close, assert_voxelization_equal
+from helpers import CUDA, assert_canvas_close, assert_voxelization_equal
 from livip3d import ops
 from livip3d.data.synthetic import random_points
 
@@ -42,7 +42,7 @@ SLEEP_CYCLES = 100_000_000  # ~50 ms at H100 clocks: longer than any call's host
 
 VOXEL_SIZE = (0.25, 0.25, 2.0)
 RANGE = (-8.0, -8.0, -1.0, 8.0, 8.0, 1.0)  # 64 x 64 x 1
-MC_RANGE = (-8.0, -6.0, -2.0, 8.0, 6.0, 2.0)  # test_reference_multi_camera.SMALL_RANGE
+MC_RANGE = (-8.0, -6.0, -2.0, 8.0, 6.0, 2.0)  # helpers.CAMERA_RANGE
 
 
 # ------------------------------------------------------------------------------- machinery
@@ -199,7 +199,7 @@ def test_pillar_encode(batched, placement, seed, gen):
 
 # ------------------------------------------------------------------------------- multi-camera
 def _camera_problem(np_rng):
-    from test_reference_multi_camera import random_problem
+    from helpers import random_camera_problem as random_problem
 
     feats, ref, lidar2img, logits, image_size = random_problem(
         np_rng, batch=2, queries=60, cams=5, channels=8, level_sizes=[(24, 32), (12, 16), (6, 8)], per_camera=True,
@@ -255,7 +255,7 @@ BEV_NAMES = ("value", "reference_xy", "offsets", "query", "w1", "b1", "w2", "b2"
 @pytest.mark.parametrize("placement", PLACEMENTS)
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
 def test_bev_deformable_attention_forward_backward(layout, placement, gen):
-    from test_reference_bev_deformable import make_inputs
+    from helpers import bev_attention_inputs as make_inputs
 
     shape = (2, 40, 64, 4, 12, 10, 4, 32, 1.5)  # B, Nq, E, heads, H, W, P, hidden, temperature
     inputs = make_inputs(shape, "edges", 1.0, dtype=torch.float32, generator=gen)
@@ -277,7 +277,7 @@ def test_bev_deformable_attention_forward_backward(layout, placement, gen):
 @pytest.mark.parametrize("placement", PLACEMENTS)
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
 def test_bev_sample_forward_backward(layout, placement, gen):
-    from test_bev_sample import make
+    from helpers import bev_sample_inputs as make
 
     value, grid = make((2, 30, 64, 4, 9, 11, 3), dtype=torch.float32, gen=gen)
     if layout == "channels_last":
@@ -343,8 +343,8 @@ def _mixed_cases():
     vox, coors, num = ops.hard_voxelize(pts, VOXEL_SIZE, RANGE, 4, 100)
     rng = np.random.default_rng(0)
     feats, ref, lidar2img, logits, size = _camera_problem(rng)
-    from test_bev_sample import make
-    from test_reference_bev_deformable import make_inputs
+    from helpers import bev_sample_inputs as make
+    from helpers import bev_attention_inputs as make_inputs
 
     value, grid = make((1, 3, 8, 2, 5, 7, 3), dtype=torch.float32)
     bev = make_inputs((1, 3, 8, 2, 5, 7, 3, 4, 1.5), dtype=torch.float32)

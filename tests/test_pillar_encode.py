@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import (
+from helpers import (
     PAPER_RANGE,
     PAPER_VOXEL_SIZE,
     assert_canvas_close,

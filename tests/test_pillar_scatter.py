@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import FLOAT_DTYPES, assert_same, devices, requires_cuda, stable_seed
+from helpers import FLOAT_DTYPES, assert_same, devices, requires_cuda, stable_seed
 from livip3d import ops, reference
 from livip3d.data.synthetic import random_points
 

@@ -18,6 +18,12 @@ from livip3d.reference.bev_deformable import (
     bev_sample,
 )
 
+from helpers import (
+    bev_attention_inputs as make_inputs,
+    bev_pixel_coordinates as pixel_coordinates,
+    bev_smooth_inputs as smooth_inputs,
+)
+
 LOOP_TOL = dict(rtol=1e-12, atol=1e-12)
 
 
@@ -106,32 +112,6 @@ REGIMES = {
     "far_outside": ("edges", 3.0, 7.0),  # samples many cells off the map
     "zero_scale": ("any", 2.0, 0.0),  # every offset point is the centre
 }
-
-
-def make_inputs(shape, ref_mode="interior", offset_std=1.0, dtype=torch.float64, generator=None, ref_range=None):
-    batch, num_query, channels, num_heads, height, width, num_points, hidden, _ = shape
-    d = channels // num_heads
-    g = generator
-    value = torch.randn(batch, channels, height, width, generator=g, dtype=torch.float64)
-    if ref_range is not None:
-        lo, hi = ref_range
-        ref = lo + (hi - lo) * torch.rand(batch, num_query, 2, generator=g, dtype=torch.float64)
-    elif ref_mode == "interior":
-        ref = 0.1 + 0.8 * torch.rand(batch, num_query, 2, generator=g, dtype=torch.float64)
-    else:
-        ref = torch.rand(batch, num_query, 2, generator=g, dtype=torch.float64)
-        if ref_mode == "edges":
-            # Exactly on the map edges (0 and 1) for some coordinates, interior for the others.
-            pick = torch.randint(0, 3, ref.shape, generator=g)
-            ref = torch.where(pick == 0, 0.0, torch.where(pick == 1, 1.0, ref))
-            ref[0, 0] = torch.tensor([0.0, 1.0], dtype=torch.float64)
-    offsets = offset_std * torch.randn(batch, num_query, num_heads, num_points, 2, generator=g, dtype=torch.float64)
-    query = torch.randn(batch, num_query, channels, generator=g, dtype=torch.float64)
-    w1 = 0.6 * torch.randn(hidden, 2 * d + 2, generator=g, dtype=torch.float64)
-    b1 = 0.3 * torch.randn(hidden, generator=g, dtype=torch.float64)
-    w2 = torch.randn(1, hidden, generator=g, dtype=torch.float64)
-    b2 = torch.randn(1, generator=g, dtype=torch.float64)
-    return [t.to(dtype) for t in (value, ref, offsets, query, w1, b1, w2, b2)]
 
 
 # ------------------------------------------------------------------------- forward vs loops
@@ -285,38 +265,6 @@ def test_other_dtypes(dtype, tol, gen):
 
 
 # ---------------------------------------------------------------------------------- gradients
-def pixel_coordinates(inputs, shape, offset_scale):
-    """Pre-border pixel coordinates of every centre and offset sample (float64 tensor, flattened)."""
-    _, ref, offsets, *_ = inputs
-    height, width = shape[4], shape[5]
-    centre_grid, grid, _ = bev_deformable_grid(ref, offsets, height, width, offset_scale)
-    pts = torch.cat([centre_grid.reshape(-1, 2), grid.reshape(-1, 2)])
-    return torch.stack([((pts[:, 0] + 1) * width - 1) / 2, ((pts[:, 1] + 1) * height - 1) / 2], 1)
-
-
-def smooth_inputs(shape, gen, offset_std, offset_scale, ref_range, margin=1e-3):
-    """Inputs with no sample within `margin` pixels of a bilinear / border kink (the integer pixel
-    coordinates, 0 and size - 1 included) and no ReLU pre-activation within `margin` of 0."""
-    num_heads = shape[3]
-    for _ in range(200):
-        inputs = make_inputs(shape, offset_std=offset_std, generator=gen, ref_range=ref_range)
-        pix = pixel_coordinates(inputs, shape, offset_scale)
-        if shape[4] == 1:
-            pix = pix[:, :1]
-        if float((pix - pix.round()).abs().min()) < margin:
-            continue
-        value, ref, offsets, query, w1, b1, w2, b2 = inputs
-        _, grid, delta = bev_deformable_grid(ref, offsets, shape[4], shape[5], offset_scale)
-        samples = bev_sample(value, grid, num_heads)
-        d = shape[2] // num_heads
-        q = query.reshape(*query.shape[:2], num_heads, 1, d).expand(-1, -1, -1, shape[6], -1)
-        pre = torch.nn.functional.linear(torch.cat([samples, q, delta], -1), w1, b1)
-        if float(pre.abs().min()) < margin:
-            continue
-        return inputs
-    raise AssertionError("could not draw smooth inputs")
-
-
 @pytest.mark.parametrize("name,shape,offset_std,offset_scale,ref_range", [
     # Every sample inside the map.
     ("inside", (2, 2, 8, 2, 5, 7, 3, 4, 1.5), 0.7, 1.5, (0.2, 0.8)),

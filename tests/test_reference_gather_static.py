@@ -8,9 +8,14 @@ import torch
 from livip3d import ops, reference
 from livip3d.data.synthetic import synthetic_lidar
 
-from test_multi_camera_gather import gather_backward, reference_gather
-from test_multi_camera_sample import TOL, problem
-from test_reference_multi_camera import CONFIGS, SMALL_RANGE
+from helpers import (
+    CAMERA_CONFIGS as CONFIGS,
+    CAMERA_RANGE as SMALL_RANGE,
+    CAMERA_TOL as TOL,
+    camera_problem as problem,
+    gather_backward,
+    reference_gather,
+)
 
 PILLARS = dict(voxel_size=(0.2, 0.2, 8.0), point_cloud_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0))
 

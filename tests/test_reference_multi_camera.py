@@ -17,23 +17,26 @@ from livip3d.reference.multi_camera import (
     multi_camera_sample,
 )
 
-EPS = 1e-5
-NUSCENES_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+from helpers import (
+    CAMERA_BAD as BAD,
+    CAMERA_CONFIGS as CONFIGS,
+    CAMERA_EPS as EPS,
+    CAMERA_RANGE as SMALL_RANGE,
+    EDGE_CAMERAS,
+    EDGE_HEIGHT as H,
+    EDGE_RANGE,
+    EDGE_WIDTH as W,
+    NUSCENES_RANGE,
+    camera_base_args as base_args,
+    camera_gradcheck_problem as gradcheck_problem,
+    edge_queries,
+    loop_project,
+    nuscenes_rig,
+    random_camera_problem as random_problem,
+)
 
 
 # ------------------------------------------------------------------ independent loop version
-def loop_project(ref_point, matrix, pc_range, height, width, eps=EPS):
-    """One point, one camera, Python floats: (gx, gy, depth, valid)."""
-    p = [ref_point[i] * (pc_range[i + 3] - pc_range[i]) + pc_range[i] for i in range(3)] + [1.0]
-    u, v, d = (matrix[r][0] * p[0] + matrix[r][1] * p[1] + matrix[r][2] * p[2] + matrix[r][3] * p[3]
-               for r in range(3))
-    denominator = d if d > eps else eps  # max(d, eps); a NaN depth leaves u, v NaN anyway
-    gx = u / denominator / width * 2 - 1
-    gy = v / denominator / height * 2 - 1
-    valid = bool(d > eps and -1 < gx < 1 and -1 < gy < 1)  # NaN compares False
-    return gx, gy, d, valid
-
-
 def loop_bilinear(image: np.ndarray, gx: float, gy: float) -> np.ndarray:
     """grid_sample(bilinear, zeros, align_corners=False) of one (C, H, W) image at one point."""
     _, height, width = image.shape
@@ -88,79 +91,6 @@ def loop_multi_camera_sample(feats, ref, lidar2img, logits, pc_range, image_size
     return torch.from_numpy(out), torch.from_numpy(mask)
 
 
-# ----------------------------------------------------------------------------- camera rigs
-def camera_matrix(yaw_deg, fx, fy, cx, cy, position=(0.0, 0.0, 1.6), pitch_deg=0.0):
-    """lidar2img = K @ [R | t] of a pinhole camera at `position` looking along yaw (0 = +x,
-    90 = +y), pitched down by pitch_deg; camera axes x right, y down, z forward."""
-    yaw, pitch = math.radians(yaw_deg), math.radians(pitch_deg)
-    forward = np.array([math.cos(yaw) * math.cos(pitch), math.sin(yaw) * math.cos(pitch), -math.sin(pitch)])
-    right = np.array([math.sin(yaw), -math.cos(yaw), 0.0])
-    down = np.cross(forward, right)
-    rotation = np.stack([right, down, forward])
-    extrinsic = np.eye(4)
-    extrinsic[:3, :3] = rotation
-    extrinsic[:3, 3] = -rotation @ np.asarray(position)
-    intrinsic = np.eye(4)
-    intrinsic[0, 0], intrinsic[1, 1], intrinsic[0, 2], intrinsic[1, 2] = fx, fy, cx, cy
-    return intrinsic @ extrinsic
-
-
-def nuscenes_rig(batch=1, height=900.0, width=1600.0):
-    """Six cameras 60 degrees apart (front, front-left, back-left, back, back-right, front-right),
-    nuScenes-like intrinsics: horizontal FOV ~64 degrees, so neighbours barely overlap."""
-    yaws = [0, 60, 120, 180, 240, 300]
-    mats = [camera_matrix(yaw, 1266.0, 1266.0, width / 2, height / 2) for yaw in yaws]
-    return torch.from_numpy(np.stack([np.stack(mats)] * batch))
-
-
-def random_rig(rng, batch, cams, sizes):
-    """Random cameras around the origin; sizes[b][cam] = (H, W) of that camera."""
-    out = np.zeros((batch, cams, 4, 4))
-    for b in range(batch):
-        for cam in range(cams):
-            height, width = sizes[b][cam]
-            f = rng.uniform(0.4, 1.2) * width
-            out[b, cam] = camera_matrix(rng.uniform(0, 360), f, f * rng.uniform(0.9, 1.1),
-                                        width * rng.uniform(0.4, 0.6), height * rng.uniform(0.4, 0.6),
-                                        position=rng.uniform(-1, 1, 3), pitch_deg=rng.uniform(-10, 10))
-    return torch.from_numpy(out)
-
-
-SMALL_RANGE = (-8.0, -6.0, -2.0, 8.0, 6.0, 2.0)
-
-
-def random_problem(rng, batch, queries, cams, channels, level_sizes, per_camera, dtype=torch.float64):
-    if per_camera:
-        sizes_np = np.stack([rng.integers(24, 60, (batch, cams)), rng.integers(32, 90, (batch, cams))], -1)
-        image_size = torch.from_numpy(sizes_np.astype(np.float64))
-        sizes = sizes_np.tolist()
-    else:
-        image_size = (48, 64)
-        sizes = [[list(image_size)] * cams] * batch
-    lidar2img = random_rig(rng, batch, cams, sizes).to(dtype)
-    ref_np = rng.random((batch, queries, 3))
-    # Every other query aimed into a random camera (pixel inside the image, depth 1..10 m), so
-    # that all problems have valid pairs whatever the random rig.
-    lo, extent = np.array(SMALL_RANGE[:3]), np.array(SMALL_RANGE[3:]) - np.array(SMALL_RANGE[:3])
-    for b in range(batch):
-        for q in range(1, queries, 2):
-            cam = int(rng.integers(0, cams))
-            height, width = sizes[b][cam]
-            depth = rng.uniform(1, 10)
-            pixel = np.array([rng.uniform(0, width) * depth, rng.uniform(0, height) * depth, depth, 1.0])
-            point = np.linalg.solve(lidar2img[b, cam].numpy(), pixel)
-            ref_np[b, q] = (point[:3] - lo) / extent
-    ref = torch.from_numpy(ref_np).to(dtype)
-    # Some hard points: non-finite coordinates and points outside the [0, 1] box.
-    special = [math.nan, math.inf, -math.inf, -0.3, 1.4]
-    for b in range(batch):
-        for q in range(0, queries, 5):
-            ref[b, q, int(rng.integers(0, 3))] = special[(q // 5 + b) % len(special)]
-    feats = [torch.from_numpy(rng.normal(size=(batch, cams, channels, h, w))).to(dtype) for h, w in level_sizes]
-    logits = torch.from_numpy(rng.normal(size=(batch, queries, cams * len(level_sizes))) * 2).to(dtype)
-    return feats, ref, lidar2img, logits, image_size
-
-
 def assert_matches_loop(feats, ref, lidar2img, logits, pc_range, image_size, weight_mode, tol):
     out, mask = multi_camera_sample(feats, ref, lidar2img, logits, pc_range, image_size, weight_mode)
     expected, expected_mask = loop_multi_camera_sample(feats, ref, lidar2img, logits, pc_range, image_size, weight_mode)
@@ -173,19 +103,6 @@ def assert_matches_loop(feats, ref, lidar2img, logits, pc_range, image_size, wei
 
 
 # -------------------------------------------------------------------- against the loop version
-CONFIGS = [
-    dict(batch=1, queries=7, cams=1, channels=1, level_sizes=[(4, 5)], per_camera=False, weight_mode="softmax"),
-    dict(batch=2, queries=13, cams=3, channels=4, level_sizes=[(6, 8), (3, 4), (1, 1)], per_camera=True,
-         weight_mode="softmax"),
-    dict(batch=3, queries=9, cams=4, channels=2, level_sizes=[(5, 7), (2, 9)], per_camera=False,
-         weight_mode="sigmoid"),
-    dict(batch=1, queries=25, cams=6, channels=3, level_sizes=[(8, 12), (4, 6), (2, 3), (1, 2)], per_camera=True,
-         weight_mode="sigmoid"),
-    dict(batch=2, queries=30, cams=5, channels=5, level_sizes=[(12, 16), (6, 8)], per_camera=True,
-         weight_mode="softmax"),
-]
-
-
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("config", range(len(CONFIGS)))
 def test_random_matches_loop(config, dtype, np_rng):
@@ -221,45 +138,6 @@ def test_image_size_forms_agree(np_rng):
 
 
 # ---------------------------------------------------------------------------- exact edges
-# pc_range (0, 0, 0, 1, 1, 1) makes p = ref exactly; with W = 16, H = 8 every step is exact.
-W, H = 16.0, 8.0
-EDGE_RANGE = (0.0, 0.0, 0.0, 1.0, 1.0, 1.0)
-EDGE_CAMERAS = [
-    # cam0: pixel (16 x, 8 y) at depth 1: gx = 2x - 1, gy = 2y - 1 exactly.
-    [[W, 0, 0, 0], [0, H, 0, 0], [0, 0, 0, 1], [0, 0, 0, 1]],
-    # cam1: depth z, pixel (8 z, 4 z) / z = the image centre when z > eps.
-    [[0, 0, W / 2, 0], [0, 0, H / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
-    # cam2: depth -z (behind for z > 0), pixel (8e-5, 4e-5) / max(d, eps): inside the image
-    # bounds when d <= eps, so only the depth test rejects those points.
-    [[0, 0, 0, W / 2 * EPS], [0, 0, 0, H / 2 * EPS], [0, 0, -1, 0], [0, 0, 0, 1]],
-]
-TINY = 2.0 ** -20
-
-
-def edge_queries(dtype):
-    eps = torch.tensor(EPS, dtype=dtype)
-    above_eps = float(torch.nextafter(eps, torch.tensor(1.0, dtype=dtype)))
-    nan, inf = math.nan, math.inf
-    return [  # (x, y, z), expected validity in (cam0, cam1, cam2)
-        ((0.5, 0.5, 0.5), (True, True, False)),
-        ((0.0, 0.5, 0.5), (False, True, False)),  # gx = -1 exactly
-        ((1.0, 0.5, 0.5), (False, True, False)),  # gx = +1 exactly
-        ((0.5, 0.0, 0.5), (False, True, False)),  # gy = -1 exactly
-        ((0.5, 1.0, 0.5), (False, True, False)),  # gy = +1 exactly
-        ((TINY, 1 - TINY, float(eps)), (True, False, False)),  # just inside; cam1 depth == eps
-        ((0.25, 0.75, above_eps), (True, True, False)),  # cam1 depth just above eps
-        ((0.5, 0.5, 0.0), (True, False, False)),  # depth 0 (cam1) and -0 (cam2)
-        ((nan, 0.5, 0.5), (False, False, False)),
-        ((0.5, 0.5, inf), (False, False, False)),
-        ((0.5, -inf, 0.5), (False, False, False)),
-        ((nan, nan, nan), (False, False, False)),
-        ((0.0, 0.0, 0.0), (False, False, False)),  # seen by no camera: zero output
-        ((0.5, 0.5, -0.5), (True, False, True)),  # in front of cam2 only
-        ((0.5, 0.5, -float(eps)), (True, False, False)),  # cam2 depth == eps
-        ((TINY, TINY, 0.5), (True, True, False)),
-    ]
-
-
 @pytest.mark.parametrize("weight_mode", ["softmax", "sigmoid"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_exact_edges(dtype, weight_mode, np_rng):
@@ -397,41 +275,6 @@ def test_empty_queries_and_batch(np_rng):
 
 
 # ------------------------------------------------------------------------------ gradients
-def gradcheck_problem(seed):
-    """Small float64 problem whose points are well away from every validity edge and whose
-    sampling positions are away from the bilinear kinks (integer pixel coordinates)."""
-    rng = np.random.default_rng(seed)
-    batch, cams, channels, level_sizes, queries = 2, 3, 2, [(4, 5), (2, 3)], 4
-    sizes = [[(48, 64)] * cams] * batch
-    lidar2img = random_rig(rng, batch, cams, sizes)
-    ref = np.zeros((batch, queries, 3))
-    for b in range(batch):
-        found = []
-        while len(found) < queries:
-            point = rng.random(3)
-            good, seen = True, 0
-            for cam in range(cams):
-                gx, gy, d, _ = loop_project(point.tolist(), lidar2img[b, cam].tolist(), SMALL_RANGE, 48, 64)
-                inside = d > 0.2 and abs(gx) < 0.9 and abs(gy) < 0.9
-                outside = d < -0.2 or (d > 0.2 and (abs(gx) > 1.1 or abs(gy) > 1.1))
-                if inside:
-                    seen += 1
-                    for h, w in level_sizes:
-                        for coord, n in ((gx, w), (gy, h)):
-                            pixel = ((coord + 1) * n - 1) / 2
-                            good &= abs(pixel - round(pixel)) > 1e-3
-                good &= inside or outside
-            # Mostly points seen by at least one camera, and one seen by none per sample.
-            wanted_seen = len(found) < queries - 1
-            if good and ((seen > 0) == wanted_seen):
-                found.append(point)
-        ref[b] = np.stack(found)
-    feats = [torch.from_numpy(rng.normal(size=(batch, cams, channels, h, w))).requires_grad_(True)
-             for h, w in level_sizes]
-    logits = torch.from_numpy(rng.normal(size=(batch, queries, cams * len(level_sizes)))).requires_grad_(True)
-    return feats, torch.from_numpy(ref).requires_grad_(True), lidar2img, logits
-
-
 @pytest.mark.parametrize("weight_mode", ["softmax", "sigmoid"])
 def test_gradcheck(weight_mode, seed):
     feats, ref, lidar2img, logits = gradcheck_problem(seed)
@@ -521,68 +364,6 @@ def test_detr3d_feature_sampling_outputs(np_rng):
 
 
 # ---------------------------------------------------------------------------- bad arguments
-def base_args():
-    feats = [torch.randn(2, 3, 4, 6, 8), torch.randn(2, 3, 4, 3, 4)]
-    return dict(mlvl_feats=feats, reference_points=torch.rand(2, 5, 3), lidar2img=torch.randn(2, 3, 4, 4),
-                logits=torch.randn(2, 5, 6), pc_range=SMALL_RANGE, image_size=(48, 64))
-
-
-def _level(index, tensor):
-    def change(args):
-        args["mlvl_feats"] = list(args["mlvl_feats"])
-        args["mlvl_feats"][index] = tensor
-    return change
-
-
-def _set(key, value):
-    def change(args):
-        args[key] = value
-    return change
-
-
-BAD = [
-    ("no levels", _set("mlvl_feats", []), ValueError, r"mlvl_feats"),
-    ("feats not a list", _set("mlvl_feats", torch.randn(2, 3, 4, 6, 8)), TypeError, r"mlvl_feats"),
-    ("level not a tensor", _level(1, [1.0]), TypeError, r"mlvl_feats\[1\]"),
-    ("level B", _level(1, torch.randn(3, 3, 4, 3, 4)), ValueError, r"mlvl_feats\[1\]"),
-    ("level Ncam", _level(1, torch.randn(2, 2, 4, 3, 4)), ValueError, r"mlvl_feats\[1\]"),
-    ("level C", _level(1, torch.randn(2, 3, 5, 3, 4)), ValueError, r"mlvl_feats\[1\]"),
-    ("level 4-D", _level(1, torch.randn(2, 3, 4, 3)), ValueError, r"mlvl_feats\[1\]"),
-    ("level empty", _level(0, torch.randn(2, 3, 4, 0, 4)), ValueError, r"mlvl_feats\[0\]"),
-    ("level int", _level(1, torch.ones(2, 3, 4, 3, 4, dtype=torch.int32)), TypeError, r"mlvl_feats\[1\]"),
-    ("level dtype", _level(1, torch.randn(2, 3, 4, 3, 4, dtype=torch.float64)), TypeError, r"mlvl_feats\[1\]"),
-    ("level device", _level(1, torch.randn(2, 3, 4, 3, 4, device="meta")), ValueError, r"mlvl_feats\[1\]"),
-    ("logits last dim", _set("logits", torch.randn(2, 5, 7)), ValueError, r"logits.*Ncam \* L"),
-    ("logits Nq", _set("logits", torch.randn(2, 4, 6)), ValueError, r"logits"),
-    ("logits 2-D", _set("logits", torch.randn(2, 30)), ValueError, r"logits"),
-    ("logits int", _set("logits", torch.ones(2, 5, 6, dtype=torch.int64)), TypeError, r"logits"),
-    ("logits device", _set("logits", torch.randn(2, 5, 6, device="meta")), ValueError, r"logits"),
-    ("lidar2img 3x4", _set("lidar2img", torch.randn(2, 3, 3, 4)), ValueError, r"lidar2img"),
-    ("lidar2img Ncam", _set("lidar2img", torch.randn(2, 4, 4, 4)), ValueError, r"lidar2img"),
-    ("lidar2img B", _set("lidar2img", torch.randn(1, 3, 4, 4)), ValueError, r"lidar2img"),
-    ("lidar2img int", _set("lidar2img", torch.ones(2, 3, 4, 4, dtype=torch.int32)), TypeError, r"lidar2img"),
-    ("lidar2img numpy", _set("lidar2img", np.zeros((2, 3, 4, 4))), TypeError, r"lidar2img"),
-    ("reference_points 2", _set("reference_points", torch.rand(2, 5, 2)), ValueError, r"reference_points"),
-    ("reference_points B", _set("reference_points", torch.rand(3, 5, 3)), ValueError, r"reference_points"),
-    ("reference_points 2-D", _set("reference_points", torch.rand(5, 3)), ValueError, r"reference_points"),
-    ("reference_points int", _set("reference_points", torch.ones(2, 5, 3, dtype=torch.int64)), TypeError,
-     r"reference_points"),
-    ("reference_points device", _set("reference_points", torch.rand(2, 5, 3, device="meta")), ValueError,
-     r"reference_points"),
-    ("image_size 3", _set("image_size", (48, 64, 3)), ValueError, r"image_size"),
-    ("image_size zero", _set("image_size", (0, 64)), ValueError, r"image_size"),
-    ("image_size str", _set("image_size", "48x64"), ValueError, r"image_size"),
-    ("image_size tensor last", _set("image_size", torch.ones(2, 3, 3)), ValueError, r"image_size"),
-    ("image_size tensor Ncam", _set("image_size", torch.ones(2, 4, 2)), ValueError, r"image_size"),
-    ("image_size tensor bool", _set("image_size", torch.ones(2, 3, 2, dtype=torch.bool)), TypeError, r"image_size"),
-    ("image_size device", _set("image_size", torch.ones(2, 3, 2, device="meta")), ValueError, r"image_size"),
-    ("pc_range 5", _set("pc_range", (0, 0, 0, 1, 1)), ValueError, r"pc_range"),
-    ("pc_range nan", _set("pc_range", (0, 0, 0, 1, math.nan, 1)), ValueError, r"pc_range"),
-    ("weight_mode", _set("weight_mode", "max"), ValueError, r"weight_mode"),
-    ("eps", _set("eps", 0.0), ValueError, r"eps"),
-]
-
-
 @pytest.mark.parametrize("change, error, match", [b[1:] for b in BAD], ids=[b[0] for b in BAD])
 def test_bad_arguments(change, error, match):
     args = base_args()

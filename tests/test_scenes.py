@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import assert_same
+from helpers import assert_same
 
 from livip3d.data import CLASS_NAMES, Frame, SceneConfig, clip, make_scene, paper_config, tiny_config
 from livip3d.data.camera_rig import CAMERA_NAMES, camera_rig
