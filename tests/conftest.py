@@ -1,6 +1,9 @@
 """Fixtures and hooks of the livip3d tests (plain helpers shared by the test modules: helpers.py).
 
-* ``@pytest.mark.cuda``: tests that need a GPU; skipped cleanly without one (the hook below).
+* ``@pytest.mark.cuda``: the one way to say that a test needs a GPU (a whole module:
+  ``pytestmark = pytest.mark.cuda``; a ``device`` parameter from ``helpers.devices`` carries it on
+  its CUDA case). The hook below skips every such test, with CUDA_SKIP_REASON, where torch sees no
+  GPU or livip3d was built without its CUDA kernels. ``@pytest.mark.cuda(devices=2)``: needs 2 GPUs.
 * ``@pytest.mark.slow``: not run by the default ``pytest`` (pyproject.toml's addopts); ``pytest -m ""``
   runs everything, as CI does. Both markers are declared in pyproject.toml; SLOW_TESTS below marks
   the slowest tests in one place.
@@ -14,9 +17,16 @@ import pytest
 import torch
 
 import livip3d  # noqa: F401  (loads the operators)
+from livip3d import ops
 from livip3d.data.synthetic import synthetic_lidar
 
-from helpers import CUDA, CUDA_SKIP_REASON, stable_seed
+from helpers import stable_seed
+
+CUDA = ops.cuda_available()
+CUDA_SKIP_REASON = (
+    "needs a CUDA device and livip3d built with its CUDA kernels "
+    f"(torch.cuda.is_available()={torch.cuda.is_available()}, cuda_compiled={ops.cuda_compiled()})"
+)
 
 
 # Tests that take the longest on a 2-core CPU (`--durations`), marked slow here in one place
@@ -58,18 +68,17 @@ def pytest_collection_modifyitems(config, items):
         node = item.nodeid.split("tests/", 1)[-1]
         if node in SLOW_TESTS or node.split("[", 1)[0] in SLOW_TESTS:
             item.add_marker(slow)
-    if CUDA:
-        return
-    skip = pytest.mark.skip(reason=CUDA_SKIP_REASON)
-    for item in items:
-        if "cuda" in item.keywords:
-            item.add_marker(skip)
-
-
-def skip_without_cuda() -> None:
-    """Call at the top of a test body that needs a GPU."""
-    if not CUDA:
-        pytest.skip(CUDA_SKIP_REASON)
+        # The one CUDA guard: every cuda-marked test (a cuda(devices=N) mark asks for N GPUs).
+        cuda_marks = list(item.iter_markers("cuda"))
+        if not cuda_marks:
+            continue
+        if not CUDA:
+            item.add_marker(pytest.mark.skip(reason=CUDA_SKIP_REASON))
+            continue
+        needed = max(int(mark.kwargs.get("devices", 1)) for mark in cuda_marks)
+        if torch.cuda.device_count() < needed:
+            item.add_marker(pytest.mark.skip(
+                reason=f"needs {needed} CUDA devices (torch sees {torch.cuda.device_count()})"))
 
 
 # --------------------------------------------------------------------------------------- seeds

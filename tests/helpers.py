@@ -4,7 +4,7 @@ Test modules import them with ``from helpers import ...`` (pytest puts tests/ on
 module imports from another test module or from conftest. Sections:
 
 * devices: ``devices``, the ``device`` parametrization (``"cpu"``, and ``"cuda"`` carrying the cuda
-  mark: conftest.py skips it without a GPU);
+  mark: conftest.py skips it where there is no GPU or livip3d has no CUDA kernels);
 * seeds and comparison: ``stable_seed``, ``assert_same`` (bitwise, naming the first differing row),
   ``assert_voxelization_equal``, ``assert_canvas_close``;
 * voxelization problems: ``PAPER_VOXEL_SIZE`` / ``PAPER_RANGE``, ``FLOAT_DTYPES``,
@@ -26,20 +26,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from livip3d import ops
 from livip3d.reference.bev_deformable import bev_deformable_grid, bev_sample
 from livip3d.reference.multi_camera import project_reference_points
 
 
 # ------------------------------------------------------------------------------------ devices
-CUDA = ops.cuda_available()
-# The CUDA parametrization carries the cuda mark, so `-m cuda` (the sanitizer runs) selects it.
-devices = ["cpu"] + ([pytest.param("cuda", marks=pytest.mark.cuda)] if CUDA else [])
-CUDA_SKIP_REASON = (
-    "needs a CUDA device and livip3d built with its CUDA kernels "
-    f"(torch.cuda.is_available()={torch.cuda.is_available()}, cuda_compiled={ops.cuda_compiled()})"
-)
-requires_cuda = pytest.mark.skipif(not CUDA, reason=CUDA_SKIP_REASON)
+# `@pytest.mark.parametrize("device", devices)`: the CUDA case carries the cuda mark, so that
+# conftest.py skips it without a GPU (it is always collected) and `-m cuda` selects it.
+devices = ["cpu", pytest.param("cuda", marks=pytest.mark.cuda)]
 
 
 # ---------------------------------------------------------------------- voxelization constants

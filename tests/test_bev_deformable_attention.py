@@ -15,7 +15,6 @@ from helpers import (
     bev_pixel_coordinates as pixel_coordinates,
     bev_smooth_inputs as smooth_inputs,
     devices,
-    requires_cuda,
 )
 
 TOL = {torch.float32: dict(rtol=1e-5, atol=1e-6), torch.float64: dict(rtol=1e-12, atol=1e-12)}
@@ -373,7 +372,6 @@ CUDA_CASES = {
 }
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("regime", ["interior", "edges_large_offsets", "far_outside"])
 @pytest.mark.parametrize("case", list(CUDA_CASES))
@@ -397,7 +395,6 @@ def test_cuda_matches_reference(case, regime, gen):
             torch.testing.assert_close(a.cpu(), e, rtol=1e-9, atol=1e-10, msg=lambda m: f"{name} grad {what}: {m}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("case", list(CUDA_CASES))
 def test_cuda_float32_matches_cpu(case, gen):
@@ -418,7 +415,6 @@ def test_cuda_float32_matches_cpu(case, gen):
                                    msg=lambda m: f"grad {what}: {m}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_cuda_half_and_bfloat16(dtype, gen):
@@ -449,7 +445,6 @@ def test_cuda_half_and_bfloat16(dtype, gen):
         assert err <= 2 * err_torch + 2 * ulp, (what, err, err_torch)
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_paper_shape(gen):
     """docs/design.md §1 / §9 shapes: value 1 x 256 x 256 x 256 (channels-last), Nq 900, 8 heads,
@@ -469,7 +464,6 @@ def test_cuda_paper_shape(gen):
                                    msg=lambda m: f"grad {what}: {m}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_mlp_gradients_are_deterministic(gen):
     shape = CUDA_CASES["many_queries"]
@@ -482,7 +476,6 @@ def test_cuda_mlp_gradients_are_deterministic(gen):
         assert torch.equal(a[i], b[i]), name
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_opcheck_and_empty(gen):
     shape = (2, 3, 8, 2, 5, 7, 3, 4, 1.5)
@@ -497,7 +490,6 @@ def test_cuda_opcheck_and_empty(gen):
     assert all(bool((g == 0).all()) for g in grads)
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_refuses_what_does_not_fit_shared_memory():
     d, hidden = 256, 1024  # the staged MLP alone is 2 MiB
@@ -506,7 +498,6 @@ def test_cuda_refuses_what_does_not_fit_shared_memory():
         ops.bev_deformable_attention(*[t.cuda() for t in inputs], num_heads=1)
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_wrong_device():
     inputs = make_inputs((1, 2, 8, 2, 4, 4, 2, 3, 1.5), dtype=torch.float32)
@@ -610,7 +601,6 @@ def test_nan_does_not_become_a_number(gen):
     assert bool(torch.isnan(context).all())
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("special", list(NONFINITE))

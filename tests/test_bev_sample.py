@@ -10,7 +10,7 @@ import torch
 from livip3d import ops
 from livip3d.reference.bev_deformable import bev_sample as reference
 
-from helpers import bev_sample_inputs as make, devices, requires_cuda
+from helpers import bev_sample_inputs as make, devices
 
 TOL = {torch.float32: dict(rtol=1e-5, atol=1e-6), torch.float64: dict(rtol=1e-12, atol=1e-12)}
 
@@ -208,7 +208,7 @@ def test_bad_arguments_fake(name):
             ops.bev_sample(mode.from_tensor(value), mode.from_tensor(grid), heads)
 
 
-@requires_cuda
+@pytest.mark.cuda
 def test_wrong_device():
     value, grid = make((1, 2, 4, 2, 3, 3, 2))
     with pytest.raises(ValueError, match="grid is on cpu but value is on cuda"):
@@ -238,7 +238,6 @@ def test_random_sweep(seed, device):
                 torch.testing.assert_close(x.cpu(), y, rtol=1e-10, atol=1e-11, msg=lambda m: f"trial {trial}: {m}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_paper_shape(gen):
     """The paper's map (1 x 256 x 256 x 256, channels-last) and 900 x 8 x 5 samples, CUDA vs CPU."""

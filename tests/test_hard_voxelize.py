@@ -18,7 +18,6 @@ from helpers import (
     describe,
     devices,
     random_voxelize_case,
-    requires_cuda,
     stable_seed,
     to_device,
 )
@@ -480,7 +479,6 @@ def test_random_sweep(chunk):
     assert hard_cases > SWEEP_CASES // 4, "too few cases with full voxels: the sweep is too easy"
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("chunk", range(SWEEP_CHUNKS))
 def test_random_sweep_cuda(chunk):
@@ -510,7 +508,6 @@ def _cuda_problems(synthetic_cloud, seed, dtype):
     ]
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", FLOAT_DTYPES)
 def test_cuda_matches_cpu(synthetic_cloud, seed, dtype):
@@ -525,7 +522,6 @@ def test_cuda_matches_cpu(synthetic_cloud, seed, dtype):
         assert_voxelization_equal(gpu_static, ops.hard_voxelize_static(points, *args), f"static problem {index}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_non_contiguous(seed):
     points = random_points(4000, SMALL_RANGE, num_features=5, seed=seed)
@@ -538,7 +534,6 @@ def test_cuda_non_contiguous(seed):
                               expected)
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("static", [False, True])
 def test_cuda_repeatable(synthetic_cloud, static):
@@ -550,7 +545,6 @@ def test_cuda_repeatable(synthetic_cloud, static):
         assert_voxelization_equal(op(points, PAPER_VOXEL_SIZE, PAPER_RANGE, 5, 5000), first, f"run {run}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("batched", [False, True])
 def test_cuda_graph_static(seed, batched):
@@ -589,7 +583,6 @@ def test_cuda_graph_static(seed, batched):
         assert_voxelization_equal([t.cpu() for t in static_out], call(fresh.cpu()), f"replay {k} vs CPU")
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_output_device_index():
     points = random_points(100, SMALL_RANGE, seed=1).to("cuda")
@@ -732,7 +725,6 @@ def test_bad_input_cpp(name, call, match):
         call(_raw(name))
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("op", [ops.hard_voxelize, ops.hard_voxelize_static], ids=["dynamic", "static"])
 def test_bad_input_cuda_devices(op):

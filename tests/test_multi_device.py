@@ -25,16 +25,11 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import CUDA, assert_canvas_close, assert_voxelization_equal
+from helpers import assert_canvas_close, assert_voxelization_equal
 from livip3d import ops
 from livip3d.data.synthetic import random_points
 
-MULTI = CUDA and torch.cuda.device_count() >= 2
-pytestmark = [
-    pytest.mark.cuda,
-    pytest.mark.skipif(not MULTI, reason=f"needs 2 CUDA devices and livip3d's CUDA kernels (cuda kernels: "
-                                         f"{CUDA}, devices: {torch.cuda.device_count()})"),
-]
+pytestmark = pytest.mark.cuda(devices=2)  # conftest.py skips the module with fewer than 2 GPUs
 
 # (device of the tensors, current device)
 PLACEMENTS = [pytest.param((1, 0), id="data1-current0"), pytest.param((0, 1), id="data0-current1")]

@@ -166,7 +166,7 @@ def test_clips_and_dataloader_workers(fixture):
     assert len(NuScenesClips(info.dataroot, info.version, clip_length=5, num_sweeps=1)) == 0
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="pinned memory needs a CUDA device")
+@pytest.mark.cuda  # pinned memory needs a CUDA device
 def test_pin_memory(fixture):
     info, clips = fixture
     pinned = clips[0].pin_memory()

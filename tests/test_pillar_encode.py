@@ -14,7 +14,6 @@ from helpers import (
     describe,
     devices,
     random_voxelize_case,
-    requires_cuda,
     stable_seed,
     to_device,
 )
@@ -191,7 +190,6 @@ def test_random_sweep(chunk):
         assert_canvas_close(_call(case, ops.pillar_encode), _call(case, reference.pillar_encode), context)
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("chunk", range(SWEEP_CHUNKS))
 def test_random_sweep_cuda(chunk):
@@ -203,7 +201,6 @@ def test_random_sweep_cuda(chunk):
 
 
 # ------------------------------------------------------------------------------------ CUDA
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_cuda_matches_cpu(synthetic_cloud, gen, seed, dtype):
@@ -222,7 +219,6 @@ def test_cuda_matches_cpu(synthetic_cloud, gen, seed, dtype):
         assert_canvas_close(gpu, cpu, f"problem {index}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_cuda_half(gen, seed, dtype):
@@ -234,7 +230,6 @@ def test_cuda_half(gen, seed, dtype):
     torch.testing.assert_close(gpu.cpu().float(), cpu.float(), rtol=2 * eps, atol=1e-5 * float(cpu.abs().max()))
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_repeatable(synthetic_cloud, gen):
     weight, bias = make_weights(gen, 64, 5)
@@ -303,7 +298,6 @@ def test_bad_grid_and_limits(voxel_size, point_cloud_range, max_points, max_voxe
         ops.pillar_encode(_P, _W, _B, voxel_size, point_cloud_range, max_points, max_voxels)
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_bad_input_cuda_devices():
     p, w, b = _P.cuda(), _W.cuda(), _B.cuda()
@@ -383,7 +377,6 @@ def test_pillar_encoder_batch_norm_precision(synthetic_cloud):
     assert running_var_error < 1e-6, running_var_error
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_pillar_encoder_batch_norm_precision_cuda(synthetic_cloud):
     canvas_error, running_var_error = _bn_precision(synthetic_cloud, "cuda")
@@ -508,7 +501,6 @@ def test_nan_intensity_is_not_dropped(gen):
     _assert_same_non_finite(canvas, expected, "canvas")
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("options", [{}, dict(with_center_z=True, with_distance=True)], ids=["default", "both"])
 @pytest.mark.parametrize("value", NON_FINITE, ids=["nan", "inf", "-inf"])
@@ -519,7 +511,6 @@ def test_non_finite_match_reference_cuda(gen, seed, value, options):
         _check_non_finite(points, weight, bias, value, SMALL_SIZE, SMALL_RANGE, max_points, options, device="cuda")
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("options", ENCODE_OPTIONS, ids=ENCODE_OPTION_IDS)
 def test_options_cuda_matches_cpu(synthetic_cloud, gen, options):

@@ -14,7 +14,6 @@ from helpers import (
     devices,
     random_grid,
     random_voxelize_case,
-    requires_cuda,
     stable_seed,
 )
 from livip3d import ops, reference
@@ -182,7 +181,6 @@ def test_random_sweep(chunk):
         check(voxels, num_points, coors, voxel_size, point_cloud_range, context)
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("chunk", range(SWEEP_CHUNKS))
 def test_random_sweep_cuda(chunk):
@@ -195,7 +193,6 @@ def test_random_sweep_cuda(chunk):
 
 
 # ------------------------------------------------------------------------------------ CUDA
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", FLOAT_DTYPES)
 def test_cuda_matches_cpu(synthetic_cloud, seed, dtype):
@@ -215,7 +212,6 @@ def test_cuda_matches_cpu(synthetic_cloud, seed, dtype):
                     ops.pillar_features(voxels, wild, coors, voxel_size, point_cloud_range), "wild num_points")
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_non_contiguous(seed):
     voxels, coors, num_points = voxelize(random_points(3000, SMALL_RANGE, seed=seed))
@@ -280,7 +276,6 @@ def test_bad_grid(voxel_size, point_cloud_range, match):
             torch.ops.livip3d.pillar_features(_V, _N, _C, list(voxel_size), list(point_cloud_range))
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_bad_input_cuda_devices():
     v, n, c = _V.cuda(), _N.cuda(), _C.cuda()
@@ -426,7 +421,6 @@ def test_opcheck_options(device, options, seed):
     torch.library.opcheck(torch.ops.livip3d.pillar_features, args)
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("options", OPTIONS, ids=OPTION_IDS)
 @pytest.mark.parametrize("dtype", FLOAT_DTYPES)

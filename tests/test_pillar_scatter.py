@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import FLOAT_DTYPES, assert_same, devices, requires_cuda, stable_seed
+from helpers import FLOAT_DTYPES, assert_same, devices, stable_seed
 from livip3d import ops, reference
 from livip3d.data.synthetic import random_points
 
@@ -269,7 +269,6 @@ def test_random_sweep(chunk):
         check(features, coors, grid_size, batch_size, gen, context)
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("chunk", range(SWEEP_CHUNKS))
 def test_random_sweep_cuda(chunk):
@@ -286,7 +285,6 @@ def test_random_sweep_cuda(chunk):
 
 
 # ------------------------------------------------------------------------------------ CUDA
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", FLOAT_DTYPES)
 @pytest.mark.parametrize("columns", [3, 4])
@@ -306,7 +304,6 @@ def test_cuda_matches_cpu(gen, dtype, columns):
         assert_same(gpu_rows, cpu_rows, "cell_rows")
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_repeatable_with_duplicates(gen):
     """The later row wins on the GPU too, every time (no atomics race)."""
@@ -317,7 +314,6 @@ def test_cuda_repeatable_with_duplicates(gen):
         assert_same(ops.pillar_scatter(features, coors, (20, 20), 1), expected, "canvas", f"run {run}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_non_contiguous_grad(gen):
     features = torch.randn(300, 5, generator=gen)
@@ -376,7 +372,6 @@ def test_bad_backward_input():
         torch.ops.livip3d._pillar_scatter_backward(grad, _CO, cell_rows, 11)
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_bad_input_cuda_devices():
     with pytest.raises(ValueError, match=r"coors \(cpu\)"):
