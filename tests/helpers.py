@@ -1,7 +1,7 @@
 """Plain helpers shared by the test modules (fixtures and hooks stay in conftest.py).
 
-Test modules import them with ``from helpers import ...`` (pytest puts tests/ on sys.path); no test
-module imports from another test module or from conftest. Sections:
+Test modules import them with ``from helpers import ...`` (pytest puts tests/ on sys.path); a test
+module never imports another test module or conftest.py. Sections:
 
 * devices: ``devices``, the ``device`` parametrization (``"cpu"``, and ``"cuda"`` carrying the cuda
   mark: conftest.py skips it where there is no GPU or livip3d has no CUDA kernels);
