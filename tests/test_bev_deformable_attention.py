@@ -10,8 +10,12 @@ import torch
 from livip3d import ops
 from livip3d.reference.bev_deformable import bev_deformable_attention as reference
 
-from conftest import devices, requires_cuda
-from test_reference_bev_deformable import make_inputs, pixel_coordinates, smooth_inputs
+from helpers import (
+    bev_attention_inputs as make_inputs,
+    bev_pixel_coordinates as pixel_coordinates,
+    bev_smooth_inputs as smooth_inputs,
+    devices,
+)
 
 TOL = {torch.float32: dict(rtol=1e-5, atol=1e-6), torch.float64: dict(rtol=1e-12, atol=1e-12)}
 NAMES = ("value", "reference_xy", "offsets", "query", "w1", "b1", "w2", "b2")
@@ -368,7 +372,6 @@ CUDA_CASES = {
 }
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("regime", ["interior", "edges_large_offsets", "far_outside"])
 @pytest.mark.parametrize("case", list(CUDA_CASES))
@@ -392,7 +395,6 @@ def test_cuda_matches_reference(case, regime, gen):
             torch.testing.assert_close(a.cpu(), e, rtol=1e-9, atol=1e-10, msg=lambda m: f"{name} grad {what}: {m}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("case", list(CUDA_CASES))
 def test_cuda_float32_matches_cpu(case, gen):
@@ -413,7 +415,6 @@ def test_cuda_float32_matches_cpu(case, gen):
                                    msg=lambda m: f"grad {what}: {m}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_cuda_half_and_bfloat16(dtype, gen):
@@ -444,7 +445,6 @@ def test_cuda_half_and_bfloat16(dtype, gen):
         assert err <= 2 * err_torch + 2 * ulp, (what, err, err_torch)
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_paper_shape(gen):
     """docs/design.md §1 / §9 shapes: value 1 x 256 x 256 x 256 (channels-last), Nq 900, 8 heads,
@@ -464,7 +464,6 @@ def test_cuda_paper_shape(gen):
                                    msg=lambda m: f"grad {what}: {m}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_mlp_gradients_are_deterministic(gen):
     shape = CUDA_CASES["many_queries"]
@@ -477,7 +476,6 @@ def test_cuda_mlp_gradients_are_deterministic(gen):
         assert torch.equal(a[i], b[i]), name
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_opcheck_and_empty(gen):
     shape = (2, 3, 8, 2, 5, 7, 3, 4, 1.5)
@@ -492,7 +490,6 @@ def test_cuda_opcheck_and_empty(gen):
     assert all(bool((g == 0).all()) for g in grads)
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_refuses_what_does_not_fit_shared_memory():
     d, hidden = 256, 1024  # the staged MLP alone is 2 MiB
@@ -501,7 +498,6 @@ def test_cuda_refuses_what_does_not_fit_shared_memory():
         ops.bev_deformable_attention(*[t.cuda() for t in inputs], num_heads=1)
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_wrong_device():
     inputs = make_inputs((1, 2, 8, 2, 4, 4, 2, 3, 1.5), dtype=torch.float32)
@@ -605,7 +601,6 @@ def test_nan_does_not_become_a_number(gen):
     assert bool(torch.isnan(context).all())
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("special", list(NONFINITE))
