@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import devices, requires_cuda, stable_seed
+from helpers import CAMERA_RANGE, devices, stable_seed
+from helpers import bev_attention_inputs as bev_inputs
+from helpers import random_camera_problem as random_problem
 from livip3d import ops
-from test_reference_bev_deformable import make_inputs as bev_inputs
-from test_reference_multi_camera import SMALL_RANGE as CAMERA_RANGE
-from test_reference_multi_camera import random_problem
 
 REPEATS = 20
 
@@ -113,7 +112,6 @@ def test_deterministic_backwards_repeat_bitwise(op, device, deterministic):
     _assert_repeatable(DETERMINISTIC_EVERYWHERE[op], device)
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("op", list(ATOMIC_ON_CUDA))
 def test_atomic_cuda_backwards_raise_under_deterministic_mode(op, deterministic):
@@ -129,7 +127,6 @@ def test_atomic_cuda_backwards_raise_under_deterministic_mode(op, deterministic)
     assert any(f"livip3d.ops.{op} backward (CUDA)" in str(w.message) for w in caught), [str(w.message) for w in caught]
 
 
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("op", list(ATOMIC_ON_CUDA))
 def test_atomic_cuda_backwards_run_without_deterministic_mode(op):
