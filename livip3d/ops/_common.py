@@ -1,4 +1,5 @@
-"""Argument handling shared by the op wrappers."""
+"""Argument handling shared by the op wrappers and the references: a user's arguments turned into
+the types of the op schemas (the checks of what an op receives are in `_contracts.py`)."""
 from __future__ import annotations
 
 import math
@@ -130,13 +131,50 @@ def flatten_clouds(points: Clouds) -> tuple[torch.Tensor, list[int]]:
     return torch.cat(clouds), [cloud.shape[0] for cloud in clouds]
 
 
-def check_points(points: torch.Tensor, name: str = "points") -> None:
-    if points.dim() != 2:
-        raise ValueError(f"{name} must be a 2-D tensor (N, C), got shape {tuple(points.shape)}")
-    if points.shape[1] < 3:
-        raise ValueError(f"{name} must have at least 3 channels (x, y, z), got {points.shape[1]}")
-    if not points.dtype.is_floating_point:
-        raise TypeError(f"{name} must have a floating dtype, got {points.dtype}")
+def tensor_arg(value, name: str) -> torch.Tensor:
+    """`value` itself when it is a tensor, else a TypeError naming `name`."""
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    return value
+
+
+def feature_levels(mlvl_feats) -> list[torch.Tensor]:
+    """The multi-camera ops' feature levels as a list: a list or tuple of tensors, at least one."""
+    if isinstance(mlvl_feats, torch.Tensor) or not isinstance(mlvl_feats, Sequence):
+        raise TypeError("mlvl_feats must be a list (or tuple) of L tensors (B, Ncam, C, H_l, W_l), "
+                        f"got {type(mlvl_feats).__name__}")
+    if len(mlvl_feats) == 0:
+        raise ValueError("mlvl_feats is empty; pass at least one feature level (B, Ncam, C, H_l, W_l)")
+    for level, feat in enumerate(mlvl_feats):
+        if not isinstance(feat, torch.Tensor):
+            raise TypeError(f"mlvl_feats[{level}] must be a torch.Tensor, got {type(feat).__name__}")
+    return list(mlvl_feats)
+
+
+def compute_dtype(*tensors) -> torch.dtype:
+    """The multi-camera ops' computation dtype: float64 if any input is, else float32."""
+    return torch.float64 if any(isinstance(t, torch.Tensor) and t.dtype == torch.float64 for t in tensors) \
+        else torch.float32
+
+
+def image_size_values(image_size) -> list[float]:
+    """An (H, W) pair of positive finite numbers as two Python floats (a ValueError otherwise)."""
+    if isinstance(image_size, (str, bytes)) or not isinstance(image_size, Sequence) or len(image_size) != 2:
+        raise ValueError(f"image_size must be an (H, W) pair or a tensor (B, Ncam, 2), got {image_size!r}")
+    values = []
+    for value in image_size:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
+            raise ValueError(f"image_size must be an (H, W) pair of positive finite numbers, got {image_size!r}")
+        values.append(float(value))
+    return values
+
+
+def eps_arg(eps) -> float:
+    """The multi-camera ops' depth threshold as a float: a real number, not a bool (its value is
+    the contract's check)."""
+    if isinstance(eps, bool) or not isinstance(eps, numbers.Real):
+        raise ValueError(f"eps must be a positive finite number, got {eps!r}")
+    return float(eps)
 
 
 def not_differentiable(op: str, hint: str):
@@ -146,32 +184,6 @@ def not_differentiable(op: str, hint: str):
         raise RuntimeError(f"livip3d.ops.{op} is not differentiable; {hint}")
 
     return backward
-
-
-def check_limits(max_points: int, max_voxels: int, num_samples: int | None = None, channels: int | None = None,
-                 num_cells: int | None = None, num_points: int | None = None) -> None:
-    """The size checks of check_hard_voxelize (csrc/hard_voxelize.cpp), for fake tensors; the
-    optional sizes are checked where given."""
-    if max_points < 1:
-        raise ValueError(f"max_points must be at least 1, got {max_points}")
-    if max_voxels < 1:
-        raise ValueError(f"max_voxels must be at least 1, got {max_voxels}")
-    if max_points > INT32_MAX:
-        raise ValueError(f"max_points must be at most 2^31 - 1 ({INT32_MAX}), got {max_points}")
-    if num_samples is None:
-        return
-    if num_cells is not None and num_cells * num_samples > VOXEL_KEY_LIMIT:
-        raise ValueError(f"the grid has {num_cells} cells, which times {num_samples} samples exceeds the 2^32 - 2 "
-                         f"({VOXEL_KEY_LIMIT}) voxel keys hard_voxelize supports: use larger voxels or voxelize "
-                         "fewer clouds per call")
-    if isinstance(num_points, int) and num_points > MAX_VOXELIZE_POINTS:
-        raise ValueError(f"points has {num_points} rows, more than the 2^30 ({MAX_VOXELIZE_POINTS}) hard_voxelize "
-                         "supports")
-    checked_product((num_samples, max_voxels), "B x max_voxels (output rows of hard_voxelize_static)", INT32_MAX,
-                    "the 2^31 - 1 rows hard_voxelize supports")
-    if channels is not None:
-        checked_product((num_samples * max_voxels, max_points, channels), "B x max_voxels x max_points x C",
-                        INT64_MAX, "the int64 element count of a tensor, 2^63 - 1")
 
 
 def float32_under_autocast(op_name: str) -> None:

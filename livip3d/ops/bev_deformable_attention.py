@@ -5,11 +5,10 @@ CPU and CUDA kernels; the semantics are those of the pure-torch reference
 """
 from __future__ import annotations
 
-import math
-
 import torch
 
 from ._common import float32_under_autocast, float_arg, int_arg, not_differentiable
+from ._contracts import check_bev_deformable_attention
 
 
 def bev_deformable_attention(
@@ -93,73 +92,19 @@ def bev_deformable_attention(
     )
 
 
-def _check_like(t, name, dim, value):
-    if not t.dtype.is_floating_point:
-        raise TypeError(f"{name} must have a floating dtype, got {t.dtype}")
-    if t.dim() != dim:
-        raise ValueError(f"{name} must be a {dim}-D tensor, got shape {tuple(t.shape)}")
-    if t.dtype != value.dtype:
-        raise TypeError(f"{name} is {t.dtype} but value is {value.dtype}; pass every tensor in one dtype")
-    if t.device != value.device:
-        raise ValueError(f"{name} is on {t.device} but value is on {value.device}")
-
-
-def _check(value, reference_xy, offsets, query, w1, b1, w2, b2, num_heads, offset_scale, temperature):
-    """The C++ checks (csrc/bev_deformable_attention.cpp), for fake tensors."""
-    if not value.dtype.is_floating_point:
-        raise TypeError(f"value must have a floating dtype, got {value.dtype}")
-    if value.dim() != 4:
-        raise ValueError(f"value must be a 4-D tensor (B, E, H, W), got shape {tuple(value.shape)}")
-    if num_heads < 1:
-        raise ValueError(f"num_heads must be at least 1, got {num_heads}")
-    batch, channels, height, width = value.shape
-    if channels % num_heads:
-        raise ValueError(f"value has E = {channels} channels, not divisible by num_heads = {num_heads}")
-    if height < 1 or width < 1:
-        raise ValueError(f"value must have H, W >= 1, got shape {tuple(value.shape)}")
-    d = channels // num_heads
-    for t, name, dim in ((reference_xy, "reference_xy", 3), (offsets, "offsets", 5), (query, "query", 3)):
-        _check_like(t, name, dim, value)
-    if reference_xy.shape[0] != batch or reference_xy.shape[2] != 2:
-        raise ValueError(f"reference_xy must be (B, Nq, 2) with B = {batch} (the B of value), "
-                         f"got shape {tuple(reference_xy.shape)}")
-    nq = reference_xy.shape[1]
-    if tuple(offsets.shape[:3]) != (batch, nq, num_heads) or offsets.shape[3] < 1 or offsets.shape[4] != 2:
-        raise ValueError(f"offsets must be (B, Nq, num_heads, P, 2) = ({batch}, {nq}, {num_heads}, P >= 1, 2), "
-                         f"got shape {tuple(offsets.shape)}")
-    if tuple(query.shape) != (batch, nq, channels):
-        raise ValueError(f"query must be (B, Nq, E) = ({batch}, {nq}, {channels}), got shape {tuple(query.shape)}")
-    for t, name, dim in ((w1, "w1", 2), (b1, "b1", 1), (w2, "w2", 2), (b2, "b2", 1)):
-        _check_like(t, name, dim, value)
-    hidden = w1.shape[0]
-    if w1.shape[1] != 2 * d + 2:
-        raise ValueError(f"w1 must be (hidden, 2 * D + 2) = (hidden, {2 * d + 2}) for head dim D = {d}, "
-                         f"got shape {tuple(w1.shape)}")
-    if hidden < 1:
-        raise ValueError(f"w1 must have at least one hidden unit, got shape {tuple(w1.shape)}")
-    if b1.shape[0] != hidden:
-        raise ValueError(f"b1 must be (hidden,) = ({hidden},) to match w1, got shape {tuple(b1.shape)}")
-    if tuple(w2.shape) != (1, hidden):
-        raise ValueError(f"w2 must be (1, hidden) = (1, {hidden}) to match w1, got shape {tuple(w2.shape)}")
-    if b2.shape[0] != 1:
-        raise ValueError(f"b2 must be (1,), got shape {tuple(b2.shape)}")
-    if not (math.isfinite(offset_scale) and offset_scale >= 0):
-        raise ValueError(f"offset_scale must be finite and >= 0 (BEV cells), got {offset_scale}")
-    if not (math.isfinite(temperature) and temperature > 0):
-        raise ValueError(f"temperature must be finite and > 0, got {temperature}")
-
-
 @torch.library.register_fake("livip3d::bev_deformable_attention")
 def _bev_deformable_attention_fake(value, reference_xy, offsets, query, w1, b1, w2, b2, num_heads, offset_scale,
                                    temperature):
-    _check(value, reference_xy, offsets, query, w1, b1, w2, b2, num_heads, offset_scale, temperature)
+    check_bev_deformable_attention(value, reference_xy, offsets, query, w1, b1, w2, b2, num_heads, offset_scale,
+                                   temperature)
     return query.new_empty(query.shape), query.new_empty(query.shape)
 
 
 @torch.library.register_fake("livip3d::_bev_deformable_attention_backward")
 def _bev_deformable_attention_backward_fake(grad_centre, grad_context, value, reference_xy, offsets, query, w1, b1,
                                             w2, b2, num_heads, offset_scale, temperature):
-    _check(value, reference_xy, offsets, query, w1, b1, w2, b2, num_heads, offset_scale, temperature)
+    check_bev_deformable_attention(value, reference_xy, offsets, query, w1, b1, w2, b2, num_heads, offset_scale,
+                                   temperature)
     return tuple(t.new_empty(t.shape) for t in (value, reference_xy, offsets, query, w1, b1, w2, b2))
 
 

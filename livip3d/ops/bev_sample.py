@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import torch
 
-from ._common import INT64_MAX, checked_product, float32_under_autocast, int_arg, not_differentiable
+from ._common import float32_under_autocast, int_arg, not_differentiable
+from ._contracts import check_bev_sample
 
 
 def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch.Tensor:
@@ -52,42 +53,15 @@ def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch
     return torch.ops.livip3d.bev_sample(value, grid, int_arg(num_heads, "num_heads"))
 
 
-def _check(value, grid, num_heads):
-    """The C++ checks (csrc/bev_sample.cpp), for fake tensors."""
-    if not value.dtype.is_floating_point:
-        raise TypeError(f"value must have a floating dtype, got {value.dtype}")
-    if value.dim() != 4:
-        raise ValueError(f"value must be a 4-D tensor (B, E, H, W), got shape {tuple(value.shape)}")
-    if num_heads < 1:
-        raise ValueError(f"num_heads must be at least 1, got {num_heads}")
-    batch, channels, height, width = value.shape
-    if channels % num_heads:
-        raise ValueError(f"value has E = {channels} channels, not divisible by num_heads = {num_heads}")
-    if height < 1 or width < 1:
-        raise ValueError(f"value must have H, W >= 1, got shape {tuple(value.shape)}")
-    if grid.dtype != value.dtype:
-        raise TypeError(f"grid is {grid.dtype} but value is {value.dtype}; pass both in one dtype")
-    if grid.device != value.device:
-        raise ValueError(f"grid is on {grid.device} but value is on {value.device}")
-    if grid.dim() != 5 or grid.shape[0] != batch or grid.shape[2] != num_heads or grid.shape[4] != 2:
-        raise ValueError(f"grid must be (B, Nq, num_heads, P, 2) = ({batch}, Nq, {num_heads}, P, 2), "
-                         f"got shape {tuple(grid.shape)}")
-    sizes = (grid.shape[0], grid.shape[1], num_heads, grid.shape[3], channels // num_heads)
-    if all(isinstance(v, int) for v in sizes):
-        checked_product(sizes, "the samples B x Nq x num_heads x P x D", INT64_MAX,
-                        "the int64 element count of a tensor, 2^63 - 1")
-    return channels // num_heads
-
-
 @torch.library.register_fake("livip3d::bev_sample")
 def _bev_sample_fake(value, grid, num_heads):
-    head_dim = _check(value, grid, num_heads)
+    head_dim = check_bev_sample(value, grid, num_heads)
     return value.new_empty((grid.shape[0], grid.shape[1], num_heads, grid.shape[3], head_dim))
 
 
 @torch.library.register_fake("livip3d::_bev_sample_backward")
 def _bev_sample_backward_fake(grad, value, grid, num_heads):
-    _check(value, grid, num_heads)
+    check_bev_sample(value, grid, num_heads)
     return torch.empty_like(value), grid.new_empty(grid.shape)
 
 

@@ -5,8 +5,8 @@ from typing import Sequence
 
 import torch
 
-from ._common import (Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, int_arg,
-                      not_differentiable)
+from ._common import Clouds, flatten_clouds, float_list, int_arg, not_differentiable
+from ._contracts import check_hard_voxelize
 
 
 def hard_voxelize(
@@ -106,19 +106,10 @@ def hard_voxelize_static(
     )
 
 
-def _check(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels) -> int:
-    check_points(points)
-    check_limits(max_points, max_voxels)
-    nx, ny, nz = grid_dims(voxel_size, point_cloud_range)
-    channels = points.shape[1]
-    check_limits(max_points, max_voxels, num_samples=max(len(sample_sizes), 1), num_cells=nx * ny * nz,
-                 channels=channels if isinstance(channels, int) else None, num_points=points.shape[0])
-    return 4 if len(sample_sizes) else 3
-
-
 @torch.library.register_fake("livip3d::hard_voxelize")
 def _hard_voxelize_fake(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels):
-    columns = _check(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels)
+    check_hard_voxelize(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels)
+    columns = 4 if len(sample_sizes) else 3
     rows = torch.library.get_ctx().new_dynamic_size()
     int32 = dict(dtype=torch.int32)
     return (points.new_empty(rows, max_points, points.shape[1]), points.new_empty(rows, columns, **int32),
@@ -127,7 +118,8 @@ def _hard_voxelize_fake(points, sample_sizes, voxel_size, point_cloud_range, max
 
 @torch.library.register_fake("livip3d::hard_voxelize_static")
 def _hard_voxelize_static_fake(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels):
-    columns = _check(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels)
+    check_hard_voxelize(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels)
+    columns = 4 if len(sample_sizes) else 3
     samples = max(len(sample_sizes), 1)
     rows = samples * max_voxels
     int32 = dict(dtype=torch.int32)

@@ -4,14 +4,14 @@ math as `multi_camera_sample`.
 """
 from __future__ import annotations
 
-import numbers
 from typing import Sequence
 
 import torch
 
-from ._common import float32_under_autocast, float_list, not_differentiable
-from .multi_camera_sample import (ImageSize, _check_inputs, _compute_dtype, _image_size_tensor, _levels,
-                                  feature_grad_like)
+from ._common import (compute_dtype, eps_arg, feature_levels, float32_under_autocast, float_list, not_differentiable,
+                      tensor_arg)
+from ._contracts import check_multi_camera_gather
+from .multi_camera_sample import ImageSize, _image_size_tensor, feature_grad_like
 
 __all__ = ["multi_camera_gather"]
 
@@ -61,20 +61,17 @@ def multi_camera_gather(
         >>> sampled.shape, mask.shape  # (B, Nq, Ncam, L, C)
         (torch.Size([1, 5, 2, 2, 8]), torch.Size([1, 5, 2]))
     """
-    feats = _levels(mlvl_feats)
-    for value, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img")):
-        if not isinstance(value, torch.Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    feats = feature_levels(mlvl_feats)
+    reference_points = tensor_arg(reference_points, "reference_points")
+    lidar2img = tensor_arg(lidar2img, "lidar2img")
     pc_range = float_list(pc_range, "pc_range", 6)
-    sizes = _image_size_tensor(image_size, feats[0], _compute_dtype(feats[0], reference_points, lidar2img))
-    if isinstance(eps, bool) or not isinstance(eps, numbers.Real):
-        raise ValueError(f"eps must be a positive finite number, got {eps!r}")
-    return torch.ops.livip3d.multi_camera_gather(feats, reference_points, lidar2img, pc_range, sizes, float(eps))
+    sizes = _image_size_tensor(image_size, feats[0], compute_dtype(feats[0], reference_points, lidar2img))
+    return torch.ops.livip3d.multi_camera_gather(feats, reference_points, lidar2img, pc_range, sizes, eps_arg(eps))
 
 
 @torch.library.register_fake("livip3d::multi_camera_gather")
 def _multi_camera_gather_fake(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps):
-    _check_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps)
+    check_multi_camera_gather(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps)
     batch, cams, channels = mlvl_feats[0].shape[:3]
     queries = reference_points.shape[1]
     sampled = mlvl_feats[0].new_empty((batch, queries, cams, len(mlvl_feats), channels))
@@ -85,7 +82,7 @@ def _multi_camera_gather_fake(mlvl_feats, reference_points, lidar2img, pc_range,
 @torch.library.register_fake("livip3d::_multi_camera_gather_backward")
 def _multi_camera_gather_backward_fake(grad_sampled, mlvl_feats, reference_points, lidar2img, pc_range, image_size,
                                        eps):
-    _check_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps)
+    check_multi_camera_gather(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps)
     return [feature_grad_like(f) for f in mlvl_feats], reference_points.new_empty(reference_points.shape)
 
 

@@ -5,18 +5,17 @@ CPU and CUDA kernels; the semantics are those of the pure-torch reference
 """
 from __future__ import annotations
 
-import math
-import numbers
 from typing import Sequence, Union
 
 import torch
 from torch._subclasses.fake_tensor import FakeTensor
 
-from ._common import float32_under_autocast, float_list, not_differentiable
+from ._common import (compute_dtype, eps_arg, feature_levels, float32_under_autocast, float_list, image_size_values,
+                      not_differentiable, tensor_arg)
+from ._contracts import WEIGHT_MODES, check_multi_camera_sample
 
 __all__ = ["multi_camera_sample"]
 
-WEIGHT_MODES = ("softmax", "sigmoid")
 ImageSize = Union[Sequence[float], torch.Tensor]
 
 
@@ -88,36 +87,16 @@ def multi_camera_sample(
         >>> out.shape, mask.shape
         (torch.Size([1, 5, 8]), torch.Size([1, 5, 2]))
     """
-    feats = _levels(mlvl_feats)
-    for value, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img"), (logits, "logits")):
-        if not isinstance(value, torch.Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    feats = feature_levels(mlvl_feats)
+    reference_points = tensor_arg(reference_points, "reference_points")
+    lidar2img = tensor_arg(lidar2img, "lidar2img")
+    logits = tensor_arg(logits, "logits")
     pc_range = float_list(pc_range, "pc_range", 6)
-    sizes = _image_size_tensor(image_size, feats[0], _compute_dtype(feats[0], reference_points, lidar2img, logits))
+    sizes = _image_size_tensor(image_size, feats[0], compute_dtype(feats[0], reference_points, lidar2img, logits))
     if weight_mode not in WEIGHT_MODES:
         raise ValueError(f"weight_mode must be one of {WEIGHT_MODES}, got {weight_mode!r}")
-    if isinstance(eps, bool) or not isinstance(eps, numbers.Real):
-        raise ValueError(f"eps must be a positive finite number, got {eps!r}")
     return torch.ops.livip3d.multi_camera_sample(feats, reference_points, lidar2img, logits, pc_range, sizes,
-                                                 weight_mode, float(eps))
-
-
-def _levels(mlvl_feats) -> list[torch.Tensor]:
-    if isinstance(mlvl_feats, torch.Tensor) or not isinstance(mlvl_feats, Sequence):
-        raise TypeError("mlvl_feats must be a list (or tuple) of L tensors (B, Ncam, C, H_l, W_l), "
-                        f"got {type(mlvl_feats).__name__}")
-    if len(mlvl_feats) == 0:
-        raise ValueError("mlvl_feats is empty; pass at least one feature level (B, Ncam, C, H_l, W_l)")
-    for level, feat in enumerate(mlvl_feats):
-        if not isinstance(feat, torch.Tensor):
-            raise TypeError(f"mlvl_feats[{level}] must be a torch.Tensor, got {type(feat).__name__}")
-    return list(mlvl_feats)
-
-
-def _compute_dtype(*tensors) -> torch.dtype:
-    """The kernels' computation dtype (as the reference's): float64 if any input is, else float32."""
-    return torch.float64 if any(isinstance(t, torch.Tensor) and t.dtype == torch.float64 for t in tensors) \
-        else torch.float32
+                                                 weight_mode, eps_arg(eps))
 
 
 def _image_size_tensor(image_size: ImageSize, first, dtype: torch.dtype) -> torch.Tensor:
@@ -129,13 +108,7 @@ def _image_size_tensor(image_size: ImageSize, first, dtype: torch.dtype) -> torc
         if tuple(image_size.shape) == (2,):
             return image_size.reshape(1, 1, 2).expand(batch, cams, 2)
         return image_size
-    if isinstance(image_size, (str, bytes)) or not isinstance(image_size, Sequence) or len(image_size) != 2:
-        raise ValueError(f"image_size must be an (H, W) pair or a tensor (B, Ncam, 2), got {image_size!r}")
-    values = []
-    for value in image_size:
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
-            raise ValueError(f"image_size must be an (H, W) pair of positive finite numbers, got {image_size!r}")
-        values.append(float(value))
+    values = image_size_values(image_size)
     if first.device.type != "cuda" or torch.compiler.is_compiling() or isinstance(first, FakeTensor):
         return torch.tensor(values, dtype=dtype, device=first.device).reshape(1, 1, 2).expand(batch, cams, 2)
     # Cached on GPUs: building it from Python numbers is a blocking host-to-device copy per call
@@ -151,82 +124,10 @@ def _image_size_tensor(image_size: ImageSize, first, dtype: torch.dtype) -> torc
 _IMAGE_SIZES: dict[tuple, torch.Tensor] = {}
 
 
-def _check_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps):
-    """The C++ checks both ops share (check_multi_camera_inputs), for fake tensors."""
-    if len(mlvl_feats) == 0:
-        raise ValueError("mlvl_feats is empty; pass at least one feature level (B, Ncam, C, H_l, W_l)")
-    first = mlvl_feats[0]
-    for level, feat in enumerate(mlvl_feats):
-        name = f"mlvl_feats[{level}]"
-        if feat.dim() != 5:
-            raise ValueError(f"{name} must be 5-D (B, Ncam, C, H_l, W_l), got shape {tuple(feat.shape)}")
-        if not feat.dtype.is_floating_point:
-            raise TypeError(f"{name} must have a floating-point dtype, got {feat.dtype}")
-        if feat.dtype != first.dtype:
-            raise TypeError(f"{name} has dtype {feat.dtype} but mlvl_feats[0] has {first.dtype}; "
-                            "all levels must share one dtype")
-        if feat.device != first.device:
-            raise ValueError(f"{name} is on {feat.device} but mlvl_feats[0] is on {first.device}; "
-                             "all tensor arguments must be on one device")
-        if feat.shape[:3] != first.shape[:3]:
-            raise ValueError(f"{name} has (B, Ncam, C) = {tuple(feat.shape[:3])} but mlvl_feats[0] has "
-                             f"{tuple(first.shape[:3])}; levels may differ only in H_l and W_l")
-        if feat.shape[3] < 1 or feat.shape[4] < 1:
-            raise ValueError(f"{name} has an empty spatial size (H_l, W_l) = {tuple(feat.shape[3:])}")
-    batch, cams = first.shape[0], first.shape[1]
-    for t, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img")):
-        if not t.dtype.is_floating_point:
-            raise TypeError(f"{name} must have a floating-point dtype, got {t.dtype}")
-        if t.device != first.device:
-            raise ValueError(f"{name} is on {t.device} but mlvl_feats[0] is on {first.device}; "
-                             "all tensor arguments must be on one device")
-    if reference_points.dim() != 3 or reference_points.shape[0] != batch or reference_points.shape[2] != 3:
-        raise ValueError(f"reference_points must be (B, Nq, 3) with B = {batch}, "
-                         f"got shape {tuple(reference_points.shape)}")
-    if tuple(lidar2img.shape) != (batch, cams, 4, 4):
-        raise ValueError(f"lidar2img must be (B, Ncam, 4, 4) = ({batch}, {cams}, 4, 4), "
-                         f"got shape {tuple(lidar2img.shape)}")
-    if len(pc_range) != 6:
-        raise ValueError(f"pc_range must have 6 values, got {len(pc_range)}")
-    if not all(math.isfinite(v) for v in pc_range):
-        raise ValueError(f"pc_range must be 6 finite numbers (x_min, y_min, z_min, x_max, y_max, z_max), "
-                         f"got {list(pc_range)}")
-    if image_size.dtype == torch.bool or image_size.is_complex():
-        raise TypeError(f"image_size must hold real numbers, got dtype {image_size.dtype}")
-    if image_size.device != first.device:
-        raise ValueError(f"image_size is on {image_size.device} but mlvl_feats[0] is on {first.device}; "
-                         "all tensor arguments must be on one device")
-    if tuple(image_size.shape) != (batch, cams, 2):
-        raise ValueError(f"image_size must be a tensor (B, Ncam, 2) = ({batch}, {cams}, 2) of (H, W) per camera, "
-                         f"got shape {tuple(image_size.shape)}")
-    if not (math.isfinite(eps) and eps > 0):
-        raise ValueError(f"eps must be a positive finite number, got {eps}")
-
-
-def _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps):
-    """The C++ checks of multi_camera_sample (csrc/multi_camera_sample.cpp), for fake tensors."""
-    _check_inputs(mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps)
-    first = mlvl_feats[0]
-    batch, cams, levels, queries = first.shape[0], first.shape[1], len(mlvl_feats), reference_points.shape[1]
-    if not logits.dtype.is_floating_point:
-        raise TypeError(f"logits must have a floating-point dtype, got {logits.dtype}")
-    if logits.device != first.device:
-        raise ValueError(f"logits is on {logits.device} but mlvl_feats[0] is on {first.device}; "
-                         "all tensor arguments must be on one device")
-    if logits.dim() != 3 or tuple(logits.shape[:2]) != (batch, queries):
-        raise ValueError(f"logits must be (B, Nq, Ncam * L) = ({batch}, {queries}, {cams * levels}), "
-                         f"got shape {tuple(logits.shape)}")
-    if logits.shape[2] != cams * levels:
-        raise ValueError(f"logits' last dim must be Ncam * L = {cams} * {levels} = {cams * levels} "
-                         f"(camera-major, level-minor), got {logits.shape[2]}")
-    if weight_mode not in WEIGHT_MODES:
-        raise ValueError(f"weight_mode must be one of {WEIGHT_MODES}, got '{weight_mode}'")
-
-
 @torch.library.register_fake("livip3d::multi_camera_sample")
 def _multi_camera_sample_fake(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode,
                               eps):
-    _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps)
+    check_multi_camera_sample(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps)
     batch, cams, channels = mlvl_feats[0].shape[:3]
     queries = reference_points.shape[1]
     out = mlvl_feats[0].new_empty((batch, queries, channels))
@@ -237,7 +138,7 @@ def _multi_camera_sample_fake(mlvl_feats, reference_points, lidar2img, logits, p
 @torch.library.register_fake("livip3d::_multi_camera_sample_backward")
 def _multi_camera_sample_backward_fake(grad_out, mlvl_feats, reference_points, lidar2img, logits, pc_range,
                                        image_size, weight_mode, eps):
-    _check(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps)
+    check_multi_camera_sample(mlvl_feats, reference_points, lidar2img, logits, pc_range, image_size, weight_mode, eps)
     return ([feature_grad_like(f) for f in mlvl_feats], reference_points.new_empty(reference_points.shape),
             logits.new_empty(logits.shape))
 

@@ -5,7 +5,8 @@ from typing import Sequence
 
 import torch
 
-from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, int_arg, not_differentiable
+from ._common import Clouds, flatten_clouds, float_list, int_arg, not_differentiable
+from ._contracts import check_pillar_encode
 
 
 def pillar_encode(
@@ -65,21 +66,8 @@ def pillar_encode(
 @torch.library.register_fake("livip3d::pillar_encode")
 def _pillar_encode_fake(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels, weight, bias,
                         with_center_z=False, with_distance=False):
-    check_points(points)
-    check_limits(max_points, max_voxels)
-    nx, ny, nz = grid_dims(voxel_size, point_cloud_range)
-    if nz != 1:
-        raise ValueError(f"pillar_encode needs a pillar grid (one z cell), got {nz} z cells")
-    width = points.shape[1] + 5 + int(with_center_z) + int(with_distance)
-    if weight.dim() != 2 or weight.shape[1] != width:
-        raise ValueError(f"weight must have shape (F, {width}), got {tuple(weight.shape)}")
-    if bias.dim() != 1 or bias.shape[0] != weight.shape[0]:
-        raise ValueError(f"bias must have shape ({weight.shape[0]},), got {tuple(bias.shape)}")
-    for name, tensor in (("weight", weight), ("bias", bias)):
-        if tensor.dtype != points.dtype:
-            raise TypeError(f"{name} ({tensor.dtype}) must have the dtype of points ({points.dtype})")
-        if tensor.device != points.device:
-            raise ValueError(f"{name} ({tensor.device}) must be on the device of points ({points.device})")
+    ny, nx = check_pillar_encode(points, sample_sizes, voxel_size, point_cloud_range, max_points, max_voxels, weight,
+                                 bias, with_center_z, with_distance)
     return points.new_empty(max(len(sample_sizes), 1), weight.shape[0], ny, nx)
 
 

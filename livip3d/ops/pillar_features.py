@@ -5,7 +5,8 @@ from typing import Sequence
 
 import torch
 
-from ._common import float_list, grid_dims
+from ._common import float_list
+from ._contracts import check_pillar_features
 
 
 def pillar_features(
@@ -68,20 +69,7 @@ def pillar_features(
 @torch.library.register_fake("livip3d::pillar_features")
 def _pillar_features_fake(voxels, num_points, coors, voxel_size, point_cloud_range, with_center_z=False,
                           with_distance=False):
-    if voxels.dim() != 3 or voxels.shape[2] < 3:
-        raise ValueError(f"voxels must be a 3-D tensor (M, max_points, C >= 3), got shape {tuple(voxels.shape)}")
-    if not voxels.dtype.is_floating_point:
-        raise TypeError(f"voxels must have a floating dtype, got {voxels.dtype}")
-    if num_points.shape != voxels.shape[:1]:
-        raise ValueError(f"num_points must have shape ({voxels.shape[0]},) to match voxels, got {tuple(num_points.shape)}")
-    if coors.dim() != 2 or coors.shape[0] != voxels.shape[0] or coors.shape[1] not in (3, 4):
-        raise ValueError(f"coors must have shape ({voxels.shape[0]}, 3) or ({voxels.shape[0]}, 4), got {tuple(coors.shape)}")
-    for name, tensor in (("num_points", num_points), ("coors", coors)):
-        if tensor.dtype != torch.int32:
-            raise TypeError(f"{name} must be int32, got {tensor.dtype}")
-        if tensor.device != voxels.device:
-            raise ValueError(f"{name} ({tensor.device}) must be on the device of voxels ({voxels.device})")
-    grid_dims(voxel_size, point_cloud_range)
+    check_pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range)
     width = voxels.shape[2] + 5 + int(with_center_z) + int(with_distance)
     return voxels.new_empty(voxels.shape[0], voxels.shape[1], width)
 

@@ -5,7 +5,8 @@ from typing import Sequence
 
 import torch
 
-from ._common import INT32_MAX, INT64_MAX, checked_product, int_arg, int_tuple
+from ._common import int_arg, int_tuple
+from ._contracts import check_pillar_scatter
 
 
 def pillar_scatter(
@@ -47,33 +48,9 @@ def pillar_scatter(
     return canvas
 
 
-def _check(pillar_features, coors, ny, nx, batch_size):
-    if pillar_features.dim() != 2:
-        raise ValueError(f"pillar_features must be a 2-D tensor (M, F), got shape {tuple(pillar_features.shape)}")
-    if coors.dim() != 2 or coors.shape[0] != pillar_features.shape[0] or coors.shape[1] not in (3, 4):
-        raise ValueError(f"coors must have shape ({pillar_features.shape[0]}, 3) or ({pillar_features.shape[0]}, 4), "
-                         f"got {tuple(coors.shape)}")
-    if coors.dtype != torch.int32:
-        raise TypeError(f"coors must be int32, got {coors.dtype}")
-    if not pillar_features.dtype.is_floating_point:
-        raise TypeError(f"pillar_features must have a floating dtype, got {pillar_features.dtype}")
-    if coors.device != pillar_features.device:
-        raise ValueError(f"coors ({coors.device}) must be on the device of pillar_features "
-                         f"({pillar_features.device})")
-    if ny < 1 or nx < 1 or batch_size < 1:
-        raise ValueError(f"grid_size ({ny}, {nx}) and batch_size ({batch_size}) must be positive")
-    rows, channels = pillar_features.shape
-    if isinstance(rows, int) and rows > INT32_MAX:
-        raise ValueError(f"pillar_features has {rows} rows, more than the 2^31 - 1 pillar_scatter supports")
-    checked_product((batch_size, ny, nx), "the canvas cells batch_size x ny x nx", INT64_MAX, "2^63 - 1")
-    if isinstance(channels, int):
-        checked_product((batch_size, channels, ny, nx), "the canvas size batch_size x F x ny x nx", INT64_MAX,
-                        "2^63 - 1")
-
-
 @torch.library.register_fake("livip3d::pillar_scatter")
 def _pillar_scatter_fake(pillar_features, coors, ny, nx, batch_size):
-    _check(pillar_features, coors, ny, nx, batch_size)
+    check_pillar_scatter(pillar_features, coors, ny, nx, batch_size)
     canvas = pillar_features.new_empty(batch_size, pillar_features.shape[1], ny, nx)
     return canvas, coors.new_empty(batch_size, ny, nx)
 
