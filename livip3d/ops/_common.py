@@ -20,6 +20,8 @@ MAX_AXIS_CELLS = 2**31 - 2
 VOXEL_KEY_LIMIT = 2**32 - 2
 #: hard_voxelize's GPU hash table indexes its 2^ceil(log2(2N)) slots in int32.
 MAX_VOXELIZE_POINTS = 2**30
+#: multi_camera_sample's weight modes.
+WEIGHT_MODES = ("softmax", "sigmoid")
 
 
 def int_arg(value, name: str) -> int:
@@ -167,6 +169,38 @@ def image_size_values(image_size) -> list[float]:
             raise ValueError(f"image_size must be an (H, W) pair of positive finite numbers, got {image_size!r}")
         values.append(float(value))
     return values
+
+
+def batch_and_cams(first: torch.Tensor) -> tuple[int, int]:
+    """(B, Ncam) of the first feature level, that an (H, W) image_size is broadcast to; (1, 1) for a
+    level that is not 5-D (the contract then says what is wrong with it)."""
+    return (first.shape[0], first.shape[1]) if isinstance(first, torch.Tensor) and first.dim() == 5 else (1, 1)
+
+
+def image_size_tensor(image_size, batch: int, cams: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """image_size as the multi-camera schemas' (B, Ncam, 2) tensor: a tensor as it is (a (2,) one
+    broadcast), an (H, W) pair as a tensor of the computation dtype `dtype` (rounded once from the
+    Python numbers). The tensor's checks are the contract's."""
+    if isinstance(image_size, torch.Tensor):
+        if tuple(image_size.shape) == (2,):
+            return image_size.reshape(1, 1, 2).expand(batch, cams, 2)
+        return image_size
+    pair = torch.tensor(image_size_values(image_size), dtype=dtype, device=device)
+    return pair.reshape(1, 1, 2).expand(batch, cams, 2)
+
+
+def camera_arguments(mlvl_feats, tensors: Sequence[tuple[object, str]], pc_range):
+    """The multi-camera ops' levels (`feature_levels`), their other tensors (`tensor_arg` of each
+    (value, name) in `tensors`) and pc_range as 6 floats."""
+    feats = feature_levels(mlvl_feats)
+    checked = [tensor_arg(value, name) for value, name in tensors]
+    return feats, checked, float_list(pc_range, "pc_range", 6)
+
+
+def weight_mode_arg(weight_mode) -> str:
+    if weight_mode not in WEIGHT_MODES:
+        raise ValueError(f"weight_mode must be one of {WEIGHT_MODES}, got {weight_mode!r}")
+    return weight_mode
 
 
 def eps_arg(eps) -> float:

@@ -20,7 +20,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import (INT32_MAX, INT64_MAX, MAX_VOXELIZE_POINTS, VOXEL_KEY_LIMIT, checked_product, grid_dims)
+from ._common import INT32_MAX, INT64_MAX, MAX_VOXELIZE_POINTS, VOXEL_KEY_LIMIT, WEIGHT_MODES, checked_product, grid_dims
 
 __all__ = [
     "WEIGHT_MODES",
@@ -41,9 +41,6 @@ __all__ = [
     "check_temperature",
     "check_tensor_like",
 ]
-
-WEIGHT_MODES = ("softmax", "sigmoid")
-
 
 # ------------------------------------------------------------------ hard_voxelize, pillar_encode
 def _check_points(points: torch.Tensor, name: str = "points") -> None:
@@ -260,13 +257,16 @@ def check_multi_camera_sample(mlvl_feats: Sequence[torch.Tensor], reference_poin
 
 
 # ------------------------------------------------------------ bev_sample, bev_deformable_attention
-def check_tensor_like(tensor: torch.Tensor, name: str, dim: int, like: torch.Tensor, like_name: str = "value") -> None:
+def check_tensor_like(tensor: torch.Tensor, name: str, dim: int, like: torch.Tensor | None,
+                      like_name: str = "value") -> None:
     """A floating `dim`-D tensor of the dtype and device of `like` (the C++ check_like of
-    bev_deformable_attention)."""
+    bev_deformable_attention); with no `like`, any floating dtype and device."""
     if not tensor.dtype.is_floating_point:
         raise TypeError(f"{name} must have a floating dtype, got {tensor.dtype}")
     if tensor.dim() != dim:
         raise ValueError(f"{name} must be a {dim}-D tensor, got shape {tuple(tensor.shape)}")
+    if like is None:
+        return
     if tensor.dtype != like.dtype:
         raise TypeError(f"{name} is {tensor.dtype} but {like_name} is {like.dtype}; pass every tensor in one dtype")
     if tensor.device != like.device:

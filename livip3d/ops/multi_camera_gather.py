@@ -8,8 +8,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import (compute_dtype, eps_arg, feature_levels, float32_under_autocast, float_list, not_differentiable,
-                      tensor_arg)
+from ._common import camera_arguments, compute_dtype, eps_arg, float32_under_autocast, not_differentiable
 from ._contracts import check_multi_camera_gather
 from .multi_camera_sample import ImageSize, _image_size_tensor, feature_grad_like
 
@@ -61,10 +60,8 @@ def multi_camera_gather(
         >>> sampled.shape, mask.shape  # (B, Nq, Ncam, L, C)
         (torch.Size([1, 5, 2, 2, 8]), torch.Size([1, 5, 2]))
     """
-    feats = feature_levels(mlvl_feats)
-    reference_points = tensor_arg(reference_points, "reference_points")
-    lidar2img = tensor_arg(lidar2img, "lidar2img")
-    pc_range = float_list(pc_range, "pc_range", 6)
+    feats, (reference_points, lidar2img), pc_range = camera_arguments(
+        mlvl_feats, ((reference_points, "reference_points"), (lidar2img, "lidar2img")), pc_range)
     sizes = _image_size_tensor(image_size, feats[0], compute_dtype(feats[0], reference_points, lidar2img))
     return torch.ops.livip3d.multi_camera_gather(feats, reference_points, lidar2img, pc_range, sizes, eps_arg(eps))
 

@@ -10,9 +10,9 @@ from typing import Sequence, Union
 import torch
 from torch._subclasses.fake_tensor import FakeTensor
 
-from ._common import (compute_dtype, eps_arg, feature_levels, float32_under_autocast, float_list, image_size_values,
-                      not_differentiable, tensor_arg)
-from ._contracts import WEIGHT_MODES, check_multi_camera_sample
+from ._common import (WEIGHT_MODES, batch_and_cams, camera_arguments, compute_dtype, eps_arg, float32_under_autocast,
+                      image_size_tensor, image_size_values, not_differentiable, weight_mode_arg)
+from ._contracts import check_multi_camera_sample
 
 __all__ = ["multi_camera_sample"]
 
@@ -87,32 +87,24 @@ def multi_camera_sample(
         >>> out.shape, mask.shape
         (torch.Size([1, 5, 8]), torch.Size([1, 5, 2]))
     """
-    feats = feature_levels(mlvl_feats)
-    reference_points = tensor_arg(reference_points, "reference_points")
-    lidar2img = tensor_arg(lidar2img, "lidar2img")
-    logits = tensor_arg(logits, "logits")
-    pc_range = float_list(pc_range, "pc_range", 6)
+    feats, (reference_points, lidar2img, logits), pc_range = camera_arguments(
+        mlvl_feats, ((reference_points, "reference_points"), (lidar2img, "lidar2img"), (logits, "logits")), pc_range)
     sizes = _image_size_tensor(image_size, feats[0], compute_dtype(feats[0], reference_points, lidar2img, logits))
-    if weight_mode not in WEIGHT_MODES:
-        raise ValueError(f"weight_mode must be one of {WEIGHT_MODES}, got {weight_mode!r}")
     return torch.ops.livip3d.multi_camera_sample(feats, reference_points, lidar2img, logits, pc_range, sizes,
-                                                 weight_mode, eps_arg(eps))
+                                                 weight_mode_arg(weight_mode), eps_arg(eps))
 
 
 def _image_size_tensor(image_size: ImageSize, first, dtype: torch.dtype) -> torch.Tensor:
     """image_size as the (B, Ncam, 2) tensor of the schema. An (H, W) pair becomes a contiguous
     tensor of the computation dtype (rounded once from the Python numbers, as the reference
     rounds them), so that the kernels need no conversion launch."""
-    batch, cams = (first.shape[0], first.shape[1]) if isinstance(first, torch.Tensor) and first.dim() == 5 else (1, 1)
-    if isinstance(image_size, torch.Tensor):
-        if tuple(image_size.shape) == (2,):
-            return image_size.reshape(1, 1, 2).expand(batch, cams, 2)
-        return image_size
-    values = image_size_values(image_size)
-    if first.device.type != "cuda" or torch.compiler.is_compiling() or isinstance(first, FakeTensor):
-        return torch.tensor(values, dtype=dtype, device=first.device).reshape(1, 1, 2).expand(batch, cams, 2)
+    batch, cams = batch_and_cams(first)
+    if isinstance(image_size, torch.Tensor) or first.device.type != "cuda" or torch.compiler.is_compiling() \
+            or isinstance(first, FakeTensor):
+        return image_size_tensor(image_size, batch, cams, first.device, dtype)
     # Cached on GPUs: building it from Python numbers is a blocking host-to-device copy per call
     # (and not allowed while capturing a CUDA graph). Read only: nothing writes to it.
+    values = image_size_values(image_size)
     key = (values[0], values[1], batch, cams, dtype, first.device)
     sizes = _IMAGE_SIZES.get(key)
     if sizes is None:

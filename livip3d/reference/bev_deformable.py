@@ -24,10 +24,12 @@ Conventions (shared by every function here):
 """
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
+
+from ..ops._common import tensor_arg
+from ..ops._contracts import (check_attention_mlp, check_bev_deformable_attention, check_bev_sample,
+                              check_offset_scale, check_temperature, check_tensor_like)
 
 __all__ = [
     "GRID_CLAMP",
@@ -42,19 +44,11 @@ GRID_CLAMP = 1.0 - 1e-4
 
 
 # --------------------------------------------------------------------------------- validation
+# The ops' checks are their contracts (livip3d/ops/_contracts.py), shared with the fused ops; the
+# references convert num_heads, offset_scale and temperature as they always have (an int; float()).
 def _check_tensor(tensor: object, name: str, dim: int, like: torch.Tensor | None = None,
                   like_name: str = "value") -> None:
-    if not isinstance(tensor, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(tensor).__name__}")
-    if not tensor.dtype.is_floating_point:
-        raise TypeError(f"{name} must have a floating dtype, got {tensor.dtype}")
-    if tensor.dim() != dim:
-        raise ValueError(f"{name} must be a {dim}-D tensor, got shape {tuple(tensor.shape)}")
-    if like is not None:
-        if tensor.dtype != like.dtype:
-            raise TypeError(f"{name} is {tensor.dtype} but {like_name} is {like.dtype}; pass every tensor in one dtype")
-        if tensor.device != like.device:
-            raise ValueError(f"{name} is on {tensor.device} but {like_name} is on {like.device}")
+    check_tensor_like(tensor_arg(tensor, name), name, dim, like, like_name)
 
 
 def _check_int(number: object, name: str, minimum: int) -> int:
@@ -67,9 +61,14 @@ def _check_int(number: object, name: str, minimum: int) -> int:
 
 def _check_offset_scale(offset_scale: float) -> float:
     offset_scale = float(offset_scale)
-    if not offset_scale >= 0 or not math.isfinite(offset_scale):  # also rejects NaN
-        raise ValueError(f"offset_scale must be finite and >= 0 (BEV cells), got {offset_scale}")
+    check_offset_scale(offset_scale)
     return offset_scale
+
+
+def _check_temperature(temperature: float) -> float:
+    temperature = float(temperature)
+    check_temperature(temperature)
+    return temperature
 
 
 def _check_grid_inputs(reference_xy: torch.Tensor, offsets: torch.Tensor, like: torch.Tensor | None) -> None:
@@ -88,26 +87,6 @@ def _check_grid_inputs(reference_xy: torch.Tensor, offsets: torch.Tensor, like: 
                          f"reference_xy (B, Nq) = {tuple(reference_xy.shape[:2])}")
     if offsets.shape[3] < 1:
         raise ValueError(f"offsets must have at least one point (P >= 1), got shape {tuple(offsets.shape)}")
-
-
-def _check_mlp(w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, b2: torch.Tensor, head_dim: int,
-               like: torch.Tensor, like_name: str) -> None:
-    _check_tensor(w1, "w1", 2, like, like_name)
-    _check_tensor(b1, "b1", 1, like, like_name)
-    _check_tensor(w2, "w2", 2, like, like_name)
-    _check_tensor(b2, "b2", 1, like, like_name)
-    hidden = w1.shape[0]
-    if w1.shape[1] != 2 * head_dim + 2:
-        raise ValueError(f"w1 must be (hidden, 2 * D + 2) = (hidden, {2 * head_dim + 2}) for head dim D = {head_dim}, "
-                         f"got shape {tuple(w1.shape)}")
-    if hidden < 1:
-        raise ValueError(f"w1 must have at least one hidden unit, got shape {tuple(w1.shape)}")
-    if b1.shape[0] != hidden:
-        raise ValueError(f"b1 must be (hidden,) = ({hidden},) to match w1, got shape {tuple(b1.shape)}")
-    if w2.shape != (1, hidden):
-        raise ValueError(f"w2 must be (1, hidden) = (1, {hidden}) to match w1, got shape {tuple(w2.shape)}")
-    if b2.shape != (1,):
-        raise ValueError(f"b2 must be (1,), got shape {tuple(b2.shape)}")
 
 
 # ---------------------------------------------------------------------------------- functions
@@ -167,16 +146,9 @@ def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch
     clamp is active). NaN / inf in value propagate (IEEE arithmetic) into the samples whose four
     bilinear neighbours include that pixel.
     """
-    _check_tensor(value, "value", 4)
-    num_heads = _check_int(num_heads, "num_heads", 1)
-    _check_tensor(grid, "grid", 5, value)
+    value, grid = tensor_arg(value, "value"), tensor_arg(grid, "grid")
+    head_dim = check_bev_sample(value, grid, _check_int(num_heads, "num_heads", 1))
     batch, channels, height, width = value.shape
-    if channels % num_heads:
-        raise ValueError(f"value has E = {channels} channels, not divisible by num_heads = {num_heads}")
-    if grid.shape[0] != batch or grid.shape[2] != num_heads or grid.shape[4] != 2:
-        raise ValueError(f"grid must be (B, Nq, num_heads, P, 2) = ({batch}, Nq, {num_heads}, P, 2), "
-                         f"got shape {tuple(grid.shape)}")
-    head_dim = channels // num_heads
     num_query, num_points = grid.shape[1], grid.shape[3]
     per_head_value = value.reshape(batch * num_heads, head_dim, height, width)
     # grid_sample's forward samples the first row / column at a NaN coordinate (as at -inf), but
@@ -223,10 +195,9 @@ def bev_attention_weights(
     if delta.shape != (batch, num_query, num_heads, num_points, 2):
         raise ValueError(f"delta must be (B, Nq, Hh, P, 2) = ({batch}, {num_query}, {num_heads}, {num_points}, 2), "
                          f"got shape {tuple(delta.shape)}")
-    _check_mlp(w1, b1, w2, b2, head_dim, samples, "samples")
-    temperature = float(temperature)
-    if not temperature > 0 or not math.isfinite(temperature):
-        raise ValueError(f"temperature must be finite and > 0, got {temperature}")
+    check_attention_mlp(*(tensor_arg(t, name) for t, name in ((w1, "w1"), (b1, "b1"), (w2, "w2"), (b2, "b2"))),
+                        head_dim, samples, "samples")
+    temperature = _check_temperature(temperature)
     query_heads = query.reshape(batch, num_query, num_heads, 1, head_dim).expand(-1, -1, -1, num_points, -1)
     features = torch.cat([samples, query_heads, delta], dim=-1)  # (B, Nq, Hh, P, 2D + 2)
     hidden = torch.relu(F.linear(features, w1, b1))
@@ -270,27 +241,14 @@ def bev_deformable_attention(
     tensor input through torch autograd (border clamping and the grid clamp give zero gradient to
     locations outside the map, as grid_sample does).
     """
-    _check_tensor(value, "value", 4)
+    tensors = [tensor_arg(t, name) for t, name in ((value, "value"), (reference_xy, "reference_xy"),
+                                                  (offsets, "offsets"), (query, "query"), (w1, "w1"), (b1, "b1"),
+                                                  (w2, "w2"), (b2, "b2"))]
     num_heads = _check_int(num_heads, "num_heads", 1)
+    offset_scale, temperature = float(offset_scale), float(temperature)
+    check_bev_deformable_attention(*tensors, num_heads, offset_scale, temperature)
     batch, channels, height, width = value.shape
-    if channels % num_heads:
-        raise ValueError(f"value has E = {channels} channels, not divisible by num_heads = {num_heads}")
-    head_dim = channels // num_heads
-    _check_grid_inputs(reference_xy, offsets, value)
-    if reference_xy.shape[0] != batch:
-        raise ValueError(f"reference_xy has B = {reference_xy.shape[0]} but value has B = {batch}")
     num_query = reference_xy.shape[1]
-    if offsets.shape[2] != num_heads:
-        raise ValueError(f"offsets must be (B, Nq, num_heads, P, 2) with num_heads = {num_heads}, "
-                         f"got shape {tuple(offsets.shape)}")
-    _check_tensor(query, "query", 3, value)
-    if query.shape != (batch, num_query, channels):
-        raise ValueError(f"query must be (B, Nq, E) = ({batch}, {num_query}, {channels}), got shape {tuple(query.shape)}")
-    _check_mlp(w1, b1, w2, b2, head_dim, value, "value")
-    offset_scale = _check_offset_scale(offset_scale)
-    temperature = float(temperature)
-    if not temperature > 0 or not math.isfinite(temperature):
-        raise ValueError(f"temperature must be finite and > 0, got {temperature}")
 
     centre_grid, grid, delta = bev_deformable_grid(reference_xy, offsets, height, width, offset_scale)
     centre_grid = centre_grid[:, :, None, None, :].expand(batch, num_query, num_heads, 1, 2)

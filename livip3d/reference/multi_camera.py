@@ -40,13 +40,14 @@ Numerics of `multi_camera_sample` (what a fused kernel must do to match to the l
 from __future__ import annotations
 
 import math
-import numbers
 from typing import Any, Mapping, Sequence, Union
 
 import torch
 import torch.nn.functional as F
 
-from ..ops._common import float_list
+from ..ops._common import (WEIGHT_MODES, batch_and_cams, camera_arguments, compute_dtype, eps_arg, float_list, image_size_tensor,
+                           weight_mode_arg)
+from ..ops._contracts import check_eps, check_image_size, check_multi_camera_sample, check_pc_range
 
 __all__ = [
     "EPS",
@@ -59,102 +60,8 @@ __all__ = [
 ]
 
 EPS = 1e-5
-WEIGHT_MODES = ("softmax", "sigmoid")
 
 ImageSize = Union[Sequence[float], torch.Tensor]
-
-
-# ------------------------------------------------------------------------------ validation
-def _require_tensor(value: Any, name: str) -> torch.Tensor:
-    if not isinstance(value, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
-    return value
-
-
-def _require_floating(tensor: torch.Tensor, name: str) -> None:
-    if not tensor.dtype.is_floating_point:
-        raise TypeError(f"{name} must have a floating-point dtype, got {tensor.dtype}")
-
-
-def _require_device(tensor: torch.Tensor, name: str, device: torch.device) -> None:
-    if tensor.device != device:
-        raise ValueError(f"{name} is on {tensor.device} but mlvl_feats[0] is on {device}; "
-                         "all tensor arguments must be on one device")
-
-
-def _check_levels(mlvl_feats: Sequence[torch.Tensor]) -> tuple[int, int, int]:
-    """(B, Ncam, C) shared by every level, or a clear error naming the offending level."""
-    if isinstance(mlvl_feats, torch.Tensor) or not isinstance(mlvl_feats, Sequence):
-        raise TypeError("mlvl_feats must be a list (or tuple) of L tensors (B, Ncam, C, H_l, W_l), "
-                        f"got {type(mlvl_feats).__name__}")
-    if len(mlvl_feats) == 0:
-        raise ValueError("mlvl_feats is empty; pass at least one feature level (B, Ncam, C, H_l, W_l)")
-    first = _require_tensor(mlvl_feats[0], "mlvl_feats[0]")
-    for level, feat in enumerate(mlvl_feats):
-        name = f"mlvl_feats[{level}]"
-        _require_tensor(feat, name)
-        if feat.dim() != 5:
-            raise ValueError(f"{name} must be 5-D (B, Ncam, C, H_l, W_l), got shape {tuple(feat.shape)}")
-        _require_floating(feat, name)
-        if feat.dtype != first.dtype:
-            raise TypeError(f"{name} has dtype {feat.dtype} but mlvl_feats[0] has {first.dtype}; "
-                            "all levels must share one dtype")
-        _require_device(feat, name, first.device)
-        if feat.shape[:3] != first.shape[:3]:
-            raise ValueError(f"{name} has (B, Ncam, C) = {tuple(feat.shape[:3])} but mlvl_feats[0] has "
-                             f"{tuple(first.shape[:3])}; levels may differ only in H_l and W_l")
-        if feat.shape[3] < 1 or feat.shape[4] < 1:
-            raise ValueError(f"{name} has an empty spatial size (H_l, W_l) = {tuple(feat.shape[3:])}")
-    batch, cams, channels = first.shape[:3]
-    return int(batch), int(cams), int(channels)
-
-
-def _check_pc_range(pc_range: Sequence[float] | torch.Tensor) -> list[float]:
-    values = float_list(pc_range, "pc_range", 6)
-    if not all(math.isfinite(v) for v in values):
-        raise ValueError(f"pc_range must be 6 finite numbers (x_min, y_min, z_min, x_max, y_max, z_max), got {values}")
-    return values
-
-
-def _check_eps(eps: float) -> float:
-    if isinstance(eps, bool) or not isinstance(eps, numbers.Real) or not (math.isfinite(eps) and eps > 0):
-        raise ValueError(f"eps must be a positive finite number, got {eps!r}")
-    return float(eps)
-
-
-def _image_size_tensors(image_size: ImageSize, batch: int, cams: int, device: torch.device,
-                        dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """(H, W) as tensors of `dtype` that broadcast against (B, Ncam, Nq): (B, Ncam, 1) or (1, 1, 1).
-
-    Always tensors (never Python scalars) so that ``x / W`` is a true division on every device
-    (CUDA turns a division by a CPU scalar into a multiplication by its reciprocal)."""
-    if isinstance(image_size, torch.Tensor):
-        if image_size.dtype == torch.bool or image_size.is_complex():
-            raise TypeError(f"image_size must hold real numbers, got dtype {image_size.dtype}")
-        _require_device(image_size, "image_size", device)
-        if tuple(image_size.shape) == (2,):
-            hw = image_size.reshape(1, 1, 2)
-        elif tuple(image_size.shape) == (batch, cams, 2):
-            hw = image_size
-        else:
-            raise ValueError(f"image_size must be an (H, W) pair or a tensor (B, Ncam, 2) = ({batch}, {cams}, 2) "
-                             f"of (H, W) per camera, got a tensor of shape {tuple(image_size.shape)}")
-        hw = hw.to(dtype)
-        return hw[..., 0:1], hw[..., 1:2]
-    if isinstance(image_size, (str, bytes)) or not isinstance(image_size, Sequence) or len(image_size) != 2:
-        raise ValueError(f"image_size must be an (H, W) pair or a tensor (B, Ncam, 2), got {image_size!r}")
-    values = []
-    for value in image_size:
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
-            raise ValueError(f"image_size must be an (H, W) pair of positive finite numbers, got {image_size!r}")
-        values.append(float(value))
-    height = torch.tensor(values[0], dtype=dtype, device=device).reshape(1, 1, 1)
-    width = torch.tensor(values[1], dtype=dtype, device=device).reshape(1, 1, 1)
-    return height, width
-
-
-def _compute_dtype(*tensors: torch.Tensor) -> torch.dtype:
-    return torch.float64 if any(t.dtype == torch.float64 for t in tensors) else torch.float32
 
 
 # ------------------------------------------------------------------------------ projection
@@ -184,9 +91,11 @@ def project_reference_points(
         depth: (B, Ncam, Nq), the projected depth d;
         valid: (B, Ncam, Nq) bool, d > eps and -1 < gx < 1 and -1 < gy < 1.
     """
-    pc_range = _check_pc_range(pc_range)
-    eps = _check_eps(eps)
-    dtype = _compute_dtype(reference_points, lidar2img)
+    pc_range = float_list(pc_range, "pc_range", 6)
+    check_pc_range(pc_range)
+    eps = eps_arg(eps)
+    check_eps(eps)
+    dtype = compute_dtype(reference_points, lidar2img)
     ref = reference_points.to(dtype)
     # A non-finite point is invalid anyway (NaN compares False); replacing it by a finite one
     # before the arithmetic keeps NaN out of the gradients of the other inputs.
@@ -212,7 +121,12 @@ def project_reference_points(
     u, v, depth = rows  # (B, Ncam, Nq) each
     eps_t = torch.tensor(eps, dtype=dtype, device=ref.device)
     denominator = torch.maximum(depth, eps_t)
-    height, width = _image_size_tensors(image_size, lidar2img.shape[0], lidar2img.shape[1], ref.device, dtype)
+    sizes = image_size_tensor(image_size, lidar2img.shape[0], lidar2img.shape[1], ref.device, dtype)
+    check_image_size(sizes, lidar2img.shape[0], lidar2img.shape[1], ref.device)
+    # Tensors, never Python scalars, so that ``x / W`` is a true division on every device (CUDA
+    # turns a division by a CPU scalar into a multiplication by its reciprocal).
+    sizes = sizes.to(dtype)
+    height, width = sizes[..., 0:1], sizes[..., 1:2]  # (B, Ncam, 1): broadcast over Nq
     gx = u / denominator / width * 2 - 1
     gy = v / denominator / height * 2 - 1
     valid = (depth > eps_t) & (gx > -1) & (gx < 1) & (gy > -1) & (gy < 1) & finite[:, None, :] \
@@ -252,35 +166,19 @@ def multi_camera_sample(
         out: (B, Nq, C) in the features' dtype, ``sum over cam, level of alpha * sample``;
         mask: (B, Nq, Ncam) bool, the validity of each (query, camera), the same for all levels.
     """
-    batch, cams, channels = _check_levels(mlvl_feats)
-    levels = len(mlvl_feats)
+    # Converted as the op's wrapper converts them (livip3d/ops/_common.py), then checked by the op's
+    # contract (livip3d/ops/_contracts.py): the fused op's errors.
+    mlvl_feats, (reference_points, lidar2img, logits), pc_range = camera_arguments(
+        mlvl_feats, ((reference_points, "reference_points"), (lidar2img, "lidar2img"), (logits, "logits")), pc_range)
     device = mlvl_feats[0].device
-    reference_points = _require_tensor(reference_points, "reference_points")
-    lidar2img = _require_tensor(lidar2img, "lidar2img")
-    logits = _require_tensor(logits, "logits")
-    for tensor, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img"), (logits, "logits")):
-        _require_floating(tensor, name)
-        _require_device(tensor, name, device)
-    if reference_points.dim() != 3 or reference_points.shape[0] != batch or reference_points.shape[2] != 3:
-        raise ValueError(f"reference_points must be (B, Nq, 3) with B = {batch}, got shape {tuple(reference_points.shape)}")
-    queries = int(reference_points.shape[1])
-    if tuple(lidar2img.shape) != (batch, cams, 4, 4):
-        raise ValueError(f"lidar2img must be (B, Ncam, 4, 4) = ({batch}, {cams}, 4, 4), got shape {tuple(lidar2img.shape)}")
-    if logits.dim() != 3 or tuple(logits.shape[:2]) != (batch, queries):
-        raise ValueError(f"logits must be (B, Nq, Ncam * L) = ({batch}, {queries}, {cams * levels}), "
-                         f"got shape {tuple(logits.shape)}")
-    if logits.shape[2] != cams * levels:
-        raise ValueError(f"logits' last dim must be Ncam * L = {cams} * {levels} = {cams * levels} "
-                         f"(camera-major, level-minor), got {logits.shape[2]}")
-    pc_range = _check_pc_range(pc_range)
-    if weight_mode not in WEIGHT_MODES:
-        raise ValueError(f"weight_mode must be one of {WEIGHT_MODES}, got {weight_mode!r}")
-    eps = _check_eps(eps)
-    # image_size is checked inside the projection (it needs the dtype and device).
+    dtype = compute_dtype(mlvl_feats[0], reference_points, lidar2img, logits)
+    sizes = image_size_tensor(image_size, *batch_and_cams(mlvl_feats[0]), device, dtype)
+    weight_mode, eps = weight_mode_arg(weight_mode), eps_arg(eps)
+    batch, cams, channels = check_multi_camera_sample(mlvl_feats, reference_points, lidar2img, logits, pc_range, sizes,
+                                                      weight_mode, eps)
+    levels, queries = len(mlvl_feats), reference_points.shape[1]
 
-    dtype = _compute_dtype(mlvl_feats[0], reference_points, lidar2img, logits)
-    grid, _, valid = project_reference_points(reference_points.to(dtype), lidar2img.to(dtype), pc_range,
-                                              image_size, eps)
+    grid, _, valid = project_reference_points(reference_points.to(dtype), lidar2img.to(dtype), pc_range, sizes, eps)
     # Invalid points are sampled at the image centre (a safe, finite place) and then dropped.
     grid = torch.where(valid[..., None], grid, torch.zeros((), dtype=dtype, device=device))
     grid = grid.reshape(batch * cams, queries, 1, 2)

@@ -11,8 +11,9 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
-from .multi_camera import (EPS, ImageSize, _check_eps, _check_levels, _check_pc_range, _compute_dtype,
-                           _require_device, _require_floating, _require_tensor, project_reference_points)
+from ..ops._common import batch_and_cams, camera_arguments, compute_dtype, eps_arg, image_size_tensor
+from ..ops._contracts import check_multi_camera_gather
+from .multi_camera import EPS, ImageSize, project_reference_points
 
 __all__ = ["multi_camera_gather"]
 
@@ -52,24 +53,17 @@ def multi_camera_gather(
         >>> sampled.shape, mask.shape
         (torch.Size([1, 5, 2, 2, 8]), torch.Size([1, 5, 2]))
     """
-    batch, cams, channels = _check_levels(mlvl_feats)
+    # Converted as the op's wrapper converts them (livip3d/ops/_common.py), then checked by the op's
+    # contract (livip3d/ops/_contracts.py): the fused op's errors.
+    mlvl_feats, (reference_points, lidar2img), pc_range = camera_arguments(
+        mlvl_feats, ((reference_points, "reference_points"), (lidar2img, "lidar2img")), pc_range)
     device = mlvl_feats[0].device
-    reference_points = _require_tensor(reference_points, "reference_points")
-    lidar2img = _require_tensor(lidar2img, "lidar2img")
-    for tensor, name in ((reference_points, "reference_points"), (lidar2img, "lidar2img")):
-        _require_floating(tensor, name)
-        _require_device(tensor, name, device)
-    if reference_points.dim() != 3 or reference_points.shape[0] != batch or reference_points.shape[2] != 3:
-        raise ValueError(f"reference_points must be (B, Nq, 3) with B = {batch}, "
-                         f"got shape {tuple(reference_points.shape)}")
-    if tuple(lidar2img.shape) != (batch, cams, 4, 4):
-        raise ValueError(f"lidar2img must be (B, Ncam, 4, 4) = ({batch}, {cams}, 4, 4), "
-                         f"got shape {tuple(lidar2img.shape)}")
-    pc_range = _check_pc_range(pc_range)
-    eps = _check_eps(eps)
-    dtype = _compute_dtype(mlvl_feats[0], reference_points, lidar2img)
+    dtype = compute_dtype(mlvl_feats[0], reference_points, lidar2img)
+    sizes = image_size_tensor(image_size, *batch_and_cams(mlvl_feats[0]), device, dtype)
+    eps = eps_arg(eps)
+    batch, cams, channels = check_multi_camera_gather(mlvl_feats, reference_points, lidar2img, pc_range, sizes, eps)
     grid, _, valid = project_reference_points(reference_points.to(dtype), lidar2img.to(dtype), pc_range,
-                                              image_size, eps)  # (B, Ncam, Nq, 2), (B, Ncam, Nq)
+                                              sizes, eps)  # (B, Ncam, Nq, 2), (B, Ncam, Nq)
     zero = torch.zeros((), dtype=dtype, device=device)
     # invalid points are sampled at the image centre (finite), then dropped by a select
     grid = torch.where(valid[..., None], grid, zero)
