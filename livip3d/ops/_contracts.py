@@ -3,8 +3,9 @@
 The C++ ``check_<op>`` of each op (``csrc/<op>.cpp``) validates what the op receives on every
 backend. Fake tensors never reach it, so the fake kernels (``livip3d/ops/<op>.py``) run the
 ``check_<op>`` here instead, and the pure-torch references (``livip3d/reference/``) run the same
-functions before they compute: one Python copy of each contract, with the messages and error types
-of the C++ checks (see docs/design.md, "Argument checks").
+functions before they compute: one Python copy of each contract, with the error types and messages
+of the C++ checks (docs/design.md §11, "Argument checks"). Where a function here checks less than
+its C++ check, its docstring says what it leaves out.
 
 The arguments are those of the op's schema (``torch.ops.livip3d.<op>``): Python lists of floats and
 ints, an ``image_size`` tensor, sizes that may be SymInts under tracing (a size check that needs a
@@ -20,7 +21,8 @@ from typing import Sequence
 
 import torch
 
-from ._common import INT32_MAX, INT64_MAX, MAX_VOXELIZE_POINTS, VOXEL_KEY_LIMIT, WEIGHT_MODES, checked_product, grid_dims
+from ._common import (INT32_MAX, INT64_MAX, MAX_VOXELIZE_POINTS, VOXEL_KEY_LIMIT, WEIGHT_MODES, checked_product,
+                      grid_dims)
 
 __all__ = [
     "WEIGHT_MODES",
@@ -79,8 +81,9 @@ def _check_limits(max_points: int, max_voxels: int, num_samples: int | None = No
 
 def check_hard_voxelize(points: torch.Tensor, sample_sizes: Sequence[int], voxel_size: Sequence[float],
                         point_cloud_range: Sequence[float], max_points: int, max_voxels: int) -> tuple[int, int, int]:
-    """check_hard_voxelize (csrc/hard_voxelize.cpp) of hard_voxelize and hard_voxelize_static, but
-    for the sample_sizes sums; returns the grid's (nx, ny, nz)."""
+    """check_hard_voxelize (csrc/hard_voxelize.cpp) of hard_voxelize and hard_voxelize_static,
+    without its checks of the sample_sizes values (non-negative, adding up to N); returns the
+    grid's (nx, ny, nz)."""
     _check_points(points)
     _check_limits(max_points, max_voxels)
     nx, ny, nz = grid_dims(voxel_size, point_cloud_range)
@@ -92,9 +95,11 @@ def check_hard_voxelize(points: torch.Tensor, sample_sizes: Sequence[int], voxel
 
 def check_pillar_encode(points: torch.Tensor, sample_sizes: Sequence[int], voxel_size: Sequence[float],
                         point_cloud_range: Sequence[float], max_points: int, max_voxels: int, weight: torch.Tensor,
-                        bias: torch.Tensor, with_center_z: bool = False, with_distance: bool = False) -> tuple[int, int]:
-    """check_pillar_encode (csrc/pillar_encode.cpp), as far as the fake kernel has always checked
-    it; returns the canvas' (ny, nx)."""
+                        bias: torch.Tensor, with_center_z: bool = False,
+                        with_distance: bool = False) -> tuple[int, int]:
+    """check_pillar_encode (csrc/pillar_encode.cpp), without the sample_sizes and size-limit checks
+    it shares with check_hard_voxelize (the argument checks of max_points and max_voxels are made);
+    returns the canvas' (ny, nx)."""
     _check_points(points)
     _check_limits(max_points, max_voxels)
     nx, ny, nz = grid_dims(voxel_size, point_cloud_range)
@@ -340,7 +345,7 @@ def check_temperature(temperature: float) -> None:
 def check_bev_deformable_attention(value: torch.Tensor, reference_xy: torch.Tensor, offsets: torch.Tensor,
                                    query: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor,
                                    b2: torch.Tensor, num_heads: int, offset_scale: float, temperature: float) -> int:
-    """check_bev_deformable_attention (csrc/bev_deformable_attention.cpp), but for its int32
+    """check_bev_deformable_attention (csrc/bev_deformable_attention.cpp), without its 2^31 - 1
     limit on P and hidden; returns the head dim D."""
     head_dim = _check_value_and_heads(value, num_heads)
     batch, channels = value.shape[:2]

@@ -10,7 +10,7 @@ from typing import Sequence, Union
 import torch
 from torch._subclasses.fake_tensor import FakeTensor
 
-from ._common import (WEIGHT_MODES, batch_and_cams, camera_arguments, compute_dtype, eps_arg, float32_under_autocast,
+from ._common import (batch_and_cams, camera_arguments, compute_dtype, eps_arg, float32_under_autocast,
                       image_size_tensor, image_size_values, not_differentiable, weight_mode_arg)
 from ._contracts import check_multi_camera_sample
 

@@ -45,8 +45,8 @@ from typing import Any, Mapping, Sequence, Union
 import torch
 import torch.nn.functional as F
 
-from ..ops._common import (WEIGHT_MODES, batch_and_cams, camera_arguments, compute_dtype, eps_arg, float_list, image_size_tensor,
-                           weight_mode_arg)
+from ..ops._common import (WEIGHT_MODES, batch_and_cams, camera_arguments, compute_dtype, eps_arg, float_list,
+                           image_size_tensor, weight_mode_arg)
 from ..ops._contracts import check_eps, check_image_size, check_multi_camera_sample, check_pc_range
 
 __all__ = [
