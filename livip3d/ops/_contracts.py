@@ -5,7 +5,9 @@ backend. Fake tensors never reach it, so the fake kernels (``livip3d/ops/<op>.py
 ``check_<op>`` here instead, and the pure-torch references (``livip3d/reference/``) run the same
 functions before they compute: one Python copy of each contract, with the error types and messages
 of the C++ checks (docs/design.md §11, "Argument checks"). Where a function here checks less than
-its C++ check, its docstring says what it leaves out.
+its C++ check, its docstring says what it leaves out. The checks of pillar_features, pillar_scatter
+and pillar_encode word some messages differently from their C++ checks (same error types, and the
+words the tests match).
 
 The arguments are those of the op's schema (``torch.ops.livip3d.<op>``): Python lists of floats and
 ints, an ``image_size`` tensor, sizes that may be SymInts under tracing (a size check that needs a
@@ -43,6 +45,7 @@ __all__ = [
     "check_temperature",
     "check_tensor_like",
 ]
+
 
 # ------------------------------------------------------------------ hard_voxelize, pillar_encode
 def _check_points(points: torch.Tensor, name: str = "points") -> None:
