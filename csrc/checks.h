@@ -3,7 +3,8 @@
 // size).
 #pragma once
 
-#include <ATen/ATen.h>
+#include <c10/core/ScalarType.h>
+#include <c10/util/Exception.h>
 #include <c10/util/safe_numerics.h>
 
 #include <initializer_list>

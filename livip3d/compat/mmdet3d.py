@@ -35,6 +35,7 @@ except ImportError as error:  # pragma: no cover - exercised in a subprocess by 
 
 from .. import ops
 from ..ops._common import float_list, grid_dims
+from . import pfn_batch_norm
 from .detr3d import Detr3DCrossAtten
 
 __all__ = ["PFNLayer", "PillarFeatureNet", "PointPillarsScatter", "Voxelization", "REGISTERED_NAMES"]
@@ -119,7 +120,11 @@ class PFNLayer(nn.Module):
                 aligned_distance: torch.Tensor | None = None, weight: torch.Tensor | None = None) -> torch.Tensor:
         """(M, P, C_in) -> (M, 1, units) for the last layer, else (M, P, 2 units). `weight`
         (units, C_in) replaces the linear weight (the fused decoration's folded columns)."""
-        x = F.linear(inputs, self.linear.weight if weight is None else weight)
+        weight = self.linear.weight if weight is None else weight
+        if self.last_vfe and self.mode == "max" and aligned_distance is None and pfn_batch_norm.applies(self.norm):
+            # batch statistics: the same layer without its (M, P, units) intermediates
+            return pfn_batch_norm.linear_batch_norm_relu_max(inputs, weight, self.norm)
+        x = F.linear(inputs, weight)
         x = self.norm(x.permute(0, 2, 1).contiguous())  # (M, units, P), mmdet3d's layout
         x = F.relu(x)
         if aligned_distance is not None:

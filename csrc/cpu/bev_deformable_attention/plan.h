@@ -5,7 +5,7 @@
 // bev_deformable_attention_avx2.cpp).
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include <algorithm>
 #include <cstdint>

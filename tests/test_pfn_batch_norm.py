@@ -1,0 +1,107 @@
+"""livip3d.compat.pfn_batch_norm (one PFN layer in training mode from the Gram matrix of its input)
+against the plain composition max(relu(batch_norm(linear(x)))) in float64: outputs, every
+gradient and the running statistics, for the batch-norm settings a config can pick, negative and
+zero gammas (the min and the tie branch), and on CUDA."""
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from helpers import devices
+from livip3d.compat import pfn_batch_norm
+
+
+def _plain(x, weight, norm):
+    y = F.linear(x, weight)
+    z = F.relu(norm(y.permute(0, 2, 1).contiguous()))  # mmdet3d's (M, F, P) layout
+    return torch.max(z, dim=2, keepdim=True)[0].permute(0, 2, 1)
+
+
+def _case(seed, m=300, p=12, c=9, f=16, dtype=torch.float64, device="cpu"):
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.randn(m, p, c, generator=gen, dtype=torch.float64) * 3 + 5  # a large mean: the Gram must be centred
+    x[:, p // 2:] *= (torch.rand(m, 1, 1, generator=gen, dtype=torch.float64) > 0.5)  # padded (zero) slots
+    weight = torch.randn(f, c, generator=gen, dtype=torch.float64) * 0.3
+    return x.to(device, dtype), weight.to(device, dtype), gen
+
+
+def _compare(norm_args, gamma=None, seed=0, device="cpu", x_grad=True):
+    x, weight, gen = _case(seed, device=device)
+    g = torch.randn(x.shape[0], 1, weight.shape[0], generator=gen, dtype=torch.float64).to(device)
+    norm = nn.BatchNorm1d(weight.shape[0], **norm_args).to(device, torch.float64).train()
+    if gamma is not None and norm.affine:
+        with torch.no_grad():
+            norm.weight.copy_(gamma.to(device))
+            norm.bias.copy_(torch.linspace(-0.5, 0.5, weight.shape[0], dtype=torch.float64))
+    results = []
+    for fn, module in ((_plain, norm), (pfn_batch_norm.linear_batch_norm_relu_max, copy.deepcopy(norm))):
+        assert pfn_batch_norm.applies(module)
+        leaves = [x.clone().requires_grad_(x_grad), weight.clone().requires_grad_()]
+        params = list(module.parameters())
+        for _ in range(2):  # twice: the running statistics' second update
+            out = fn(leaves[0], leaves[1], module)
+        grads = torch.autograd.grad((out * g).sum(), [t for t in leaves if t.requires_grad] + params)
+        results.append((out.detach(), grads, [b.clone() for b in module.buffers()]))
+    (out_a, grads_a, buf_a), (out_b, grads_b, buf_b) = results
+    torch.testing.assert_close(out_b, out_a, rtol=1e-10, atol=1e-10)
+    assert len(grads_a) == len(grads_b)
+    for i, (a, b) in enumerate(zip(grads_a, grads_b)):
+        torch.testing.assert_close(b, a, rtol=1e-9, atol=1e-9, msg=lambda s: f"gradient {i}: {s}")
+    for a, b in zip(buf_a, buf_b):
+        torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("norm_args", [dict(eps=1e-3, momentum=0.01), dict(momentum=None),
+                                       dict(affine=False), dict(track_running_stats=False)],
+                         ids=["mmdet3d", "cumulative", "no-affine", "no-running-stats"])
+@pytest.mark.parametrize("device", devices)
+def test_matches_the_plain_layer(norm_args, device):
+    _compare(norm_args, device=device)
+
+
+@pytest.mark.parametrize("device", devices)
+def test_negative_and_zero_gammas(device):
+    """A negative gamma takes each pillar's minimum slot, a zero gamma (+0 or -0) slot 0, as
+    torch.max over equal values does."""
+    gamma = torch.linspace(-1.5, 1.5, 16, dtype=torch.float64)
+    gamma[3] = 0.0
+    gamma[10] = -0.0
+    gamma[12] = 0.0  # its beta is positive: a live tie (gamma[3]'s is negative: relu is 0)
+    _compare(dict(eps=1e-3, momentum=0.01), gamma=gamma, device=device)
+
+
+def test_weight_gradient_only():
+    _compare(dict(eps=1e-3, momentum=0.01), x_grad=False)
+
+
+def test_applies_only_to_batch_statistics():
+    norm = nn.BatchNorm1d(4)
+    assert pfn_batch_norm.applies(norm.train())
+    assert not pfn_batch_norm.applies(norm.eval())
+    assert pfn_batch_norm.applies(nn.BatchNorm1d(4, track_running_stats=False).eval())
+    assert not pfn_batch_norm.applies(nn.SyncBatchNorm(4))
+
+
+def test_float32_error_no_worse_than_plain():
+    """float32 against the float64 truth: within the plain float32 composition's own error."""
+    x, weight, gen = _case(3, m=2000, p=20, c=10, f=64)
+    g = torch.randn(2000, 1, 64, generator=gen, dtype=torch.float64)
+    errors = {}
+    truth = None
+    for label, fn, dtype in (("truth", _plain, torch.float64), ("plain", _plain, torch.float32),
+                             ("gram", pfn_batch_norm.linear_batch_norm_relu_max, torch.float32)):
+        norm = nn.BatchNorm1d(64, eps=1e-3, momentum=0.01).to(dtype).train()
+        w = weight.to(dtype).requires_grad_()
+        out = fn(x.to(dtype), w, norm)
+        (grad_w,) = torch.autograd.grad((out * g.to(dtype)).sum(), [w])
+        result = [out.double(), grad_w.double()]
+        if truth is None:
+            truth = result
+            continue
+        errors[label] = [float((r - t).abs().max() / t.abs().max()) for r, t in zip(result, truth)]
+    for i, what in enumerate(("forward", "weight gradient")):
+        assert errors["gram"][i] <= 4 * max(errors["plain"][i], 2 ** -24), (what, errors)
