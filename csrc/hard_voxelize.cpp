@@ -9,20 +9,11 @@
 
 namespace livip3d {
 
-namespace {
-constexpr int64_t kMaxVoxelizePoints = int64_t{1} << 30;
-}  // namespace
-
 VoxelizeProblem check_hard_voxelize(const at::Tensor& points, c10::SymIntArrayRef sample_sizes,
                                     at::ArrayRef<double> voxel_size,
                                     at::ArrayRef<double> point_cloud_range, int64_t max_points,
                                     int64_t max_voxels) {
-  TORCH_CHECK_VALUE(points.dim() == 2, "points must be a 2-D tensor (N, C), got shape ",
-                    points.sizes());
-  TORCH_CHECK_VALUE(points.size(1) >= 3, "points must have at least 3 channels (x, y, z), got ",
-                    points.size(1));
-  TORCH_CHECK_TYPE(at::isFloatingType(points.scalar_type()),
-                   "points must have a floating dtype, got ", dtype_name(points.scalar_type()));
+  check_voxelize_points(points);
   TORCH_CHECK_VALUE(max_points >= 1, "max_points must be at least 1, got ", max_points);
   TORCH_CHECK_VALUE(max_voxels >= 1, "max_voxels must be at least 1, got ", max_voxels);
   // num_points and the slot counts are int32.
@@ -61,9 +52,7 @@ VoxelizeProblem check_hard_voxelize(const at::Tensor& points, c10::SymIntArrayRe
                     "the grid has ", problem.grid.dims[0], " x ", problem.grid.dims[1], " x ", problem.grid.dims[2],
                     " = ", cells, " cells, which times ", samples, " samples exceeds the 2^32 - 2 (", key_limit,
                     ") voxel keys hard_voxelize supports: use larger voxels or voxelize fewer clouds per call");
-  // The GPU hash table has 2^ceil(log2(2N)) slots, indexed in int32: N <= 2^30.
-  TORCH_CHECK_VALUE(points.size(0) <= kMaxVoxelizePoints, "points has ", points.size(0),
-                    " rows, more than the 2^30 (", kMaxVoxelizePoints, ") hard_voxelize supports");
+  check_voxelize_point_count(points, "hard_voxelize");  // the GPU hash table: N <= 2^30
   // Output rows (int32 row indices on both backends): B x max_voxels.
   checked_product({samples, max_voxels}, "B x max_voxels (output rows of hard_voxelize_static)", kInt32Max,
                   "the 2^31 - 1 rows hard_voxelize supports");

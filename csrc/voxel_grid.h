@@ -14,6 +14,25 @@ namespace livip3d {
 // The most cells one axis of a grid may have (cell indices are int32, and 2^31 - 1 is kept free).
 constexpr int64_t kMaxAxisCells = 2147483646;
 
+// The most points one call of a voxelization op takes: hard_voxelize's GPU hash table has
+// 2^ceil(log2(2N)) slots, indexed in int32. dynamic_voxelize keeps the same limit, so that every
+// voxelization op accepts the same clouds.
+constexpr int64_t kMaxVoxelizePoints = int64_t{1} << 30;
+
+// The shape and dtype checks of a voxelization op's points (N, C).
+inline void check_voxelize_points(const at::Tensor& points) {
+  TORCH_CHECK_VALUE(points.dim() == 2, "points must be a 2-D tensor (N, C), got shape ", points.sizes());
+  TORCH_CHECK_VALUE(points.size(1) >= 3, "points must have at least 3 channels (x, y, z), got ", points.size(1));
+  TORCH_CHECK_TYPE(at::isFloatingType(points.scalar_type()), "points must have a floating dtype, got ",
+                   dtype_name(points.scalar_type()));
+}
+
+// N <= kMaxVoxelizePoints; `op` names the op in the message.
+inline void check_voxelize_point_count(const at::Tensor& points, const char* op) {
+  TORCH_CHECK_VALUE(points.size(0) <= kMaxVoxelizePoints, "points has ", points.size(0), " rows, more than the 2^30 (",
+                    kMaxVoxelizePoints, ") ", op, " supports");
+}
+
 struct GridSpec {
   double lo[3];
   double hi[3];

@@ -20,19 +20,35 @@ struct VoxelGrid {
   acc_t centre_offset[2];  // size / 2 + lo for x and y, rounded once from double on the host
   int32_t dims[3];         // (nx, ny, nz)
 
-  // Linear cell index ((z * ny) + y) * nx + x of a point, or -1 when the point lies outside the
-  // half-open box [lo, hi) or is NaN/inf. floor((p - lo) / size) can round up to dims for a point
-  // just below hi; such a point belongs to the last cell.
-  C10_HOST_DEVICE inline int64_t cell_of(acc_t px, acc_t py, acc_t pz) const {
+  // The per-axis cell (x, y, z) of a point: false when the point lies outside the half-open box
+  // [lo, hi) or is NaN/inf (c is then unspecified). floor((p - lo) / size) can round up to dims for
+  // a point just below hi; such a point belongs to the last cell. Every voxelization op
+  // (hard_voxelize, pillar_encode, dynamic_voxelize) places points with this one function.
+  C10_HOST_DEVICE inline bool cell_xyz(acc_t px, acc_t py, acc_t pz, int32_t c[3]) const {
     const acc_t p[3] = {px, py, pz};
-    int64_t c[3];
 LIVIP3D_UNROLL
     for (int d = 0; d < 3; ++d) {
-      if (!(p[d] >= lo[d] && p[d] < hi[d])) return -1;  // false for NaN as well
-      int64_t q = static_cast<int64_t>(::floor((p[d] - lo[d]) / size[d]));
-      c[d] = q < dims[d] ? q : dims[d] - 1;
+      if (!(p[d] >= lo[d] && p[d] < hi[d])) return false;  // false for NaN as well
+      const int64_t q = static_cast<int64_t>(::floor((p[d] - lo[d]) / size[d]));
+      c[d] = static_cast<int32_t>(q < dims[d] ? q : dims[d] - 1);
     }
-    return (c[2] * dims[1] + c[1]) * dims[0] + c[0];
+    return true;
+  }
+
+  // Linear cell index ((z * ny) + y) * nx + x of a point, or -1 when it lies in no cell (cell_xyz).
+  C10_HOST_DEVICE inline int64_t cell_of(acc_t px, acc_t py, acc_t pz) const {
+    int32_t c[3];
+    if (!cell_xyz(px, py, pz, c)) return -1;
+    return (static_cast<int64_t>(c[2]) * dims[1] + c[1]) * dims[0] + c[0];
+  }
+
+  // dynamic_voxelize's coors row of a point: its cell as (z, y, x), or -1 in all three columns
+  // when it lies in no cell (docs/design.md §3.1).
+  C10_HOST_DEVICE inline void write_zyx(acc_t px, acc_t py, acc_t pz, int32_t* zyx) const {
+    int32_t c[3];
+    const bool inside = cell_xyz(px, py, pz, c);
+LIVIP3D_UNROLL
+    for (int d = 0; d < 3; ++d) zyx[d] = inside ? c[2 - d] : -1;
   }
 
   // Centre of column x (axis 0) or row y (axis 1): index * size + (size / 2 + lo), grouped as
