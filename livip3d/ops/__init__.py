@@ -12,6 +12,7 @@ __all__ = [
     "bev_sample",
     "cuda_available",
     "cuda_compiled",
+    "dynamic_voxelize",
     "hard_voxelize",
     "hard_voxelize_static",
     "multi_camera_gather",
@@ -24,6 +25,7 @@ __all__ = [
 if try_load():  # the op modules register fake kernels and autograd on the compiled schemas
     from .bev_deformable_attention import bev_deformable_attention
     from .bev_sample import bev_sample
+    from .dynamic_voxelize import dynamic_voxelize
     from .hard_voxelize import hard_voxelize, hard_voxelize_static
     from .multi_camera_gather import multi_camera_gather
     from .multi_camera_sample import multi_camera_sample
@@ -41,6 +43,7 @@ else:
 
     bev_deformable_attention = _missing("bev_deformable_attention")
     bev_sample = _missing("bev_sample")
+    dynamic_voxelize = _missing("dynamic_voxelize")
     hard_voxelize = _missing("hard_voxelize")
     hard_voxelize_static = _missing("hard_voxelize_static")
     multi_camera_gather = _missing("multi_camera_gather")
