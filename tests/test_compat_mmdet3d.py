@@ -377,8 +377,8 @@ def test_voxelization_is_hard_voxelize_with_train_and_test_limits():
             assert torch.equal(a, b)
         assert got[1].shape[1] == 3 and got[1].dtype == torch.int32 and got[2].dtype == torch.int32
     assert compat.Voxelization(cfg["voxel_size"], cfg["point_cloud_range"], 5, 40).max_voxels == (40, 40)
-    with pytest.raises(ValueError, match="dynamic voxelization"):
-        compat.Voxelization(cfg["voxel_size"], cfg["point_cloud_range"], -1)
+    with pytest.raises(ValueError, match="max_num_points"):  # -1 is dynamic voxelization (test_dynamic_voxelize.py)
+        compat.Voxelization(cfg["voxel_size"], cfg["point_cloud_range"], -2)
 
 
 # -------------------------------------------------------------------------------- registries

@@ -1,7 +1,7 @@
 """dynamic_voxelize (docs/design.md §3.1): hand-worked cells, the fused op against the pure-torch
 reference (bitwise, every dtype, boundaries, NaN / inf, empty and strided clouds), agreement with
 hard_voxelize's coors for every point it keeps, return_inverse, opcheck, the argument checks (the
-same messages as hard_voxelize's), CUDA against CPU."""
+same messages as hard_voxelize's), CUDA against CPU, and the nn / compat modules with -1."""
 from __future__ import annotations
 
 import math
@@ -22,6 +22,7 @@ from conftest import (
     requires_cuda,
     stable_seed,
 )
+from livip3d import nn as lnn
 from livip3d import ops, reference
 from livip3d.data.synthetic import random_points
 
@@ -456,3 +457,42 @@ def test_cuda_non_current_device():
         got = ops.dynamic_voxelize(points.to("cuda:1"), SMALL_SIZE, SMALL_RANGE)
     assert got.device == torch.device("cuda:1")
     assert_same(got, ops.dynamic_voxelize(points, SMALL_SIZE, SMALL_RANGE), "coors", "cuda:1")
+
+
+# --------------------------------------------------------------------------- modules
+@pytest.mark.parametrize("backend", ["fused", "reference"])
+def test_nn_voxelization_dynamic(synthetic_cloud, backend):
+    points = synthetic_cloud[::5]
+    expected = ops.dynamic_voxelize(points, PAPER_VOXEL_SIZE, PAPER_RANGE)
+    for kwargs in (dict(max_num_points=-1), dict(max_num_points=-1, max_voxels=(100, 200)),
+                   dict(max_num_points=5, max_voxels=-1), dict(max_num_points=-1, static=True)):
+        module = lnn.Voxelization(PAPER_VOXEL_SIZE, PAPER_RANGE, backend=backend, **kwargs)
+        for training in (True, False):
+            assert_same(module.train(training)(points), expected, "coors", str(kwargs))
+    # mmcv's per-mode test: only the mode whose max_voxels is -1 is dynamic.
+    module = lnn.Voxelization(PAPER_VOXEL_SIZE, PAPER_RANGE, max_num_points=5, max_voxels=(300, -1), backend=backend)
+    assert len(module.train()(points)) == 3
+    assert_same(module.eval()(points), expected, "coors", "eval")
+    with pytest.raises(TypeError, match="takes one"):
+        lnn.Voxelization(PAPER_VOXEL_SIZE, PAPER_RANGE, max_num_points=-1)([points, points])
+    for bad in (dict(max_num_points=-2), dict(max_num_points=0), dict(max_voxels=(-1, 0)), dict(max_voxels=-3)):
+        with pytest.raises(ValueError):
+            lnn.Voxelization(PAPER_VOXEL_SIZE, PAPER_RANGE, **bad)
+
+
+def test_compat_voxelization_dynamic(synthetic_cloud):
+    pytest.importorskip("mmengine")
+    from livip3d.compat import mmdet3d as compat
+
+    points = synthetic_cloud[::5]
+    expected = ops.dynamic_voxelize(points, PAPER_VOXEL_SIZE, PAPER_RANGE)
+    for args in ((-1,), (-1, -1), (20, -1), (-1, (16000, 40000))):
+        layer = compat.Voxelization(list(PAPER_VOXEL_SIZE), list(PAPER_RANGE), *args)
+        for training in (True, False):
+            assert_same(layer.train(training)(points), expected, "coors", str(args))
+    assert layer.grid_size.tolist() == [512, 512, 1] and layer.pcd_shape == [1, 512, 512]
+    layer = compat.Voxelization(list(PAPER_VOXEL_SIZE), list(PAPER_RANGE), 20, (16000, -1))  # mmcv: per mode
+    assert len(layer.train()(points)) == 3
+    assert_same(layer.eval()(points), expected, "coors", "eval")
+    with pytest.raises(ValueError, match="max_num_points"):
+        compat.Voxelization(list(PAPER_VOXEL_SIZE), list(PAPER_RANGE), -2)

@@ -45,8 +45,8 @@ def test_voxelization_static_reference_and_batches(cloud):
 
 
 def test_voxelization_bad_arguments():
-    with pytest.raises(NotImplementedError, match="dynamic voxelization"):
-        lnn.Voxelization(max_num_points=-1, **PILLARS)
+    with pytest.raises(ValueError, match="max_num_points"):  # -1 is dynamic voxelization (test_dynamic_voxelize.py)
+        lnn.Voxelization(max_num_points=-2, **PILLARS)
     with pytest.raises(ValueError, match="max_voxels"):
         lnn.Voxelization(max_voxels=(1, 2, 3), **PILLARS)
     with pytest.raises(ValueError, match="max_num_points"):

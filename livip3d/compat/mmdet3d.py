@@ -390,21 +390,27 @@ class PointPillarsScatter(nn.Module):
 
 # ------------------------------------------------------------------------------ Voxelization
 class Voxelization(nn.Module):
-    """mmcv's hard ``Voxelization`` module on `livip3d.ops.hard_voxelize` (bitwise equal to mmcv's,
+    """mmcv's ``Voxelization`` module on `livip3d.ops.hard_voxelize` (bitwise equal to mmcv's,
     CPU and CUDA): ``forward(points (N, C))`` -> (voxels (M, P, C), coors (M, 3) (z, y, x) int32,
     num_points (M,) int32), max_voxels[0] in training mode and max_voxels[1] in eval mode.
 
+    Dynamic voxelization, as mmcv: when ``max_num_points`` is -1 or the mode's max_voxels is -1,
+    ``forward`` returns only ``coors`` (N, 3) (z, y, x) int32, every point's cell
+    (`livip3d.ops.dynamic_voxelize`), ``(-1, -1, -1)`` for a point outside the range or with a
+    non-finite coordinate (in every column, as mmcv's CPU kernel writes it).
+
     ``deterministic`` is accepted for mmcv's signature: the result is always the deterministic
-    first-come one. Dynamic voxelization (``max_num_points=-1``) is not provided. mmdet3d 1.x's
-    ``Det3DDataPreprocessor`` builds its voxel layer itself (not from a registry): assign
-    ``model.data_preprocessor.voxel_layer = Voxelization(...)`` to use this one there.
+    first-come one. mmdet3d 1.x's ``Det3DDataPreprocessor`` builds its voxel layer itself (not from
+    a registry): assign ``model.data_preprocessor.voxel_layer = Voxelization(...)`` to use this one
+    there.
     """
 
     def __init__(self, voxel_size: Sequence[float], point_cloud_range: Sequence[float], max_num_points: int,
                  max_voxels: int | tuple[int, int] = 20000, deterministic: bool = True):
         super().__init__()
-        if isinstance(max_num_points, bool) or not isinstance(max_num_points, int) or max_num_points <= 0:
-            raise ValueError(f"max_num_points must be a positive int (dynamic voxelization, -1, is not provided), "
+        if isinstance(max_num_points, bool) or not isinstance(max_num_points, int) or \
+                (max_num_points <= 0 and max_num_points != -1):
+            raise ValueError(f"max_num_points must be a positive int, or -1 for dynamic voxelization, "
                              f"got {max_num_points!r}")
         self.voxel_size = voxel_size
         self.point_cloud_range = point_cloud_range
@@ -420,8 +426,10 @@ class Voxelization(nn.Module):
         self.grid_size = grid_size
         self.pcd_shape = [*grid_size[:2].tolist(), 1][::-1]
 
-    def forward(self, input: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, input: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         max_voxels = self.max_voxels[0] if self.training else self.max_voxels[1]
+        if self.max_num_points == -1 or max_voxels == -1:  # mmcv's test for dynamic voxelization
+            return ops.dynamic_voxelize(input, self._size, self._range)
         return ops.hard_voxelize(input, self._size, self._range, self.max_num_points, max_voxels)
 
     def extra_repr(self) -> str:
