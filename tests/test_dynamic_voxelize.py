@@ -204,6 +204,58 @@ def test_agrees_with_hard_voxelize_synthetic(synthetic_cloud):
     assert torch.equal(coors[index], torch.tensor([cells[i] for i in index.tolist()], dtype=torch.int32))
 
 
+# ------------------------------------------------------------------------- against mmcv's formula
+def _mmcv_formula(points: torch.Tensor, voxel_size, pcr) -> np.ndarray:
+    """mmcv's CPU dynamic_voxelize on float32 points, written out in numpy: per axis
+    c = floor((p - min) / size) in float32 (range and sizes rounded to float32, the grid size
+    round((max - min) / size) in float32), the row -1 unless 0 <= c < grid size on every axis."""
+    f32 = np.float32
+    p = points[:, :3].numpy().astype(f32)
+    lo, hi, size = (np.array(v, dtype=f32) for v in (pcr[:3], pcr[3:], voxel_size))
+    dims = np.round((hi - lo) / size).astype(np.int64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        c = np.floor(((p - lo) / size).astype(f32))
+        ok = np.all((c >= 0) & (c < dims), axis=1)
+    return np.where(ok[:, None], np.nan_to_num(c[:, ::-1], nan=-1, posinf=-1, neginf=-1), -1).astype(np.int32)
+
+
+@pytest.mark.parametrize("grid", ["paper", "kitti_pillars", "random"])
+def test_mmcv_formula_except_below_hi(grid, seed):
+    """The cells of mmcv's formula (an independent oracle) for every point, except the points just
+    below hi whose division rounds up to the grid size: mmcv drops them, livip3d puts them in the
+    last cell (docs/design.md §3.1, §15)."""
+    rng = np.random.default_rng(seed)
+    if grid == "paper":
+        voxel_size, pcr = PAPER_VOXEL_SIZE, PAPER_RANGE
+    elif grid == "kitti_pillars":
+        voxel_size, pcr = (0.16, 0.16, 4.0), (0.0, -39.68, -3.0, 69.12, 39.68, 1.0)
+    else:
+        voxel_size, pcr, _ = random_grid(rng)
+    points = random_cloud(rng, 20000, 4, voxel_size, pcr, torch.float32)
+    # Plus the float32 neighbours of every range end.
+    ends = torch.tensor(pcr, dtype=torch.float32)
+    near = torch.cat([ends, torch.nextafter(ends, torch.full_like(ends, NEG_INF)),
+                      torch.nextafter(ends, torch.full_like(ends, math.inf))])
+    inner = torch.tensor([(pcr[d] + pcr[d + 3]) / 2 for d in range(3)], dtype=torch.float32)
+    extra = inner.repeat(3 * len(near), 1)
+    for axis in range(3):
+        extra[axis * len(near):(axis + 1) * len(near), axis] = near
+    points = torch.cat([points, torch.cat([extra, torch.zeros(len(extra), 1)], 1)])
+    got = ops.dynamic_voxelize(points, voxel_size, pcr).numpy()
+    mmcv = _mmcv_formula(points, voxel_size, pcr)
+    differ = np.flatnonzero((got != mmcv).any(axis=1))
+    dims = torch.tensor([round((pcr[d + 3] - pcr[d]) / voxel_size[d]) for d in range(3)], dtype=torch.float32)
+    lo, hi = torch.tensor(pcr[:3], dtype=torch.float32), torch.tensor(pcr[3:], dtype=torch.float32)
+    size = torch.tensor(voxel_size, dtype=torch.float32)
+    for i in differ:
+        assert (mmcv[i] == -1).all(), f"point {points[i, :3].tolist()}: livip3d {got[i]}, mmcv {mmcv[i]}"
+        p = points[i, :3]
+        rounds_up = (p < hi) & (torch.floor((p - lo) / size) == dims)
+        assert bool(rounds_up.any()), f"point {p.tolist()}: livip3d {got[i]}, mmcv drops it"
+    if grid != "random":
+        assert len(differ) >= 1  # the float just below the z end (3 m / 1 m) rounds up on these grids
+
+
 # --------------------------------------------------------------------------- return_inverse
 @pytest.mark.parametrize("device", devices)
 def test_return_inverse(device, seed):
