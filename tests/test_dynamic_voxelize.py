@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import (
+from helpers import (
     FLOAT_DTYPES,
     PAPER_RANGE,
     PAPER_VOXEL_SIZE,
@@ -19,7 +19,6 @@ from conftest import (
     devices,
     random_cloud,
     random_grid,
-    requires_cuda,
     stable_seed,
 )
 from livip3d import nn as lnn
@@ -465,7 +464,6 @@ def test_reference_raises_the_same_errors():
 
 
 # ----------------------------------------------------------------------------- CUDA
-@requires_cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", FLOAT_DTYPES)
 def test_cuda_matches_cpu(synthetic_cloud, dtype, seed):
@@ -482,7 +480,6 @@ def test_cuda_matches_cpu(synthetic_cloud, dtype, seed):
                     "coors", f"trial {trial}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_graph_capture(seed):
     """No host synchronization: the op is captured in a CUDA graph and replays with new points."""
@@ -499,7 +496,6 @@ def test_cuda_graph_capture(seed):
         assert_same(coors, ops.dynamic_voxelize(fresh, SMALL_SIZE, SMALL_RANGE), "coors", f"replay {k}")
 
 
-@requires_cuda
 @pytest.mark.cuda
 def test_cuda_non_current_device():
     if torch.cuda.device_count() < 2:
