@@ -96,6 +96,22 @@ def check_hard_voxelize(points: torch.Tensor, sample_sizes: Sequence[int], voxel
     return nx, ny, nz
 
 
+def check_dynamic_voxelize(points: torch.Tensor, voxel_size: Sequence[float], point_cloud_range: Sequence[float]) -> None:
+    """check_dynamic_voxelize (csrc/dynamic_voxelize.cpp) of dynamic_voxelize, for what a fake
+    tensor shows."""
+    _check_points(points)
+    if len(voxel_size) != 3:
+        raise ValueError(f"voxel_size must have 3 values (x, y, z), got {len(voxel_size)}")
+    if len(point_cloud_range) != 6:
+        raise ValueError("point_cloud_range must have 6 values (x_min, y_min, z_min, x_max, y_max, z_max), got "
+                         f"{len(point_cloud_range)}")
+    grid_dims(voxel_size, point_cloud_range)
+    num_points = points.shape[0]
+    if isinstance(num_points, int) and num_points > MAX_VOXELIZE_POINTS:
+        raise ValueError(f"points has {num_points} rows, more than the 2^30 ({MAX_VOXELIZE_POINTS}) dynamic_voxelize "
+                         "supports")
+
+
 def check_pillar_encode(points: torch.Tensor, sample_sizes: Sequence[int], voxel_size: Sequence[float],
                         point_cloud_range: Sequence[float], max_points: int, max_voxels: int, weight: torch.Tensor,
                         bias: torch.Tensor, with_center_z: bool = False,

@@ -5,7 +5,8 @@ from typing import Sequence
 
 import torch
 
-from ._common import MAX_VOXELIZE_POINTS, check_points, float_list, grid_dims, not_differentiable
+from ._common import float_list, grid_dims, not_differentiable
+from ._contracts import check_dynamic_voxelize
 
 
 def dynamic_voxelize(
@@ -88,24 +89,9 @@ def _voxels_of_points(coors: torch.Tensor, nx: int, ny: int) -> tuple[torch.Tens
     return voxel_coors.to(torch.int32), point_to_voxel
 
 
-def _check(points, voxel_size, point_cloud_range) -> None:
-    """check_dynamic_voxelize (csrc/dynamic_voxelize.cpp) for what a fake tensor shows."""
-    check_points(points)
-    if len(voxel_size) != 3:
-        raise ValueError(f"voxel_size must have 3 values (x, y, z), got {len(voxel_size)}")
-    if len(point_cloud_range) != 6:
-        raise ValueError("point_cloud_range must have 6 values (x_min, y_min, z_min, x_max, y_max, z_max), got "
-                         f"{len(point_cloud_range)}")
-    grid_dims(voxel_size, point_cloud_range)
-    num_points = points.shape[0]
-    if isinstance(num_points, int) and num_points > MAX_VOXELIZE_POINTS:
-        raise ValueError(f"points has {num_points} rows, more than the 2^30 ({MAX_VOXELIZE_POINTS}) dynamic_voxelize "
-                         "supports")
-
-
 @torch.library.register_fake("livip3d::dynamic_voxelize")
 def _dynamic_voxelize_fake(points, voxel_size, point_cloud_range):
-    _check(points, voxel_size, point_cloud_range)
+    check_dynamic_voxelize(points, voxel_size, point_cloud_range)
     return points.new_empty(points.shape[0], 3, dtype=torch.int32)
 
 

@@ -7,7 +7,8 @@ from typing import Sequence
 
 import torch
 
-from ..ops._common import check_points, float_list, grid_dims
+from ..ops._common import float_list, grid_dims
+from ..ops._contracts import check_dynamic_voxelize
 
 
 def dynamic_voxelize(
@@ -23,7 +24,7 @@ def dynamic_voxelize(
                         "cloud (voxelize a batch cloud by cloud)")
     voxel_size = float_list(voxel_size, "voxel_size", 3)
     point_cloud_range = float_list(point_cloud_range, "point_cloud_range", 6)
-    check_points(points)
+    check_dynamic_voxelize(points, voxel_size, point_cloud_range)
     dims = grid_dims(voxel_size, point_cloud_range)
     acc = torch.float64 if points.dtype == torch.float64 else torch.float32
     inside = torch.ones(points.shape[0], dtype=torch.bool, device=points.device)
