@@ -158,7 +158,13 @@ class PillarFeatureNet(nn.Module):
       ``with_voxel_center=True`` and ``with_distance=True`` (legacy's distance is then the norm of
       f_center, which the op does not compute)
       and for a grid the op refuses (a range that is not a whole number of voxels).
-    * The PFN layers are torch layers, the BatchNorm over (M, F, P) as in mmdet3d. In eval mode
+    * The last PFN layer, when it is a 'max' layer whose BatchNorm1d normalises with batch
+      statistics (training mode), runs as `livip3d.compat.pfn_batch_norm`: the max and min of
+      x W^T over the slots and the statistics from the Gram matrix of x (float64), forward and
+      backward, without mmdet3d's (M, F, P) normalised and ReLU tensors; the same outputs,
+      gradients and running statistics up to rounding (float32 at least as close to a float64
+      truth as mmdet3d's). Otherwise the PFN layers are torch layers, the BatchNorm over
+      (M, F, P) as in mmdet3d. In eval mode
       with one ``mode='max'`` layer and no gradient asked for (``torch.no_grad``, or nothing
       requiring grad) the BatchNorm is folded into the linear layer (one pass fewer); when
       gradients are asked for, the layer runs unfolded, as mmdet3d's does, so that they carry
