@@ -18,8 +18,10 @@ Two facts make most of that unnecessary:
 The statistics and the reductions over N are taken in float64 (the Gram matrix of centred x, no
 cancellation), so the float32 result is at least as close to a float64 truth as mmdet3d's.
 Padded slots count in the statistics, as in mmdet3d (they are rows of x like any other).
-Ties: where two slots give the same y the first is selected, as torch.max returns; where s_f == 0
-every slot gives the same z and slot 0 is selected, as torch.max over equal values does.
+Ties: where two slots give the same y the first is selected, as torch.max / torch.min return;
+where s_f == 0 every slot gives the same z and slot 0 is selected, as torch.max over equal values
+does. The statistics come first (they do not need y), so one max over the slots serves every
+channel: a channel with s_f < 0 takes the max of x (-W_f)^T, which is minus the min of y.
 """
 from __future__ import annotations
 
@@ -50,24 +52,27 @@ class _LinearBatchNormReluMax(torch.autograd.Function):
     def forward(ctx, x, weight, gamma, beta, eps):
         m, p, c = x.shape
         n = m * p
-        y = torch.matmul(x, weight.t())  # (M, P, F)
-        y_max, i_max = y.max(dim=1)
-        y_min, i_min = y.min(dim=1)
-        y_first = y[:, 0, :].clone() if p else y_max
-        del y
         rows = x.reshape(n, c).double()
         mean_x = rows.mean(dim=0) if n else rows.new_zeros(c)
         centred = rows - mean_x
         cov = centred.t() @ centred / max(n, 1)  # (C, C)
+        del rows, centred
         w = weight.double()
         mean = w @ mean_x  # (F,)
         var = ((w @ cov) * w).sum(dim=1)  # (F,), biased, as the normalisation uses
         invstd = torch.rsqrt(var + eps)
         scale = invstd if gamma is None else invstd * gamma.double()
         shift = -mean * scale if beta is None else beta.double() - mean * scale
-        up, flat = scale >= 0, scale == 0
-        selected = torch.where(flat, y_first, torch.where(up, y_max, y_min))  # (M, F)
-        index = torch.where(flat, torch.zeros_like(i_max), torch.where(up, i_max, i_min))
+        # One max over the slots: the channels with s_f < 0 take the max of -y (their weight rows
+        # negated, which negates y exactly), i.e. minus the min of y, first slot on ties as min's.
+        sign = torch.where(scale < 0, -1.0, 1.0).to(weight.dtype)
+        signed, index = torch.matmul(x, (weight * sign[:, None]).t()).max(dim=1)  # (M, F)
+        flat = scale == 0  # every slot gives the same z: slot 0, as torch.max over equal values
+        if bool(flat.any()):
+            first = torch.matmul(x[:, 0, :], weight.t())
+            signed = torch.where(flat, first, signed)
+            index = torch.where(flat, torch.zeros_like(index), index)
+        selected = signed * sign  # y at the selected slot
         z = selected * scale.to(x.dtype) + shift.to(x.dtype)
         out = torch.relu(z)
         ctx.save_for_backward(x, weight, gamma, selected, index, z, mean_x, cov, mean, invstd, scale)
@@ -100,9 +105,11 @@ class _LinearBatchNormReluMax(torch.autograd.Function):
             # dW = dy^T x = a sum(x) + b (W sum(x x^T)) + sum over pillars of sparse x_selected
             sum_x = mean_x * n
             second = cov * n + torch.outer(sum_x, mean_x)  # sum over rows of x x^T
-            picked = x.gather(1, index.unsqueeze(-1).expand(m, index.shape[1], c)).double()  # (M, F, C)
-            grad_weight = (a[:, None] * sum_x + b[:, None] * (w @ second)
-                           + torch.einsum("mf,mfc->fc", sparse, picked)).to(weight.dtype)
+            # each pillar's selected row of x per channel: rows m * P + index[m, f] of the (M * P, C) view
+            flat_index = (index + torch.arange(m, device=x.device)[:, None] * p).reshape(-1)
+            picked = x.reshape(m * p, c).index_select(0, flat_index).view(m, -1, c)  # (M, F, C)
+            sparse_term = (picked * sparse.to(x.dtype).unsqueeze(-1)).sum(dim=0, dtype=torch.float64)
+            grad_weight = (a[:, None] * sum_x + b[:, None] * (w @ second) + sparse_term).to(weight.dtype)
         grad_gamma = (d_gamma.to(gamma.dtype) if gamma is not None and ctx.needs_input_grad[2] else None)
         grad_beta = (d_beta.to(gamma.dtype) if gamma is not None and ctx.needs_input_grad[3] else None)
         return grad_x, grad_weight, grad_gamma, grad_beta, None
