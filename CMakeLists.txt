@@ -66,7 +66,8 @@ endif()
 
 # CONFIGURE_DEPENDS: the build re-globs, so a new op's files need no manual re-run of cmake.
 file(GLOB LIVIP3D_SOURCES CONFIGURE_DEPENDS
-  ${PROJECT_SOURCE_DIR}/csrc/*.cpp ${PROJECT_SOURCE_DIR}/csrc/cpu/*.cpp)
+  ${PROJECT_SOURCE_DIR}/csrc/*.cpp ${PROJECT_SOURCE_DIR}/csrc/cpu/*.cpp
+  ${PROJECT_SOURCE_DIR}/csrc/autograd/*.cpp)
 # python_module.cpp is the pip build's Python module (PyInit__C, Python.h).
 list(FILTER LIVIP3D_SOURCES EXCLUDE REGEX "/csrc/python_module\\.cpp$")
 if(WITH_CUDA)

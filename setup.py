@@ -84,7 +84,7 @@ def extensions():
     # -g0: Python's sysconfig CFLAGS (which setuptools puts first) carry -g; debug info is 95% of
     # the library (41 MB against 1.9 MB) and a large part of the compile time. -s strips at link.
     opt = ["-O0", "-g"] if debug else ["-O3", "-g0"]
-    sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp"))
+    sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp") + glob.glob("csrc/autograd/*.cpp"))
     cxx = list(opt)  # torch.utils.cpp_extension adds the C++ standard its headers need
     link = [] if debug else ["-s"]
     if sys.platform.startswith("linux") and torch.backends.openmp.is_available():

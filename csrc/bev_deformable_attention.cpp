@@ -2,7 +2,6 @@
 #include "bev_deformable_attention.h"
 #include "checks.h"
 
-#include <torch/autograd.h>
 #include <torch/library.h>
 
 #include <cmath>
@@ -95,94 +94,6 @@ TORCH_LIBRARY_FRAGMENT(livip3d, m) {
       "Tensor reference_xy, Tensor offsets, Tensor query, Tensor w1, Tensor b1, Tensor w2, Tensor b2, "
       "int num_heads, float offset_scale, float temperature) -> (Tensor grad_value, Tensor grad_reference_xy, "
       "Tensor grad_offsets, Tensor grad_query, Tensor grad_w1, Tensor grad_b1, Tensor grad_w2, Tensor grad_b2)");
-}
-
-// Autograd in C++ (extension-cpp's pattern): a Python autograd registration costs about 0.5 ms of
-// host time per forward + backward on top of kernels of about 0.15 ms on an H100.
-namespace {
-
-using torch::autograd::AutogradContext;
-using torch::autograd::variable_list;
-
-std::tuple<at::Tensor, at::Tensor> call_forward(const at::Tensor& value, const at::Tensor& reference_xy,
-                                                const at::Tensor& offsets, const at::Tensor& query,
-                                                const at::Tensor& w1, const at::Tensor& b1, const at::Tensor& w2,
-                                                const at::Tensor& b2, int64_t num_heads, double offset_scale,
-                                                double temperature) {
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("livip3d::bev_deformable_attention", "")
-                       .typed<std::tuple<at::Tensor, at::Tensor>(
-                           const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                           const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, int64_t,
-                           double, double)>();
-  return op.call(value, reference_xy, offsets, query, w1, b1, w2, b2, num_heads, offset_scale, temperature);
-}
-
-using Grads = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor,
-                         at::Tensor>;
-
-Grads call_backward(const at::Tensor& grad_centre, const at::Tensor& grad_context, const variable_list& saved,
-                    int64_t num_heads, double offset_scale, double temperature) {
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("livip3d::_bev_deformable_attention_backward", "")
-                       .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const at::Tensor&, const at::Tensor&, int64_t, double, double)>();
-  return op.call(grad_centre, grad_context, saved[0], saved[1], saved[2], saved[3], saved[4], saved[5], saved[6],
-                 saved[7], num_heads, offset_scale, temperature);
-}
-
-class BevDeformableAttention : public torch::autograd::Function<BevDeformableAttention> {
- public:
-  static variable_list forward(AutogradContext* ctx, const at::Tensor& value, const at::Tensor& reference_xy,
-                               const at::Tensor& offsets, const at::Tensor& query, const at::Tensor& w1,
-                               const at::Tensor& b1, const at::Tensor& w2, const at::Tensor& b2, int64_t num_heads,
-                               double offset_scale, double temperature) {
-    at::AutoDispatchBelowADInplaceOrView below;
-    auto [centre, context] =
-        call_forward(value, reference_xy, offsets, query, w1, b1, w2, b2, num_heads, offset_scale, temperature);
-    ctx->save_for_backward({value, reference_xy, offsets, query, w1, b1, w2, b2});
-    ctx->saved_data["num_heads"] = num_heads;
-    ctx->saved_data["offset_scale"] = offset_scale;
-    ctx->saved_data["temperature"] = temperature;
-    return {centre, context};
-  }
-
-  static variable_list backward(AutogradContext* ctx, variable_list grads) {
-    const variable_list saved = ctx->get_saved_variables();
-    const at::Tensor& query = saved[3];
-    const at::Tensor grad_centre = grads[0].defined() ? grads[0] : at::zeros_like(query);
-    const at::Tensor grad_context = grads[1].defined() ? grads[1] : at::zeros_like(query);
-    const int64_t num_heads = ctx->saved_data["num_heads"].toInt();
-    const double offset_scale = ctx->saved_data["offset_scale"].toDouble();
-    const double temperature = ctx->saved_data["temperature"].toDouble();
-    Grads g;
-    if (torch::autograd::GradMode::is_enabled()) {
-      // create_graph: through the backward op's own autograd registration, which refuses a
-      // second backward with a clear message.
-      g = call_backward(grad_centre, grad_context, saved, num_heads, offset_scale, temperature);
-    } else {
-      at::AutoDispatchBelowADInplaceOrView below;
-      g = call_backward(grad_centre, grad_context, saved, num_heads, offset_scale, temperature);
-    }
-    auto& [gv, gr, go, gq, gw1, gb1, gw2, gb2] = g;
-    return {gv, gr, go, gq, gw1, gb1, gw2, gb2, at::Tensor(), at::Tensor(), at::Tensor()};
-  }
-};
-
-std::tuple<at::Tensor, at::Tensor> bev_deformable_attention_autograd(
-    const at::Tensor& value, const at::Tensor& reference_xy, const at::Tensor& offsets, const at::Tensor& query,
-    const at::Tensor& w1, const at::Tensor& b1, const at::Tensor& w2, const at::Tensor& b2, int64_t num_heads,
-    double offset_scale, double temperature) {
-  const variable_list out = BevDeformableAttention::apply(value, reference_xy, offsets, query, w1, b1, w2, b2,
-                                                          num_heads, offset_scale, temperature);
-  return {out[0], out[1]};
-}
-
-}  // namespace
-
-TORCH_LIBRARY_IMPL(livip3d, Autograd, m) {
-  m.impl("bev_deformable_attention", &bev_deformable_attention_autograd);
 }
 
 }  // namespace livip3d

@@ -3,7 +3,6 @@
 
 #include "checks.h"
 
-#include <torch/autograd.h>
 #include <torch/library.h>
 
 namespace livip3d {
@@ -56,56 +55,5 @@ TORCH_LIBRARY_FRAGMENT(livip3d, m) {
       "_pillar_scatter_backward(Tensor grad_canvas, Tensor coors, Tensor cell_rows, int num_pillars) "
       "-> Tensor");
 }
-
-// Autograd in C++ (as the other differentiable ops): a Python registration costs more host time
-// per forward + backward than the CUDA kernels take. The backward op keeps its Python autograd
-// registration (its own backward is the scatter again), used when the graph is to be differentiated.
-namespace {
-
-using torch::autograd::AutogradContext;
-using torch::autograd::variable_list;
-
-class PillarScatter : public torch::autograd::Function<PillarScatter> {
- public:
-  static variable_list forward(AutogradContext* ctx, const at::Tensor& features, const at::Tensor& coors, int64_t ny,
-                               int64_t nx, int64_t batch_size) {
-    at::AutoDispatchBelowADInplaceOrView below;
-    static auto op = c10::Dispatcher::singleton()
-                         .findSchemaOrThrow("livip3d::pillar_scatter", "")
-                         .typed<std::tuple<at::Tensor, at::Tensor>(const at::Tensor&, const at::Tensor&, int64_t,
-                                                                   int64_t, int64_t)>();
-    auto [canvas, cell_rows] = op.call(features, coors, ny, nx, batch_size);
-    ctx->save_for_backward({coors, cell_rows});
-    ctx->saved_data["num_pillars"] = features.size(0);
-    ctx->mark_non_differentiable({cell_rows});
-    return {canvas, cell_rows};
-  }
-
-  static variable_list backward(AutogradContext* ctx, variable_list grads) {
-    const variable_list saved = ctx->get_saved_variables();
-    const int64_t num_pillars = ctx->saved_data["num_pillars"].toInt();
-    static auto op = c10::Dispatcher::singleton()
-                         .findSchemaOrThrow("livip3d::_pillar_scatter_backward", "")
-                         .typed<at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&, int64_t)>();
-    at::Tensor grad;
-    if (torch::autograd::GradMode::is_enabled()) {
-      grad = op.call(grads[0], saved[0], saved[1], num_pillars);  // differentiable again
-    } else {
-      at::AutoDispatchBelowADInplaceOrView below;
-      grad = op.call(grads[0], saved[0], saved[1], num_pillars);
-    }
-    return {grad, at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor()};
-  }
-};
-
-std::tuple<at::Tensor, at::Tensor> pillar_scatter_autograd(const at::Tensor& features, const at::Tensor& coors,
-                                                           int64_t ny, int64_t nx, int64_t batch_size) {
-  const variable_list out = PillarScatter::apply(features, coors, ny, nx, batch_size);
-  return {out[0], out[1]};
-}
-
-}  // namespace
-
-TORCH_LIBRARY_IMPL(livip3d, Autograd, m) { m.impl("pillar_scatter", &pillar_scatter_autograd); }
 
 }  // namespace livip3d

@@ -139,15 +139,6 @@ def check_points(points: torch.Tensor, name: str = "points") -> None:
         raise TypeError(f"{name} must have a floating dtype, got {points.dtype}")
 
 
-def not_differentiable(op: str, hint: str):
-    """An autograd backward that refuses, naming `op`: its outputs are data, not functions to train."""
-
-    def backward(ctx, *grads):
-        raise RuntimeError(f"livip3d.ops.{op} is not differentiable; {hint}")
-
-    return backward
-
-
 def check_limits(max_points: int, max_voxels: int, num_samples: int | None = None, channels: int | None = None,
                  num_cells: int | None = None, num_points: int | None = None) -> None:
     """The size checks of check_hard_voxelize (csrc/hard_voxelize.cpp), for fake tensors; the

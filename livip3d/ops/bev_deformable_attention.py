@@ -9,7 +9,7 @@ import math
 
 import torch
 
-from ._common import float32_under_autocast, float_arg, int_arg, not_differentiable
+from ._common import float32_under_autocast, float_arg, int_arg
 
 
 def bev_deformable_attention(
@@ -163,11 +163,7 @@ def _bev_deformable_attention_backward_fake(grad_centre, grad_context, value, re
     return tuple(t.new_empty(t.shape) for t in (value, reference_xy, offsets, query, w1, b1, w2, b2))
 
 
-# The autograd of bev_deformable_attention is registered in C++ (csrc/bev_deformable_attention.cpp):
-# a Python registration would cost more host time per call than the CUDA kernels take. Its
-# backward op refuses to be differentiated again:
-torch.library.register_autograd(
-    "livip3d::_bev_deformable_attention_backward",
-    not_differentiable("bev_deformable_attention's backward", "double backward is not implemented"),
-)
+# The autograd of bev_deformable_attention and of its backward op (which refuses double backward)
+# is registered in C++ (csrc/autograd/bev_deformable_attention.cpp): a Python registration would
+# cost more host time per call than the CUDA kernels take.
 float32_under_autocast("livip3d::bev_deformable_attention")

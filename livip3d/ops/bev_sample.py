@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ._common import INT64_MAX, checked_product, float32_under_autocast, int_arg, not_differentiable
+from ._common import INT64_MAX, checked_product, float32_under_autocast, int_arg
 
 
 def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch.Tensor:
@@ -91,20 +91,7 @@ def _bev_sample_backward_fake(grad, value, grid, num_heads):
     return torch.empty_like(value), grid.new_empty(grid.shape)
 
 
-def _setup_context(ctx, inputs, output):
-    value, grid, num_heads = inputs
-    ctx.save_for_backward(value, grid)
-    ctx.num_heads = num_heads
-
-
-def _backward(ctx, grad):
-    value, grid = ctx.saved_tensors
-    grad_value, grad_grid = torch.ops.livip3d._bev_sample_backward(grad, value, grid, ctx.num_heads)
-    return grad_value, grad_grid, None
-
-
-torch.library.register_autograd("livip3d::bev_sample", _backward, setup_context=_setup_context)
-torch.library.register_autograd(
-    "livip3d::_bev_sample_backward", not_differentiable("bev_sample's backward", "double backward is not implemented"),
-)
+# The autograd of bev_sample and of its backward op (which refuses double backward) is registered in
+# C++ (csrc/autograd/bev_sample.cpp): a Python registration costs more host time per call than the
+# CUDA kernels take.
 float32_under_autocast("livip3d::bev_sample")

@@ -5,8 +5,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import (Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, int_arg,
-                      not_differentiable)
+from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, int_arg
 
 
 def hard_voxelize(
@@ -135,6 +134,5 @@ def _hard_voxelize_static_fake(points, sample_sizes, voxel_size, point_cloud_ran
             points.new_empty(rows, **int32), points.new_empty(samples, **int32))
 
 
-_HINT = "voxelize detached points (points.detach())"
-torch.library.register_autograd("livip3d::hard_voxelize", not_differentiable("hard_voxelize", _HINT))
-torch.library.register_autograd("livip3d::hard_voxelize_static", not_differentiable("hard_voxelize_static", _HINT))
+# Not differentiable: the autograd of both ops, a backward that refuses with a hint, is registered in
+# C++ (csrc/autograd/hard_voxelize.cpp).

@@ -9,7 +9,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import float32_under_autocast, float_list, not_differentiable
+from ._common import float32_under_autocast, float_list
 from .multi_camera_sample import (ImageSize, _check_inputs, _compute_dtype, _image_size_tensor, _levels,
                                   feature_grad_like)
 
@@ -89,25 +89,7 @@ def _multi_camera_gather_backward_fake(grad_sampled, mlvl_feats, reference_point
     return [feature_grad_like(f) for f in mlvl_feats], reference_points.new_empty(reference_points.shape)
 
 
-def _setup_context(ctx, inputs, output):
-    mlvl_feats, reference_points, lidar2img, pc_range, image_size, eps = inputs
-    ctx.levels = len(mlvl_feats)
-    ctx.save_for_backward(*mlvl_feats, reference_points, lidar2img, image_size)
-    ctx.args = (pc_range, eps)
-
-
-def _backward(ctx, grad_sampled, grad_mask):
-    saved = ctx.saved_tensors
-    feats, (reference_points, lidar2img, image_size) = list(saved[:ctx.levels]), saved[ctx.levels:]
-    pc_range, eps = ctx.args
-    grad_feats, grad_ref = torch.ops.livip3d._multi_camera_gather_backward(
-        grad_sampled, feats, reference_points, lidar2img, pc_range, image_size, eps)
-    return list(grad_feats), grad_ref, None, None, None, None
-
-
-torch.library.register_autograd("livip3d::multi_camera_gather", _backward, setup_context=_setup_context)
-torch.library.register_autograd(
-    "livip3d::_multi_camera_gather_backward",
-    not_differentiable("multi_camera_gather's backward", "double backward is not implemented"),
-)
+# The autograd of multi_camera_gather and of its backward op (which refuses double backward) is
+# registered in C++ (csrc/autograd/multi_camera_gather.cpp): a Python registration costs more host
+# time per call than the CUDA kernels take.
 float32_under_autocast("livip3d::multi_camera_gather")

@@ -12,7 +12,7 @@ from typing import Sequence, Union
 import torch
 from torch._subclasses.fake_tensor import FakeTensor
 
-from ._common import float32_under_autocast, float_list, not_differentiable
+from ._common import float32_under_autocast, float_list
 
 __all__ = ["multi_camera_sample"]
 
@@ -249,11 +249,7 @@ def feature_grad_like(level: torch.Tensor) -> torch.Tensor:
     return torch.empty_like(level) if level.is_cuda else level.new_empty(level.shape)
 
 
-# The autograd of multi_camera_sample is registered in C++ (csrc/multi_camera_sample.cpp): a Python
-# registration would cost more host time per call than the CUDA kernels take. Its backward op
-# refuses to be differentiated again:
-torch.library.register_autograd(
-    "livip3d::_multi_camera_sample_backward",
-    not_differentiable("multi_camera_sample's backward", "double backward is not implemented"),
-)
+# The autograd of multi_camera_sample and of its backward op (which refuses double backward) is
+# registered in C++ (csrc/autograd/multi_camera_sample.cpp): a Python registration would cost more
+# host time per call than the CUDA kernels take.
 float32_under_autocast("livip3d::multi_camera_sample")

@@ -5,7 +5,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, int_arg, not_differentiable
+from ._common import Clouds, check_limits, check_points, flatten_clouds, float_list, grid_dims, int_arg
 
 
 def pillar_encode(
@@ -83,7 +83,5 @@ def _pillar_encode_fake(points, sample_sizes, voxel_size, point_cloud_range, max
     return points.new_empty(max(len(sample_sizes), 1), weight.shape[0], ny, nx)
 
 
-torch.library.register_autograd(
-    "livip3d::pillar_encode",
-    not_differentiable("pillar_encode", "train with livip3d.models.PillarEncoder, whose training path is differentiable"),
-)
+# Not differentiable: the autograd of pillar_encode, a backward that refuses with a hint (train with
+# livip3d.models.PillarEncoder), is registered in C++ (csrc/autograd/pillar_encode.cpp).

@@ -86,35 +86,6 @@ def _pillar_features_fake(voxels, num_points, coors, voxel_size, point_cloud_ran
     return voxels.new_empty(voxels.shape[0], voxels.shape[1], width)
 
 
-def _setup_context(ctx, inputs, output):
-    voxels, num_points, coors, voxel_size, point_cloud_range, *options = inputs
-    with_center_z, with_distance = (list(options) + [False, False])[:2]
-    ctx.with_center_z, ctx.with_distance = bool(with_center_z), bool(with_distance)
-    ctx.channels = voxels.shape[2]
-    ctx.save_for_backward(voxels if with_distance else None, num_points,
-                          output[..., -1] if with_distance else None)
-
-
-def _backward(ctx, grad):
-    voxels, num_points, distance = ctx.saved_tensors
-    c = ctx.channels
-    m, max_points, _ = grad.shape
-    used = torch.arange(max_points, device=grad.device)[None, :] < num_points.long().clamp(0, max_points)[:, None]
-    grad = torch.where(used[:, :, None], grad, 0)  # padded slots are constant zeros
-    count = used.sum(dim=1, keepdim=True).to(grad.dtype).clamp(min=1)  # (M, 1); no used slot: no gradient
-    g_cluster = grad[:, :, c : c + 3]
-    xyz = g_cluster - torch.where(used[:, :, None], (g_cluster.sum(dim=1) / count)[:, None, :], 0)
-    xyz = xyz + torch.nn.functional.pad(grad[:, :, c + 3 : c + 5], (0, 1))
-    column = c + 5
-    if ctx.with_center_z:
-        xyz = xyz + torch.nn.functional.pad(grad[:, :, column : column + 1], (2, 0))
-        column += 1
-    if ctx.with_distance:
-        scale = (grad[:, :, column] / distance).masked_fill(distance == 0, 0)  # torch.norm's rule at 0
-        xyz = xyz + torch.where(used[:, :, None], voxels[:, :, :3].to(grad.dtype) * scale[:, :, None], 0)
-    grad_voxels = grad[:, :, :c].clone()
-    grad_voxels[:, :, :3] += xyz
-    return grad_voxels, None, None, None, None, None, None
-
-
-torch.library.register_autograd("livip3d::pillar_features", _backward, setup_context=_setup_context)
+# The autograd of pillar_features (the backward in ATen ops) is registered in C++
+# (csrc/autograd/pillar_features.cpp): a Python registration costs more host time per call than
+# the CUDA kernels take.

@@ -83,21 +83,6 @@ def _pillar_scatter_backward_fake(grad_canvas, coors, cell_rows, num_pillars):
     return grad_canvas.new_empty(num_pillars, grad_canvas.shape[1])
 
 
-# The autograd of pillar_scatter is registered in C++ (csrc/pillar_scatter.cpp), for host time; the
-# backward op's own autograd (the scatter again, so double backward works) stays here.
-def _setup_backward_context(ctx, inputs, output):
-    _, coors, cell_rows, _ = inputs
-    ctx.save_for_backward(coors, cell_rows)
-
-
-def _double_backward(ctx, grad_grad):
-    # The backward is a gather of the cells' winners; its adjoint is the scatter of those rows.
-    coors, cell_rows = ctx.saved_tensors
-    batch_size, ny, nx = cell_rows.shape
-    canvas, _ = torch.ops.livip3d.pillar_scatter(grad_grad, coors, ny, nx, batch_size)
-    return canvas, None, None, None
-
-
-torch.library.register_autograd(
-    "livip3d::_pillar_scatter_backward", _double_backward, setup_context=_setup_backward_context
-)
+# The autograd of pillar_scatter and of its backward op (whose own backward is the scatter again, so
+# double backward works) is registered in C++ (csrc/autograd/pillar_scatter.cpp): a Python
+# registration costs more host time per call than the CUDA kernels take.
