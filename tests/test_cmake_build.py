@@ -1,7 +1,7 @@
 """The CMake/libtorch build (CMakeLists.txt): configure and build liblivip3d_ops.so from csrc/, load
 it with torch.ops.load_library in a fresh interpreter that never imports livip3d (so the operators
 come from that library, not the pip-built livip3d._C), and check its results against the pure-torch
-references. CPU only; the build takes a few minutes on 2 cores, so the test is marked slow: the
+references, and its autograd (all C++, csrc/autograd/) against the pip build's gradients. CPU only; the build takes a few minutes on 2 cores, so the test is marked slow: the
 default `pytest` skips it, `pytest -m ""` (CI) runs it.
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from livip3d import reference
+from livip3d import ops, reference
 
 REPO = Path(__file__).resolve().parents[1]
 VOXEL_SIZE = [0.2, 0.2, 8.0]
@@ -39,8 +39,36 @@ CHILD = textwrap.dedent(
         data["points"], [], {VOXEL_SIZE}, {RANGE}, {MAX_POINTS}, {MAX_VOXELS})
     features = data["features"][: voxels.shape[0]]
     canvas, cell_rows = torch.ops.livip3d.pillar_scatter(features, coors, {NY}, {NX}, 1)
-    torch.save(dict(voxels=voxels, coors=coors, num_points=num_points, canvas=canvas), outputs)
-    print(json.dumps(dict(num_voxels=voxels.shape[0], livip3d_imported="livip3d" in sys.modules)))
+    result = dict(voxels=voxels, coors=coors, num_points=num_points, canvas=canvas)
+
+    # The autograd comes with the library (no livip3d import): gradients through bev_sample,
+    # pillar_features and pillar_scatter, its double backward, and the refusals.
+    value, grid = data["value"].requires_grad_(), data["grid"].requires_grad_()
+    samples = torch.ops.livip3d.bev_sample(value, grid, 2)
+    result["bev_sample_grads"] = torch.autograd.grad((samples * data["bev_sample_weight"]).sum(), (value, grid),
+                                                     create_graph=True)
+    try:
+        result["bev_sample_grads"][0].sum().backward()
+        refusals = ["bev_sample's backward: no error"]
+    except RuntimeError as error:
+        refusals = [str(error).splitlines()[0]]
+    leaf = voxels.detach().requires_grad_()
+    decorated = torch.ops.livip3d.pillar_features(leaf, num_points, coors, {VOXEL_SIZE}, {RANGE}, True, True)
+    (result["pillar_features_grad"],) = torch.autograd.grad((decorated * data["pillar_features_weight"][: voxels.shape[0]]).sum(), leaf)
+    rows = features.detach().requires_grad_()
+    scattered, _ = torch.ops.livip3d.pillar_scatter(rows, coors, {NY}, {NX}, 1)
+    (grad_rows,) = torch.autograd.grad((scattered * scattered).sum(), rows, create_graph=True)
+    (result["pillar_scatter_grad_grad"],) = torch.autograd.grad(grad_rows.sum(), rows)
+    points = data["points"].clone().requires_grad_()
+    voxelized = torch.ops.livip3d.hard_voxelize(points, [], {VOXEL_SIZE}, {RANGE}, {MAX_POINTS}, {MAX_VOXELS})
+    try:
+        voxelized[0].sum().backward()
+        refusals.append("hard_voxelize: no error")
+    except RuntimeError as error:
+        refusals.append(str(error).splitlines()[0])
+    torch.save(result, outputs)
+    print(json.dumps(dict(num_voxels=voxels.shape[0], livip3d_imported="livip3d" in sys.modules,
+                          refusals=refusals)))
     """
 )
 
@@ -75,7 +103,13 @@ def test_cmake_build_loads_and_matches_reference(tmp_path):
     xyz = lo + torch.rand(1000, 3, generator=gen) * (hi - lo)
     points = torch.cat([xyz, torch.rand(1000, CHANNELS - 3, generator=gen)], dim=1)
     features = torch.randn(1000, 8, generator=gen)
-    torch.save(dict(points=points, features=features), tmp_path / "inputs.pt")
+    # bev_sample in float64: 2 heads of D = 3 channels, grid partly outside [-1, 1] (border clamp).
+    value = torch.randn(2, 6, 5, 7, generator=gen, dtype=torch.float64)
+    grid = torch.rand(2, 4, 2, 3, 2, generator=gen, dtype=torch.float64) * 2.4 - 1.2
+    bev_sample_weight = torch.randn(2, 4, 2, 3, 3, generator=gen, dtype=torch.float64)
+    pillar_features_weight = torch.randn(1000, MAX_POINTS, CHANNELS + 7, generator=gen)
+    torch.save(dict(points=points, features=features, value=value, grid=grid, bev_sample_weight=bev_sample_weight,
+                    pillar_features_weight=pillar_features_weight), tmp_path / "inputs.pt")
 
     # A clean working directory and no PYTHONPATH entry for the source tree: nothing to import
     # livip3d from by accident.
@@ -96,3 +130,26 @@ def test_cmake_build_loads_and_matches_reference(tmp_path):
     canvas = reference.pillar_scatter(features[: report["num_voxels"]], expected[1], (NY, NX), 1)
     assert out["canvas"].shape == (1, 8, NY, NX)
     assert torch.equal(out["canvas"], canvas), "pillar_scatter's canvas differs from the reference"
+
+    # The library's autograd against the pip build's (livip3d._C, imported here), same inputs.
+    assert report["refusals"] == [
+        "livip3d.ops.bev_sample's backward is not differentiable; double backward is not implemented",
+        "livip3d.ops.hard_voxelize is not differentiable; voxelize detached points (points.detach())",
+    ]
+    value, grid = value.clone().requires_grad_(), grid.clone().requires_grad_()
+    expected_grads = torch.autograd.grad((ops.bev_sample(value, grid, 2) * bev_sample_weight).sum(), (value, grid))
+    for name, actual, want in zip(("value", "grid"), out["bev_sample_grads"], expected_grads):
+        torch.testing.assert_close(actual, want, rtol=1e-12, atol=1e-12, msg=f"bev_sample's {name} gradient")
+    voxels, coors, num_points = expected
+    leaf = voxels.clone().requires_grad_()
+    decorated = ops.pillar_features(leaf, num_points, coors, VOXEL_SIZE, RANGE, with_center_z=True,
+                                    with_distance=True)
+    (want,) = torch.autograd.grad((decorated * pillar_features_weight[: voxels.shape[0]]).sum(), leaf)
+    torch.testing.assert_close(out["pillar_features_grad"], want, rtol=1e-6, atol=1e-6,
+                               msg="pillar_features' gradient")
+    rows = features[: report["num_voxels"]].clone().requires_grad_()
+    (grad_rows,) = torch.autograd.grad((ops.pillar_scatter(rows, coors, (NY, NX), 1) ** 2).sum(), rows,
+                                       create_graph=True)
+    (want,) = torch.autograd.grad(grad_rows.sum(), rows)
+    assert torch.equal(out["pillar_scatter_grad_grad"], want), "pillar_scatter's double backward differs"
+    assert torch.equal(want, torch.full_like(want, 2.0)), "d2/dx2 of sum(x^2) is 2 for every scattered row"
