@@ -211,15 +211,6 @@ def eps_arg(eps) -> float:
     return float(eps)
 
 
-def not_differentiable(op: str, hint: str):
-    """An autograd backward that refuses, naming `op`: its outputs are data, not functions to train."""
-
-    def backward(ctx, *grads):
-        raise RuntimeError(f"livip3d.ops.{op} is not differentiable; {hint}")
-
-    return backward
-
-
 def float32_under_autocast(op_name: str) -> None:
     """Under torch.autocast (CUDA or CPU), run `op_name` with its floating inputs cast to float32,
     as autocast runs grid_sample: the sampling ops take one dtype for all their tensors, and a

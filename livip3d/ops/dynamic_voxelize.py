@@ -5,7 +5,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import float_list, grid_dims, not_differentiable
+from ._common import float_list, grid_dims
 from ._contracts import check_dynamic_voxelize
 
 
@@ -95,6 +95,5 @@ def _dynamic_voxelize_fake(points, voxel_size, point_cloud_range):
     return points.new_empty(points.shape[0], 3, dtype=torch.int32)
 
 
-torch.library.register_autograd(
-    "livip3d::dynamic_voxelize",
-    not_differentiable("dynamic_voxelize", "its coors are integer cell indices; voxelize detached points"))
+# Not differentiable: the autograd of dynamic_voxelize, a backward that refuses with a hint, is
+# registered in C++ (csrc/autograd/dynamic_voxelize.cpp).

@@ -11,7 +11,7 @@ import torch
 from torch._subclasses.fake_tensor import FakeTensor
 
 from ._common import (batch_and_cams, camera_arguments, compute_dtype, eps_arg, float32_under_autocast,
-                      image_size_tensor, image_size_values, not_differentiable, weight_mode_arg)
+                      image_size_tensor, image_size_values, weight_mode_arg)
 from ._contracts import check_multi_camera_sample
 
 __all__ = ["multi_camera_sample"]
@@ -142,11 +142,7 @@ def feature_grad_like(level: torch.Tensor) -> torch.Tensor:
     return torch.empty_like(level) if level.is_cuda else level.new_empty(level.shape)
 
 
-# The autograd of multi_camera_sample is registered in C++ (csrc/multi_camera_sample.cpp): a Python
-# registration would cost more host time per call than the CUDA kernels take. Its backward op
-# refuses to be differentiated again:
-torch.library.register_autograd(
-    "livip3d::_multi_camera_sample_backward",
-    not_differentiable("multi_camera_sample's backward", "double backward is not implemented"),
-)
+# The autograd of multi_camera_sample and of its backward op (which refuses double backward) is
+# registered in C++ (csrc/autograd/multi_camera_sample.cpp): a Python registration would cost more
+# host time per call than the CUDA kernels take.
 float32_under_autocast("livip3d::multi_camera_sample")
