@@ -106,5 +106,14 @@ if(WITH_CUDA)
   target_compile_options(livip3d_ops PRIVATE "$<$<COMPILE_LANGUAGE:CUDA>:${LIVIP3D_NVCC_FLAGS}>")
 endif()
 
+# The precompiled header, as in the pip build: csrc/precompiled.h (the torch headers nearly every
+# C++ file includes) is parsed once, not once per file; C++ files only (the CUDA ones parse their
+# headers themselves). CMake compiles it with the target's own flags. -DLIVIP3D_PCH=OFF without.
+option(LIVIP3D_PCH "Precompile csrc/precompiled.h for the C++ files" ON)
+if(LIVIP3D_PCH)
+  target_precompile_headers(livip3d_ops PRIVATE
+    "$<$<COMPILE_LANGUAGE:CXX>:${PROJECT_SOURCE_DIR}/csrc/precompiled.h>")
+endif()
+
 include(GNUInstallDirs)
 install(TARGETS livip3d_ops LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR})

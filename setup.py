@@ -8,14 +8,24 @@ The objects go to build/temp.* in the source tree and stay there (also for `pip 
 whose own build folder is a fresh temporary one each time): ninja recompiles only the sources
 whose text, included headers or compile command changed, so a rebuild of an unchanged tree only
 links. `pip install -v ...` shows ninja's [n/N] progress.
+
+Precompiled header (add_pch): with GCC, ninja first compiles csrc/precompiled.h (the torch headers
+nearly every file includes) into build/temp.*/pch/precompiled.h.gch with the C++ files' flags, and
+every C++ file but csrc/python_module.cpp is compiled with -include of it and -Winvalid-pch; the
+nvcc files are not. LIVIP3D_PCH=0 builds without it, LIVIP3D_PCH=1 with it even when ccache or
+sccache runs the compiler (by default they turn it off: objects compiled against a .gch remade in
+each build tree miss their cache). docs/contributing.md §1 has the details.
 """
 import glob
 import os
+import shlex
 import shutil
+import subprocess
 import sys
 import sysconfig
 
 import torch
+import torch.utils.cpp_extension as cpp_extension
 from setuptools import find_packages, setup
 from torch.utils.cpp_extension import CUDA_HOME, BuildExtension, CppExtension, CUDAExtension
 
@@ -52,6 +62,82 @@ def write_build_info(with_cuda: bool) -> None:
         f.write(f"TORCH_REQUIREMENT = {torch_requirement()!r}\n")
 
 
+# The precompiled header: the torch headers nearly every C++ file includes, parsed once per build.
+PCH_HEADER = os.path.join(ROOT, "csrc", "precompiled.h")
+# C++ files compiled without it: python_module.cpp includes Python.h, which must come first.
+PCH_SKIP = ("csrc/python_module.cpp",)
+
+
+def use_pch() -> bool:
+    """LIVIP3D_PCH=1: the precompiled header if the compiler is GCC; 0: never; unset (auto): if
+    the compiler is GCC and no compiler cache (ccache, sccache) runs it."""
+    setting = os.environ.get("LIVIP3D_PCH", "auto")
+    if setting == "0":
+        return False
+    compiler = shlex.split(cpp_extension.get_cxx_compiler())
+    # Recent torch puts ccache / sccache in front of the compiler when one is on PATH
+    # (_wrap_compiler; TORCH_NO_COMPILER_WRAPPER=1 stops it); CXX or PATH may name one too. A cache
+    # and a .gch do not mix: the .gch is remade in each build tree and, when it differs, every
+    # object misses the cache, so the cache (fast for an unchanged file) wins by default.
+    wrap = getattr(cpp_extension, "_wrap_compiler", lambda c: c)
+    for program in wrap(list(compiler)):
+        path = shutil.which(program) or program
+        if setting != "1" and os.path.basename(os.path.realpath(path)) in ("ccache", "sccache"):
+            return False
+    # GCC only: it takes X.h.gch for an -include'd X.h; clang reads only its own PCH format
+    # (through -include-pch), so other compilers build without.
+    cmd = compiler + ["-dM", "-E", "-x", "c++", os.devnull]
+    try:
+        macros = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return False
+    return "#define __GNUC__ " in macros and "__clang__" not in macros
+
+
+def _ninja_path(path: str) -> str:
+    return path.replace("$", "$$").replace(" ", "$ ").replace(":", "$:")
+
+
+def add_pch(ninja_file: str) -> None:
+    """Edits torch's build.ninja: a rule that compiles csrc/precompiled.h into a .gch with the
+    flags of the C++ files ($cflags, $post_cflags: a .gch is valid only for the flags it was made
+    with), and every C++ compile (not nvcc's) -include's it and depends on it. ninja rebuilds the
+    .gch only when its command (flags, compiler) or a header it includes (torch's among them)
+    changed, and then recompiles the objects; -Winvalid-pch warns if GCC cannot use it."""
+    pch_dir = os.path.join(os.path.dirname(ninja_file), "pch")
+    os.makedirs(pch_dir, exist_ok=True)
+    # GCC takes X.h.gch instead of an -include'd X.h when it is valid, else it reads X.h: this
+    # stub, which includes the real header, so a build that cannot use the .gch stays correct.
+    stub = os.path.join(pch_dir, "precompiled.h")
+    text = f'#include "{PCH_HEADER}"\n'
+    if not os.path.exists(stub) or open(stub).read() != text:
+        with open(stub, "w") as f:
+            f.write(text)
+    gch = _ninja_path(stub + ".gch")
+    include = f"-include {shlex.quote(stub)} -Winvalid-pch".replace("$", "$$")
+    skip = [os.path.join(ROOT, path) for path in PCH_SKIP]
+    lines = []
+    with open(ninja_file) as f:
+        for line in f.read().splitlines():
+            _, sep, source = line.partition(": compile ")
+            source = source.replace("$ ", " ").replace("$:", ":")
+            if line.startswith("build ") and sep and source not in skip:
+                lines += [f"{line} | {gch}", f"  cflags = {include} $cflags"]
+            else:
+                lines.append(line)
+    lines += [
+        "",
+        "rule compile_pch",
+        "  command = $cxx -x c++-header -MMD -MF $out.d $cflags -c $in -o $out $post_cflags",
+        "  depfile = $out.d",
+        "  deps = gcc",
+        f"build {gch}: compile_pch {_ninja_path(stub)}",
+        "",
+    ]
+    with open(ninja_file, "w") as f:
+        f.write("\n".join(lines))
+
+
 class Build(BuildExtension):
     """torch's BuildExtension (ninja) with a persistent object folder, and always run: ninja
     decides what is out of date (setuptools' own check looks at the .cpp files only, not at the
@@ -62,6 +148,21 @@ class Build(BuildExtension):
         tag = f"{sysconfig.get_platform()}-{sys.implementation.cache_tag}"
         self.build_temp = os.path.join(ROOT, "build", f"temp.{tag}")
         self.force = True
+
+    def build_extensions(self) -> None:
+        # The precompiled header (add_pch): see the docstring at the top and use_pch.
+        write_ninja_file = cpp_extension._write_ninja_file
+        if use_pch():
+
+            def write_with_pch(*args, **kwargs) -> None:
+                write_ninja_file(*args, **kwargs)
+                add_pch(kwargs["path"] if "path" in kwargs else args[0])
+
+            cpp_extension._write_ninja_file = write_with_pch
+        try:
+            super().build_extensions()
+        finally:
+            cpp_extension._write_ninja_file = write_ninja_file
 
     def copy_extensions_to_source(self) -> None:
         # Into the source tree (inplace / editable builds) by rename, not by rewriting the file in
