@@ -114,6 +114,11 @@ def add_pch(ninja_file: str) -> None:
         with open(stub, "w") as f:
             f.write(text)
     gch = _ninja_path(stub + ".gch")
+    # torch's include folders as system ones (GCC then ignores their -I): GCC 12 does not keep the
+    # `#pragma GCC diagnostic` regions of a header in its .gch, so the warnings torch's headers
+    # silence that way (-Wsign-compare in c10) showed in every file. Same flags for the .gch.
+    system = " ".join(f"-isystem {shlex.quote(path)}" for path in cpp_extension.include_paths())
+    system = system.replace("$", "$$")
     include = f"-include {shlex.quote(stub)} -Winvalid-pch".replace("$", "$$")
     skip = [os.path.join(ROOT, path) for path in PCH_SKIP]
     lines = []
@@ -122,13 +127,14 @@ def add_pch(ninja_file: str) -> None:
             _, sep, source = line.partition(": compile ")
             source = source.replace("$ ", " ").replace("$:", ":")
             if line.startswith("build ") and sep and source not in skip:
-                lines += [f"{line} | {gch}", f"  cflags = {include} $cflags"]
+                lines += [f"{line} | {gch}", f"  cflags = {include} {system} $cflags"]
             else:
                 lines.append(line)
     lines += [
         "",
         "rule compile_pch",
-        "  command = $cxx -x c++-header -MMD -MF $out.d $cflags -c $in -o $out $post_cflags",
+        f"  command = $cxx -x c++-header -MMD -MF $out.d {system} $cflags -c $in -o $out"
+        " $post_cflags",
         "  depfile = $out.d",
         "  deps = gcc",
         f"build {gch}: compile_pch {_ninja_path(stub)}",
