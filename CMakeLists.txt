@@ -115,5 +115,19 @@ if(LIVIP3D_PCH)
     "$<$<COMPILE_LANGUAGE:CXX>:${PROJECT_SOURCE_DIR}/csrc/precompiled.h>")
 endif()
 
+# Unity build, as in the pip build (setup.py says more): the registration files csrc/*.cpp
+# compiled as one file, and the CPU kernel files csrc/cpu/*_kernel.cpp as another (most of their
+# compile time is the same torch code instantiated in each); the ISA-specific kernel files stay
+# apart. -DLIVIP3D_UNITY=OFF compiles each file on its own.
+option(LIVIP3D_UNITY "Compile csrc/*.cpp and csrc/cpu/*_kernel.cpp as two unity files" ON)
+if(LIVIP3D_UNITY)
+  set_target_properties(livip3d_ops PROPERTIES UNITY_BUILD ON UNITY_BUILD_MODE GROUP)
+  file(GLOB LIVIP3D_REGISTRATION_SOURCES CONFIGURE_DEPENDS
+    ${PROJECT_SOURCE_DIR}/csrc/*.cpp ${PROJECT_SOURCE_DIR}/csrc/autograd/*.cpp)
+  set_source_files_properties(${LIVIP3D_REGISTRATION_SOURCES} PROPERTIES UNITY_GROUP registration)
+  file(GLOB LIVIP3D_KERNEL_SOURCES CONFIGURE_DEPENDS ${PROJECT_SOURCE_DIR}/csrc/cpu/*_kernel.cpp)
+  set_source_files_properties(${LIVIP3D_KERNEL_SOURCES} PROPERTIES UNITY_GROUP cpu_kernels)
+endif()
+
 include(GNUInstallDirs)
 install(TARGETS livip3d_ops LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR})

@@ -2,7 +2,8 @@
 
 Environment: FORCE_CUDA=1 builds the CUDA kernels without a visible GPU (CUDA_HOME must point to
 nvcc); TORCH_CUDA_ARCH_LIST picks the GPU architectures; MAX_JOBS caps parallel compilation;
-NVCC_FLAGS adds nvcc flags; DEBUG=1 compiles without optimisation and with debug symbols.
+NVCC_FLAGS adds nvcc flags; DEBUG=1 compiles without optimisation and with debug symbols;
+LIVIP3D_PCH and LIVIP3D_UNITY (below) switch off the precompiled header and the unity build.
 
 The objects go to build/temp.* in the source tree and stay there (also for `pip install -e .`,
 whose own build folder is a fresh temporary one each time): ninja recompiles only the sources
@@ -15,6 +16,10 @@ every C++ file but csrc/python_module.cpp is compiled with -include of it and -W
 nvcc files are not. LIVIP3D_PCH=0 builds without it, LIVIP3D_PCH=1 with it even when ccache or
 sccache runs the compiler (by default they turn it off: objects compiled against a .gch remade in
 each build tree miss their cache). docs/contributing.md §1 has the details.
+
+Unity build (unity): the registration files and the CPU kernel files are compiled as two files
+that #include them, build/unity/registration.cpp and build/unity/cpu_kernels.cpp (the sources
+stay one set of files per op). LIVIP3D_UNITY=0 compiles each file on its own.
 """
 import glob
 import os
@@ -184,6 +189,44 @@ class Build(BuildExtension):
             os.replace(partial, inplace_file)
 
 
+# Unity build: the files of a group compiled as one, build/unity/<group>.cpp, which #includes
+# them. Most of a file's compile time is torch code it shares with the others (the dispatcher's
+# boxing wrappers, autograd, at:: inline functions), instantiated and compiled again in each, so
+# a group costs about a third of the sum of its files. Groups: the registration files csrc/*.cpp
+# and csrc/autograd/*.cpp (schemas, checks, autograd) but csrc/python_module.cpp (Python.h
+# first), and the CPU kernel
+# files csrc/cpu/*_kernel.cpp (the ISA-specific ones, e.g. *_avx2.cpp with its target pragma,
+# stay apart). The files of a group share one namespace scope: two of them must not define the
+# same name in an anonymous namespace or as a macro (a compile error, not a silent mix-up).
+# LIVIP3D_UNITY=0 compiles each file on its own; with it, editing one file recompiles its group.
+UNITY_DIR = os.path.join("build", "unity")
+UNITY_GROUPS = {
+    "registration": lambda src: os.path.dirname(src) in ("csrc", os.path.join("csrc", "autograd"))
+    and src not in PCH_SKIP,
+    "cpu_kernels": lambda src: os.path.dirname(src) == os.path.join("csrc", "cpu")
+    and src.endswith("_kernel.cpp"),
+}
+
+
+def unity(sources: list[str]) -> list[str]:
+    if os.environ.get("LIVIP3D_UNITY", "1") == "0":
+        return sources
+    for name, member in UNITY_GROUPS.items():
+        group = [src for src in sources if member(src)]
+        if len(group) < 2:
+            continue
+        path = os.path.join(UNITY_DIR, f"{name}.cpp")
+        text = f"// Written by setup.py (unity build, group {name}): do not edit.\n" + "".join(
+            f'#include "{os.path.relpath(src, UNITY_DIR)}"\n' for src in group)
+        os.makedirs(UNITY_DIR, exist_ok=True)
+        # Rewritten only when it changes: ninja would recompile it for a new mtime.
+        if not os.path.exists(path) or open(path).read() != text:
+            with open(path, "w") as f:
+                f.write(text)
+        sources = [path] + [src for src in sources if src not in group]  # longest first
+    return sources
+
+
 def extensions():
     with_cuda = build_cuda()
     write_build_info(with_cuda)
@@ -191,7 +234,7 @@ def extensions():
     # -g0: Python's sysconfig CFLAGS (which setuptools puts first) carry -g; debug info is 95% of
     # the library (41 MB against 1.9 MB) and a large part of the compile time. -s strips at link.
     opt = ["-O0", "-g"] if debug else ["-O3", "-g0"]
-    sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp"))
+    sources = unity(sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp")))
     cxx = list(opt)  # torch.utils.cpp_extension adds the C++ standard its headers need
     link = [] if debug else ["-s"]
     if sys.platform.startswith("linux") and torch.backends.openmp.is_available():
