@@ -162,8 +162,9 @@ class Build(BuildExtension):
 
     def build_extensions(self) -> None:
         # The precompiled header (add_pch): see the docstring at the top and use_pch.
-        write_ninja_file = cpp_extension._write_ninja_file
-        if use_pch():
+        # torch writes build.ninja with _write_ninja_file; a torch without it builds without.
+        write_ninja_file = getattr(cpp_extension, "_write_ninja_file", None)
+        if write_ninja_file is not None and use_pch():
 
             def write_with_pch(*args, **kwargs) -> None:
                 write_ninja_file(*args, **kwargs)
@@ -173,7 +174,8 @@ class Build(BuildExtension):
         try:
             super().build_extensions()
         finally:
-            cpp_extension._write_ninja_file = write_ninja_file
+            if write_ninja_file is not None:
+                cpp_extension._write_ninja_file = write_ninja_file
 
     def copy_extensions_to_source(self) -> None:
         # Into the source tree (inplace / editable builds) by rename, not by rewriting the file in
@@ -194,10 +196,10 @@ class Build(BuildExtension):
 # boxing wrappers, autograd, at:: inline functions), instantiated and compiled again in each, so
 # a group costs about a third of the sum of its files. Groups: the registration files csrc/*.cpp
 # and csrc/autograd/*.cpp (schemas, checks, autograd) but csrc/python_module.cpp (Python.h
-# first), and the CPU kernel
-# files csrc/cpu/*_kernel.cpp (the ISA-specific ones, e.g. *_avx2.cpp with its target pragma,
-# stay apart). The files of a group share one namespace scope: two of them must not define the
-# same name in an anonymous namespace or as a macro (a compile error, not a silent mix-up).
+# first), and the CPU kernel files csrc/cpu/*_kernel.cpp (the ISA-specific ones, e.g. *_avx2.cpp
+# with its target pragma, stay apart). The files of a group share one namespace scope: two of
+# them must not define the same name in an anonymous namespace or as a macro (a compile error,
+# not a silent mix-up).
 # LIVIP3D_UNITY=0 compiles each file on its own; with it, editing one file recompiles its group.
 UNITY_DIR = os.path.join("build", "unity")
 UNITY_GROUPS = {
