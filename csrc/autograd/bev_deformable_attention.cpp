@@ -4,7 +4,8 @@
 
 namespace livip3d::autograd {
 
-namespace {
+// Named, not anonymous: the build compiles the autograd files as one unity file.
+namespace bev_deformable_attention_impl {
 
 using Outputs = std::tuple<at::Tensor, at::Tensor>;
 using Grads = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor,
@@ -58,10 +59,10 @@ Outputs bev_deformable_attention_autograd(const at::Tensor& value, const at::Ten
   return {out[0], out[1]};
 }
 
-}  // namespace
+}  // namespace bev_deformable_attention_impl
 
 TORCH_LIBRARY_IMPL(livip3d, Autograd, m) {
-  m.impl("bev_deformable_attention", &bev_deformable_attention_autograd);
+  m.impl("bev_deformable_attention", &bev_deformable_attention_impl::bev_deformable_attention_autograd);
   m.impl("_bev_deformable_attention_backward", no_double_backward("bev_deformable_attention"));
 }
 

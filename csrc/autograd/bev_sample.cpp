@@ -4,7 +4,8 @@
 
 namespace livip3d::autograd {
 
-namespace {
+// Named, not anonymous: the build compiles the autograd files as one unity file.
+namespace bev_sample_impl {
 
 class BevSample : public torch::autograd::Function<BevSample> {
  public:
@@ -32,10 +33,10 @@ at::Tensor bev_sample_autograd(const at::Tensor& value, const at::Tensor& grid, 
   return BevSample::apply(value, grid, num_heads)[0];
 }
 
-}  // namespace
+}  // namespace bev_sample_impl
 
 TORCH_LIBRARY_IMPL(livip3d, Autograd, m) {
-  m.impl("bev_sample", &bev_sample_autograd);
+  m.impl("bev_sample", &bev_sample_impl::bev_sample_autograd);
   m.impl("_bev_sample_backward", no_double_backward("bev_sample"));
 }
 

@@ -7,7 +7,8 @@
 
 namespace livip3d::autograd {
 
-namespace {
+// Named, not anonymous: the build compiles the autograd files as one unity file.
+namespace multi_camera_gather_impl {
 
 using Outputs = std::tuple<at::Tensor, at::Tensor>;
 using Grads = std::tuple<std::vector<at::Tensor>, at::Tensor>;
@@ -57,10 +58,10 @@ Outputs multi_camera_gather_autograd(at::TensorList feats, const at::Tensor& ref
   return {out[0], out[1]};
 }
 
-}  // namespace
+}  // namespace multi_camera_gather_impl
 
 TORCH_LIBRARY_IMPL(livip3d, Autograd, m) {
-  m.impl("multi_camera_gather", &multi_camera_gather_autograd);
+  m.impl("multi_camera_gather", &multi_camera_gather_impl::multi_camera_gather_autograd);
   m.impl("_multi_camera_gather_backward", no_double_backward("multi_camera_gather"));
 }
 

@@ -8,7 +8,8 @@
 
 namespace livip3d::autograd {
 
-namespace {
+// Named, not anonymous: the build compiles the autograd files as one unity file.
+namespace pillar_features_impl {
 
 class PillarFeatures : public torch::autograd::Function<PillarFeatures> {
  public:
@@ -82,8 +83,8 @@ at::Tensor pillar_features_autograd(const at::Tensor& voxels, const at::Tensor& 
                                with_distance)[0];
 }
 
-}  // namespace
+}  // namespace pillar_features_impl
 
-TORCH_LIBRARY_IMPL(livip3d, Autograd, m) { m.impl("pillar_features", &pillar_features_autograd); }
+TORCH_LIBRARY_IMPL(livip3d, Autograd, m) { m.impl("pillar_features", &pillar_features_impl::pillar_features_autograd); }
 
 }  // namespace livip3d::autograd

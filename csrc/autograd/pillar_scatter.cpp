@@ -4,7 +4,8 @@
 
 namespace livip3d::autograd {
 
-namespace {
+// Named, not anonymous: the build compiles the autograd files as one unity file.
+namespace pillar_scatter_impl {
 
 using Outputs = std::tuple<at::Tensor, at::Tensor>;
 
@@ -74,11 +75,11 @@ at::Tensor pillar_scatter_backward_autograd(const at::Tensor& grad_canvas, const
   return PillarScatterBackward::apply(grad_canvas, coors, cell_rows, num_pillars)[0];
 }
 
-}  // namespace
+}  // namespace pillar_scatter_impl
 
 TORCH_LIBRARY_IMPL(livip3d, Autograd, m) {
-  m.impl("pillar_scatter", &pillar_scatter_autograd);
-  m.impl("_pillar_scatter_backward", &pillar_scatter_backward_autograd);
+  m.impl("pillar_scatter", &pillar_scatter_impl::pillar_scatter_autograd);
+  m.impl("_pillar_scatter_backward", &pillar_scatter_impl::pillar_scatter_backward_autograd);
 }
 
 }  // namespace livip3d::autograd
