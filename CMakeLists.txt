@@ -109,8 +109,9 @@ endif()
 
 # The precompiled header, as in the pip build: csrc/precompiled.h (the torch headers nearly every
 # C++ file includes) is parsed once, not once per file; C++ files only (the CUDA ones parse their
-# headers themselves). CMake compiles it with the target's own flags. -DLIVIP3D_PCH=OFF without.
-option(LIVIP3D_PCH "Precompile csrc/precompiled.h for the C++ files" ON)
+# headers themselves). CMake compiles it with the target's own flags. Off by default, as in the pip
+# build: with the unity groups below it serves two files and costs more than it saves.
+option(LIVIP3D_PCH "Precompile csrc/precompiled.h for the C++ files" OFF)
 if(LIVIP3D_PCH)
   target_precompile_headers(livip3d_ops PRIVATE
     "$<$<COMPILE_LANGUAGE:CXX>:${PROJECT_SOURCE_DIR}/csrc/precompiled.h>")

@@ -3,19 +3,20 @@
 Environment: FORCE_CUDA=1 builds the CUDA kernels without a visible GPU (CUDA_HOME must point to
 nvcc); TORCH_CUDA_ARCH_LIST picks the GPU architectures; MAX_JOBS caps parallel compilation;
 NVCC_FLAGS adds nvcc flags; DEBUG=1 compiles without optimisation and with debug symbols;
-LIVIP3D_PCH and LIVIP3D_UNITY (below) switch off the precompiled header and the unity build.
+LIVIP3D_PCH=1 turns on the precompiled header, LIVIP3D_UNITY=0 turns off the unity build (below).
 
 The objects go to build/temp.* in the source tree and stay there (also for `pip install -e .`,
 whose own build folder is a fresh temporary one each time): ninja recompiles only the sources
 whose text, included headers or compile command changed, so a rebuild of an unchanged tree only
 links. `pip install -v ...` shows ninja's [n/N] progress.
 
-Precompiled header (add_pch): with GCC, ninja first compiles csrc/precompiled.h (the torch headers
-nearly every file includes) into build/temp.*/pch/precompiled.h.gch with the C++ files' flags, and
-every C++ file but csrc/python_module.cpp is compiled with -include of it and -Winvalid-pch; the
-nvcc files are not. LIVIP3D_PCH=0 builds without it, LIVIP3D_PCH=1 with it even when ccache or
-sccache runs the compiler (by default they turn it off: objects compiled against a .gch remade in
-each build tree miss their cache). docs/contributing.md §1 has the details.
+Precompiled header (add_pch), off by default: with LIVIP3D_PCH=1 and GCC, ninja first compiles
+csrc/precompiled.h (the torch headers nearly every file includes) into
+build/temp.*/pch/precompiled.h.gch with the C++ files' flags, and every C++ file but
+csrc/python_module.cpp is compiled with -include of it and -Winvalid-pch; the nvcc files are not.
+LIVIP3D_PCH=auto uses it when no compiler cache (ccache, sccache) runs the compiler. With the unity
+build below it serves only the two unity files and costs more than it saves (clean CPU build, same
+tree and load: 203 s of CPU time with it, 178 s without), hence off. docs/contributing.md §1.
 
 Unity build (unity): the registration files and the CPU kernel files are compiled as two files
 that #include them, build/unity/registration.cpp and build/unity/cpu_kernels.cpp (the sources
@@ -74,10 +75,10 @@ PCH_SKIP = ("csrc/python_module.cpp",)
 
 
 def use_pch() -> bool:
-    """LIVIP3D_PCH=1: the precompiled header if the compiler is GCC; 0: never; unset (auto): if
-    the compiler is GCC and no compiler cache (ccache, sccache) runs it."""
-    setting = os.environ.get("LIVIP3D_PCH", "auto")
-    if setting == "0":
+    """LIVIP3D_PCH=1: the precompiled header if the compiler is GCC; auto: if the compiler is GCC
+    and no compiler cache (ccache, sccache) runs it; unset or 0: never (see the module docstring)."""
+    setting = os.environ.get("LIVIP3D_PCH", "0")
+    if setting not in ("1", "auto"):
         return False
     compiler = shlex.split(cpp_extension.get_cxx_compiler())
     # Recent torch puts ccache / sccache in front of the compiler when one is on PATH
