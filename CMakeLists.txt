@@ -107,16 +107,6 @@ if(WITH_CUDA)
   target_compile_options(livip3d_ops PRIVATE "$<$<COMPILE_LANGUAGE:CUDA>:${LIVIP3D_NVCC_FLAGS}>")
 endif()
 
-# The precompiled header, as in the pip build: csrc/precompiled.h (the torch headers nearly every
-# C++ file includes) is parsed once, not once per file; C++ files only (the CUDA ones parse their
-# headers themselves). CMake compiles it with the target's own flags. Off by default, as in the pip
-# build: with the unity groups below it serves two files and costs more than it saves.
-option(LIVIP3D_PCH "Precompile csrc/precompiled.h for the C++ files" OFF)
-if(LIVIP3D_PCH)
-  target_precompile_headers(livip3d_ops PRIVATE
-    "$<$<COMPILE_LANGUAGE:CXX>:${PROJECT_SOURCE_DIR}/csrc/precompiled.h>")
-endif()
-
 # Unity build, as in the pip build (setup.py says more): the registration files csrc/*.cpp
 # compiled as one file, and the CPU kernel files csrc/cpu/*_kernel.cpp as another (most of their
 # compile time is the same torch code instantiated in each); the ISA-specific kernel files stay

@@ -3,20 +3,12 @@
 Environment: FORCE_CUDA=1 builds the CUDA kernels without a visible GPU (CUDA_HOME must point to
 nvcc); TORCH_CUDA_ARCH_LIST picks the GPU architectures; MAX_JOBS caps parallel compilation;
 NVCC_FLAGS adds nvcc flags; DEBUG=1 compiles without optimisation and with debug symbols;
-LIVIP3D_PCH=1 turns on the precompiled header, LIVIP3D_UNITY=0 turns off the unity build (below).
+LIVIP3D_UNITY=0 turns off the unity build (below).
 
 The objects go to build/temp.* in the source tree and stay there (also for `pip install -e .`,
 whose own build folder is a fresh temporary one each time): ninja recompiles only the sources
 whose text, included headers or compile command changed, so a rebuild of an unchanged tree only
 links. `pip install -v ...` shows ninja's [n/N] progress.
-
-Precompiled header (add_pch), off by default: with LIVIP3D_PCH=1 and GCC, ninja first compiles
-csrc/precompiled.h (the torch headers nearly every file includes) into
-build/temp.*/pch/precompiled.h.gch with the C++ files' flags, and every C++ file but
-csrc/python_module.cpp is compiled with -include of it and -Winvalid-pch; the nvcc files are not.
-LIVIP3D_PCH=auto uses it when no compiler cache (ccache, sccache) runs the compiler. With the unity
-build below it serves only the two unity files and costs more than it saves (clean CPU build, same
-tree and load: 203 s of CPU time with it, 178 s without), hence off. docs/contributing.md §1.
 
 Unity build (unity): the registration files and the CPU kernel files are compiled as two files
 that #include them, build/unity/registration.cpp and build/unity/cpu_kernels.cpp (the sources
@@ -24,14 +16,11 @@ stay one set of files per op). LIVIP3D_UNITY=0 compiles each file on its own.
 """
 import glob
 import os
-import shlex
 import shutil
-import subprocess
 import sys
 import sysconfig
 
 import torch
-import torch.utils.cpp_extension as cpp_extension
 from setuptools import find_packages, setup
 from torch.utils.cpp_extension import CUDA_HOME, BuildExtension, CppExtension, CUDAExtension
 
@@ -68,86 +57,8 @@ def write_build_info(with_cuda: bool) -> None:
         f.write(f"TORCH_REQUIREMENT = {torch_requirement()!r}\n")
 
 
-# The precompiled header: the torch headers nearly every C++ file includes, parsed once per build.
-PCH_HEADER = os.path.join(ROOT, "csrc", "precompiled.h")
-# C++ files compiled without it: python_module.cpp includes Python.h, which must come first.
-PCH_SKIP = ("csrc/python_module.cpp",)
-
-
-def use_pch() -> bool:
-    """LIVIP3D_PCH=1: the precompiled header if the compiler is GCC; auto: if the compiler is GCC
-    and no compiler cache (ccache, sccache) runs it; unset or 0: never (see the module docstring)."""
-    setting = os.environ.get("LIVIP3D_PCH", "0")
-    if setting not in ("1", "auto"):
-        return False
-    compiler = shlex.split(cpp_extension.get_cxx_compiler())
-    # Recent torch puts ccache / sccache in front of the compiler when one is on PATH
-    # (_wrap_compiler; TORCH_NO_COMPILER_WRAPPER=1 stops it); CXX or PATH may name one too. A cache
-    # and a .gch do not mix: the .gch is remade in each build tree and, when it differs, every
-    # object misses the cache, so the cache (fast for an unchanged file) wins by default.
-    wrap = getattr(cpp_extension, "_wrap_compiler", lambda c: c)
-    for program in wrap(list(compiler)):
-        path = shutil.which(program) or program
-        if setting != "1" and os.path.basename(os.path.realpath(path)) in ("ccache", "sccache"):
-            return False
-    # GCC only: it takes X.h.gch for an -include'd X.h; clang reads only its own PCH format
-    # (through -include-pch), so other compilers build without.
-    cmd = compiler + ["-dM", "-E", "-x", "c++", os.devnull]
-    try:
-        macros = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return False
-    return "#define __GNUC__ " in macros and "__clang__" not in macros
-
-
-def _ninja_path(path: str) -> str:
-    return path.replace("$", "$$").replace(" ", "$ ").replace(":", "$:")
-
-
-def add_pch(ninja_file: str) -> None:
-    """Edits torch's build.ninja: a rule that compiles csrc/precompiled.h into a .gch with the
-    flags of the C++ files ($cflags, $post_cflags: a .gch is valid only for the flags it was made
-    with), and every C++ compile (not nvcc's) -include's it and depends on it. ninja rebuilds the
-    .gch only when its command (flags, compiler) or a header it includes (torch's among them)
-    changed, and then recompiles the objects; -Winvalid-pch warns if GCC cannot use it."""
-    pch_dir = os.path.join(os.path.dirname(ninja_file), "pch")
-    os.makedirs(pch_dir, exist_ok=True)
-    # GCC takes X.h.gch instead of an -include'd X.h when it is valid, else it reads X.h: this
-    # stub, which includes the real header, so a build that cannot use the .gch stays correct.
-    stub = os.path.join(pch_dir, "precompiled.h")
-    text = f'#include "{PCH_HEADER}"\n'
-    if not os.path.exists(stub) or open(stub).read() != text:
-        with open(stub, "w") as f:
-            f.write(text)
-    gch = _ninja_path(stub + ".gch")
-    # torch's include folders as system ones (GCC then ignores their -I): GCC 12 does not keep the
-    # `#pragma GCC diagnostic` regions of a header in its .gch, so the warnings torch's headers
-    # silence that way (-Wsign-compare in c10) showed in every file. Same flags for the .gch.
-    system = " ".join(f"-isystem {shlex.quote(path)}" for path in cpp_extension.include_paths())
-    system = system.replace("$", "$$")
-    include = f"-include {shlex.quote(stub)} -Winvalid-pch".replace("$", "$$")
-    skip = [os.path.join(ROOT, path) for path in PCH_SKIP]
-    lines = []
-    with open(ninja_file) as f:
-        for line in f.read().splitlines():
-            _, sep, source = line.partition(": compile ")
-            source = source.replace("$ ", " ").replace("$:", ":")
-            if line.startswith("build ") and sep and source not in skip:
-                lines += [f"{line} | {gch}", f"  cflags = {include} {system} $cflags"]
-            else:
-                lines.append(line)
-    lines += [
-        "",
-        "rule compile_pch",
-        f"  command = $cxx -x c++-header -MMD -MF $out.d {system} $cflags -c $in -o $out"
-        " $post_cflags",
-        "  depfile = $out.d",
-        "  deps = gcc",
-        f"build {gch}: compile_pch {_ninja_path(stub)}",
-        "",
-    ]
-    with open(ninja_file, "w") as f:
-        f.write("\n".join(lines))
+# Not in a unity group: python_module.cpp includes Python.h, which must come first.
+UNITY_SKIP = ("csrc/python_module.cpp",)
 
 
 class Build(BuildExtension):
@@ -160,23 +71,6 @@ class Build(BuildExtension):
         tag = f"{sysconfig.get_platform()}-{sys.implementation.cache_tag}"
         self.build_temp = os.path.join(ROOT, "build", f"temp.{tag}")
         self.force = True
-
-    def build_extensions(self) -> None:
-        # The precompiled header (add_pch): see the docstring at the top and use_pch.
-        # torch writes build.ninja with _write_ninja_file; a torch without it builds without.
-        write_ninja_file = getattr(cpp_extension, "_write_ninja_file", None)
-        if write_ninja_file is not None and use_pch():
-
-            def write_with_pch(*args, **kwargs) -> None:
-                write_ninja_file(*args, **kwargs)
-                add_pch(kwargs["path"] if "path" in kwargs else args[0])
-
-            cpp_extension._write_ninja_file = write_with_pch
-        try:
-            super().build_extensions()
-        finally:
-            if write_ninja_file is not None:
-                cpp_extension._write_ninja_file = write_ninja_file
 
     def copy_extensions_to_source(self) -> None:
         # Into the source tree (inplace / editable builds) by rename, not by rewriting the file in
@@ -205,7 +99,7 @@ class Build(BuildExtension):
 UNITY_DIR = os.path.join("build", "unity")
 UNITY_GROUPS = {
     "registration": lambda src: os.path.dirname(src) in ("csrc", os.path.join("csrc", "autograd"))
-    and src not in PCH_SKIP,
+    and src not in UNITY_SKIP,
     "cpu_kernels": lambda src: os.path.dirname(src) == os.path.join("csrc", "cpu")
     and src.endswith("_kernel.cpp"),
 }
