@@ -67,11 +67,11 @@ class _LinearBatchNormReluMax(torch.autograd.Function):
         # negated, which negates y exactly), i.e. minus the min of y, first slot on ties as min's.
         sign = torch.where(scale < 0, -1.0, 1.0).to(weight.dtype)
         signed, index = torch.matmul(x, (weight * sign[:, None]).t()).max(dim=1)  # (M, F)
-        flat = scale == 0  # every slot gives the same z: slot 0, as torch.max over equal values
-        if bool(flat.any()):
-            first = torch.matmul(x[:, 0, :], weight.t())
-            signed = torch.where(flat, first, signed)
-            index = torch.where(flat, torch.zeros_like(index), index)
+        # s_f == 0: every slot gives the same z, so slot 0, as torch.max over equal values (always
+        # computed, 1/P of the matmul above: no host sync to ask whether any channel is flat)
+        flat = scale == 0
+        signed = torch.where(flat, torch.matmul(x[:, 0, :], weight.t()), signed)
+        index = torch.where(flat, torch.zeros_like(index), index)
         selected = signed * sign  # y at the selected slot
         z = selected * scale.to(x.dtype) + shift.to(x.dtype)
         out = torch.relu(z)
