@@ -2,6 +2,7 @@
 the types of the op schemas (the checks of what an op receives are in `_contracts.py`)."""
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 import operator
@@ -211,9 +212,37 @@ def eps_arg(eps) -> float:
     return float(eps)
 
 
+_AUTOCAST_KEYS = {"cuda": "AutocastCUDA", "cpu": "AutocastCPU"}
+_autocast_library = torch.library.Library("livip3d", "IMPL")  # lives as long as the module
+
+
+def levels_dtype_under_autocast(op_name: str) -> None:
+    """Under torch.autocast (CUDA or CPU), run the multi-camera op `op_name` (first argument: the
+    feature levels) on its inputs as they are: bf16 / fp16 levels are read natively (the kernels
+    compute in float32 and round once), so the large maps are never cast; the output has the
+    levels' dtype. Levels of different dtypes are first cast to the widest of them (the op takes
+    one dtype for all levels). The other tensors keep their dtypes (the op computes in float64 if
+    any is float64, else in float32), so the projection never runs in low precision."""
+    name = op_name.split("::", 1)[1]
+    op = getattr(torch.ops.livip3d, name).default
+    for key in _AUTOCAST_KEYS.values():
+        below = torch._C.DispatchKeySet(getattr(torch._C.DispatchKey, key))
+
+        def kernel(mlvl_feats, *rest, _below=below):
+            dtypes = {f.dtype for f in mlvl_feats}
+            if len(dtypes) > 1 and all(d.is_floating_point for d in dtypes):
+                widest = functools.reduce(torch.promote_types, dtypes)
+                mlvl_feats = [f.to(widest) for f in mlvl_feats]
+            with torch._C._ExcludeDispatchKeyGuard(_below):
+                return op(mlvl_feats, *rest)
+
+        _autocast_library.impl(name, kernel, key)
+
+
 def float32_under_autocast(op_name: str) -> None:
     """Under torch.autocast (CUDA or CPU), run `op_name` with its floating inputs cast to float32,
-    as autocast runs grid_sample: the sampling ops take one dtype for all their tensors, and a
-    bf16 feature map meeting a float32 query would otherwise be an error. float64 stays float64."""
+    as autocast runs grid_sample: the BEV ops take one dtype for all their tensors, a bf16 map
+    meeting float32 reference points would otherwise be an error, and bf16 reference points would
+    move a sample by up to a cell of a 256-wide map. float64 stays float64."""
     for device_type in ("cuda", "cpu"):
         torch.library.register_autocast(op_name, device_type, torch.float32)

@@ -8,7 +8,7 @@ from typing import Sequence
 
 import torch
 
-from ._common import camera_arguments, compute_dtype, eps_arg, float32_under_autocast
+from ._common import camera_arguments, compute_dtype, eps_arg, levels_dtype_under_autocast
 from ._contracts import check_multi_camera_gather
 from .multi_camera_sample import ImageSize, _image_size_tensor, feature_grad_like
 
@@ -86,4 +86,4 @@ def _multi_camera_gather_backward_fake(grad_sampled, mlvl_feats, reference_point
 # The autograd of multi_camera_gather and of its backward op (which refuses double backward) is
 # registered in C++ (csrc/autograd/multi_camera_gather.cpp): a Python registration costs more host
 # time per call than the CUDA kernels take.
-float32_under_autocast("livip3d::multi_camera_gather")
+levels_dtype_under_autocast("livip3d::multi_camera_gather")

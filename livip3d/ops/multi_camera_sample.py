@@ -10,7 +10,7 @@ from typing import Sequence, Union
 import torch
 from torch._subclasses.fake_tensor import FakeTensor
 
-from ._common import (batch_and_cams, camera_arguments, compute_dtype, eps_arg, float32_under_autocast,
+from ._common import (batch_and_cams, camera_arguments, compute_dtype, eps_arg, levels_dtype_under_autocast,
                       image_size_tensor, image_size_values, weight_mode_arg)
 from ._contracts import check_multi_camera_sample
 
@@ -41,7 +41,8 @@ def multi_camera_sample(
 
     Args:
         mlvl_feats: L feature levels, each (B, Ncam, C, H_l, W_l), one floating dtype and device
-            (half / bfloat16 are computed in float32); levels may differ in H_l, W_l. On CUDA a
+            (half / bfloat16 are computed in float32, and read as they are under torch.autocast);
+            levels may differ in H_l, W_l. On CUDA a
             dense level is read in place in any dimension order; channels-last (C innermost,
             e.g. ``x.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)``, or the view of a
             ``torch.channels_last`` (B * Ncam, C, H, W) map) makes each tap one coalesced read and
@@ -145,4 +146,4 @@ def feature_grad_like(level: torch.Tensor) -> torch.Tensor:
 # The autograd of multi_camera_sample and of its backward op (which refuses double backward) is
 # registered in C++ (csrc/autograd/multi_camera_sample.cpp): a Python registration would cost more
 # host time per call than the CUDA kernels take.
-float32_under_autocast("livip3d::multi_camera_sample")
+levels_dtype_under_autocast("livip3d::multi_camera_sample")
