@@ -25,16 +25,18 @@ import torch
 
 # Defaults per (device type, mode). Repeats are adaptive: at least `repeats` timed calls, more
 # until `min_time_s` of timed work is spent, never more than `max_repeats`. On the 2-core CPU
-# machine the slow torch references (~0.3-0.7 s a call) then get the minimum count, while the
-# sub-millisecond fused ops get enough calls for a stable median. "default" is the plain
-# `livip3d-bench` run (a minute or two on a 2-core CPU), "full" is `--full`, "quick" `--quick`.
+# machine the slow torch references (0.1-2 s a call) then get the minimum count, while the
+# millisecond fused ops get enough calls for a stable median. "default" is the plain
+# `livip3d-bench` run (under 2 min on a 2-core CPU), "full" is `--full`, "quick" `--quick`.
+# burst_s caps how long a fast variant runs per round (None: as long as one call of the slowest,
+# the most drift-proof and, on the CPU, 2-4x the run time: the references take seconds there).
 _DEFAULTS = {
-    ("cpu", "quick"): dict(warmup=1, repeats=3, min_time_s=0.1, max_repeats=50),
-    ("cpu", "default"): dict(warmup=1, repeats=5, min_time_s=0.3, max_repeats=200),
-    ("cpu", "full"): dict(warmup=2, repeats=11, min_time_s=1.5, max_repeats=1000),
-    ("cuda", "quick"): dict(warmup=5, repeats=20, min_time_s=0.1, max_repeats=500),
-    ("cuda", "default"): dict(warmup=10, repeats=100, min_time_s=0.5, max_repeats=5000),
-    ("cuda", "full"): dict(warmup=10, repeats=100, min_time_s=0.5, max_repeats=5000),
+    ("cpu", "quick"): dict(warmup=1, repeats=3, min_time_s=0.1, max_repeats=50, burst_s=0.03),
+    ("cpu", "default"): dict(warmup=1, repeats=5, min_time_s=0.3, max_repeats=200, burst_s=0.06),
+    ("cpu", "full"): dict(warmup=2, repeats=11, min_time_s=1.5, max_repeats=1000, burst_s=None),
+    ("cuda", "quick"): dict(warmup=5, repeats=20, min_time_s=0.1, max_repeats=500, burst_s=None),
+    ("cuda", "default"): dict(warmup=10, repeats=100, min_time_s=0.5, max_repeats=5000, burst_s=None),
+    ("cuda", "full"): dict(warmup=10, repeats=100, min_time_s=0.5, max_repeats=5000, burst_s=None),
 }
 
 #: Set by ``--full``: every input shape of every benchmark and the longer CPU timing runs. Without
@@ -199,9 +201,10 @@ def measure_interleaved(
     Why: on a shared machine the speed drifts over seconds (other processes, clocks). Timing the
     reference for 5 s and then the fused op for 5 s lets that drift into their ratio; alternating
     short blocks of each makes the drift hit every variant alike. Each round calls every variant
-    about as long as one call of the slowest (a fast variant runs several calls in a row, at most
-    max_repeats // repeats). Rounds: at least `repeats` (so the slowest gets `repeats` samples),
-    more until each variant got about `min_time_s` of timed calls.
+    about as long as one call of the slowest, or `burst_s` where the mode sets it and that is
+    shorter (a fast variant runs several calls in a row, at most max_repeats // repeats). Rounds:
+    at least `repeats` (so the slowest gets `repeats` samples), more until each variant got about
+    `min_time_s` of timed calls.
     """
     device = torch.device(device)
     s = _settings(device, quick, warmup=warmup, repeats=repeats, min_time_s=min_time_s, max_repeats=max_repeats)
@@ -213,9 +216,10 @@ def measure_interleaved(
         fns = {name: replays[name] or fn for name, fn in fns.items()}
     estimates = {name: _warm(fn, device, s["warmup"]) for name, fn in fns.items()}
     slowest = max(estimates.values())
+    burst = slowest if s.get("burst_s") is None else min(slowest, float(s["burst_s"]))
     burst_cap = max(1, int(s["max_repeats"]) // max(int(s["repeats"]), 1))
-    per_round = {name: int(min(max(round(slowest / est), 1), burst_cap)) for name, est in estimates.items()}
-    rounds = math.ceil(s["min_time_s"] / slowest)
+    per_round = {name: int(min(max(round(burst / est), 1), burst_cap)) for name, est in estimates.items()}
+    rounds = math.ceil(s["min_time_s"] / burst)
     rounds = min(rounds, max(1, int(s["max_repeats"]) // max(per_round.values())))
     rounds = max(rounds, int(s["repeats"]), 1)
     times: dict[str, list[float]] = {name: [] for name in fns}

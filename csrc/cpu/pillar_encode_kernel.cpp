@@ -1,6 +1,5 @@
 // pillar_encode on the CPU: the first-come assignment, then each voxel decorated point by point
 // and reduced through the PFN, then the pillars scattered into the canvas plane by plane.
-#include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
 #include <cstring>
@@ -36,7 +35,9 @@ at::Tensor pillar_encode_cpu(const at::Tensor& points_in, c10::SymIntArrayRef sa
   const int64_t channels = points.size(1), out_channels = weight.size(0);
   const int64_t width = decorated_width(channels, with_center_z, with_distance);
   const int64_t nx = problem.grid.dims[0], ny = problem.grid.dims[1], plane = nx * ny;
-  at::Tensor canvas = at::zeros({problem.num_samples(), out_channels, ny, nx}, points.options());
+  // From pooled zero pages, as pillar_scatter's canvas (runtime.h): no page fault per 4 KiB.
+  const std::vector<int64_t> canvas_sizes{problem.num_samples(), out_channels, ny, nx};
+  at::Tensor canvas = cpu::pooled_zeros(std::vector<at::IntArrayRef>{canvas_sizes}, points.options())[0];
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "pillar_encode_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const auto grid = problem.grid.as<acc_t>();

@@ -1,13 +1,14 @@
 // pillar_scatter on the CPU: a sequential pass picks each cell's row (the last one wins, as on
-// the GPU), then the canvas is written plane by plane.
+// the GPU), then the canvas is written plane by plane; the backward gathers plane by plane
+// (canvas_scatter.h).
 #include <ATen/Dispatch.h>
-#include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
 #include <ATen/ops/full.h>
-#include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
 #include "../pillar_scatter.h"
 #include "canvas_scatter.h"
+#include "runtime.h"
 
 namespace livip3d {
 namespace {
@@ -20,7 +21,10 @@ std::tuple<at::Tensor, at::Tensor> pillar_scatter_cpu(const at::Tensor& features
   const int64_t m = features.size(0), f = features.size(1);
   const int columns = static_cast<int>(coors.size(1));
   at::Tensor cell_rows = at::full({batch_size, ny, nx}, -1, coors.options());
-  at::Tensor canvas = at::zeros({batch_size, f, ny, nx}, features.options());
+  // The canvas (64 x 512 x 512 floats: 64 MiB) from pooled zero pages: at::zeros of fresh memory
+  // costs a page fault per 4 KiB and a fill pass, most of the op's time (runtime.h).
+  const std::vector<int64_t> canvas_sizes{batch_size, f, ny, nx};
+  at::Tensor canvas = cpu::pooled_zeros(std::vector<at::IntArrayRef>{canvas_sizes}, features.options())[0];
   int32_t* rows = cell_rows.mutable_data_ptr<int32_t>();
   const int32_t* c = coors.const_data_ptr<int32_t>();
   for (int64_t r = 0; r < m; ++r) {
@@ -48,20 +52,17 @@ at::Tensor pillar_scatter_backward_cpu(const at::Tensor& grad_in, const at::Tens
   const int64_t batch_size = grad.size(0), f = grad.size(1), ny = grad.size(2), nx = grad.size(3);
   const int64_t plane = ny * nx;
   const int columns = static_cast<int>(coors.size(1));
-  at::Tensor out = at::zeros({num_pillars, f}, grad.options());
   const int32_t* rows = cell_rows.const_data_ptr<int32_t>();
   const int32_t* c = coors.const_data_ptr<int32_t>();
+  std::vector<int64_t> winner_cell(num_pillars);  // the row's cell when the row owns it, else -1
+  for (int64_t r = 0; r < num_pillars; ++r) {
+    const int64_t cell = canvas_cell(c + r * columns, columns, batch_size, ny, nx);
+    winner_cell[r] = cell >= 0 && rows[cell] == r ? cell : -1;
+  }
+  at::Tensor out = at::empty({num_pillars, f}, grad.options());
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad.scalar_type(), "pillar_scatter_backward_cpu", [&] {
-    const scalar_t* g = grad.const_data_ptr<scalar_t>();
-    scalar_t* o = out.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, num_pillars, 1024, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        const int64_t cell = canvas_cell(c + r * columns, columns, batch_size, ny, nx);
-        if (cell < 0 || rows[cell] != r) continue;
-        const scalar_t* in = g + (cell / plane) * f * plane + cell % plane;
-        for (int64_t k = 0; k < f; ++k) o[r * f + k] = in[k * plane];
-      }
-    });
+    cpu::gather_rows(grad.const_data_ptr<scalar_t>(), winner_cell.data(), num_pillars, batch_size, f, plane,
+                     out.mutable_data_ptr<scalar_t>());
   });
   return out;
 }

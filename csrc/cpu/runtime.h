@@ -194,24 +194,26 @@ inline void stream_zero(char* d, size_t n) {
 #endif
 }
 
-// Contiguous zero tensors with the sizes of `like`, in the dtype of options: all in one mapping
+// Contiguous zero tensors of the given sizes (or those of `like`), in the dtype of options: all in one mapping
 // from MappingPool when they are large together (zeroed by all threads, or faulted in up front when
 // fresh), else at::zeros each. The mapping goes back to the pool when the last of them is freed.
-inline std::vector<at::Tensor> pooled_zeros(at::ArrayRef<at::Tensor> like, const at::TensorOptions& options) {
+inline std::vector<at::Tensor> pooled_zeros(const std::vector<at::IntArrayRef>& sizes, const at::TensorOptions& options) {
   constexpr size_t kPage = 4096;
   const size_t elem = c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
   std::vector<size_t> offsets;
   size_t total = 0;
-  for (const at::Tensor& t : like) {
+  for (const at::IntArrayRef shape : sizes) {
+    size_t numel = 1;
+    for (const int64_t s : shape) numel *= static_cast<size_t>(s);
     offsets.push_back(total);
-    total += round_up(static_cast<size_t>(t.numel()) * elem, kPage);
+    total += round_up(numel * elem, kPage);
   }
   const size_t length = round_up(total, kHugePage);
   bool fresh = true;
   const Mapping m = total >= kMinMappedBytes ? MappingPool::get().take(length, &fresh) : Mapping{nullptr, 0};
   std::vector<at::Tensor> out;
   if (m.base == nullptr) {
-    for (const at::Tensor& t : like) out.push_back(at::zeros(t.sizes(), options));
+    for (const at::IntArrayRef shape : sizes) out.push_back(at::zeros(shape, options));
     return out;
   }
   char* base = static_cast<char*>(m.base);
@@ -228,10 +230,16 @@ inline std::vector<at::Tensor> pooled_zeros(at::ArrayRef<at::Tensor> like, const
     MappingPool::get().give(*mapping);
     delete mapping;
   });
-  for (size_t i = 0; i < like.size(); ++i) {
-    out.push_back(at::from_blob(base + offsets[i], like[i].sizes(), [owner](void*) {}, options));
+  for (size_t i = 0; i < sizes.size(); ++i) {
+    out.push_back(at::from_blob(base + offsets[i], sizes[i], [owner](void*) {}, options));
   }
   return out;
+}
+
+inline std::vector<at::Tensor> pooled_zeros(at::ArrayRef<at::Tensor> like, const at::TensorOptions& options) {
+  std::vector<at::IntArrayRef> sizes;
+  for (const at::Tensor& t : like) sizes.push_back(t.sizes());
+  return pooled_zeros(sizes, options);
 }
 
 }  // namespace cpu
