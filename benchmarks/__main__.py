@@ -65,9 +65,8 @@ def say(label: str, text: str) -> None:
 
 MODES_HELP = """modes (CPU times for a 2-core machine; a GPU run takes a fraction of these):
   default   each op at its paper-target shape (10-sweep cloud, Nq=900, the BEV map), 12 groups with
-            short timing runs: 1-2 min on an idle machine (an estimate). Measured at a load average
-            of 11: first row after 80 s (40 s of it importing torch), 13 groups (PFN chain included)
-            in 12.7 min wall, 3.2 min of CPU time
+            short timing runs. Measured at a load average of 0.4: first row after 2.4 s, done in
+            32 s wall (a loaded machine takes several times longer)
   --full    every shape (5- and 10-sweep clouds, Nq=900 and 300), the PFN + scatter training chain
             and longer timing runs: 21 groups, ~10 min on an idle machine
   --quick   the default shapes with the fewest calls (a smoke run)

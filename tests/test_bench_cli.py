@@ -3,6 +3,7 @@ with a progress count, at most 120 columns, a legend line per column, the modes 
 Runs a stand-in benchmark of trivial functions, so it never times a real op."""
 import json
 import sys
+import time
 import types
 from pathlib import Path
 
@@ -79,3 +80,17 @@ def test_default_run_is_the_short_one():
     assert bench_main.parse_args(["--full"]).full
     with pytest.raises(SystemExit):
         bench_main.parse_args(["--full", "--quick"])
+
+
+def test_cpu_default_mode_caps_a_fast_variants_block_per_round():
+    # The default CPU mode runs a fast variant for about burst_s per round, not as long as one call
+    # of the slowest: with a 0.2 s "reference" and a 2 ms "fused" that is ~30 calls a round against
+    # the 40 (max_repeats // repeats) it would get otherwise.
+    settings = timing.defaults("cpu", quick=False)
+    assert settings["burst_s"] is not None and settings["burst_s"] < 0.2
+    stats = timing.measure_interleaved({"slow": lambda: time.sleep(0.2), "fast": lambda: time.sleep(0.002)},
+                                       device="cpu")
+    rounds = stats["slow"]["repeats"]
+    assert rounds == settings["repeats"]
+    assert stats["fast"]["repeats"] / rounds <= 1.5 * settings["burst_s"] / 0.002
+    assert stats["fast"]["repeats"] / rounds < settings["max_repeats"] // settings["repeats"]
