@@ -12,7 +12,8 @@ Variants per configuration, each checked against upstream's result before it is 
 * eval, points -> canvas: ``hard_voxelize`` (mmcv's Voxelization, bitwise) + upstream PFN +
   scatter vs the drop-in's ``forward_points`` (the fused ``pillar_encode``);
 * train step, voxels -> canvas: forward + backward of <canvas, g> to every parameter, train mode
-  (BatchNorm batch statistics), upstream vs the drop-ins.
+  (BatchNorm batch statistics), upstream vs the drop-ins; agrees: the canvas and each gradient
+  within 4x upstream's own float32 error against upstream's float64 step.
 
 Run: ``python -m benchmarks.bench_mmdet3d [--device cpu|cuda] [--quick]``. Skipped (one row
 saying why) when mmengine / mmdet3d are not installed.
@@ -120,6 +121,27 @@ def _agrees(got: torch.Tensor, expected: torch.Tensor) -> bool:
     return bool(torch.allclose(got.detach(), expected.detach(), rtol=1e-4, atol=1e-5 * scale))
 
 
+def _float64_step(pfn: nn.Module, scatter: nn.Module, state: dict, voxels, num_points, coors, grad) -> list:
+    """Upstream's train step from `state` in float64 on the CPU: the canvas and the parameters'
+    gradients, the truth the float32 results are judged by."""
+    pfn64 = copy.deepcopy(pfn).cpu().double()
+    pfn64.load_state_dict(state)
+    pfn64.zero_grad(set_to_none=True)
+    canvas = scatter(pfn64(voxels.cpu().double(), num_points.cpu(), coors.cpu()), coors.cpu(), batch_size=1)
+    (canvas * grad.cpu().double()).sum().backward()
+    return [canvas.detach()] + [p.grad for p in pfn64.parameters()]
+
+
+def _within_upstream_error(got: torch.Tensor, upstream: torch.Tensor, truth: torch.Tensor) -> bool:
+    """The drop-in's float32 error against the float64 truth at most 4x upstream's own (a gradient
+    summed over ~600 k rows differs from upstream's by upstream's rounding, not by a fixed rtol)."""
+    truth = truth.to(got.device)
+    scale = max(float(truth.abs().max()), 1e-30)
+    ours_error = float((got.detach().double() - truth).abs().max()) / scale
+    upstream_error = float((upstream.detach().double() - truth).abs().max()) / scale
+    return ours_error <= 4 * upstream_error + 1e-6
+
+
 def _rows(name: str, variant: str, fns: dict[str, Callable[[], Any]], agrees: bool, context: dict, device, quick):
     timing = measure_interleaved(fns, device=device, quick=quick)
     base = timing["mmdet3d"]["median_ms"]
@@ -202,7 +224,9 @@ def run(device: torch.device | str, quick: bool) -> list[dict[str, Any]]:
         state = copy.deepcopy(theirs.state_dict())
         expected_canvas, expected_grads = up_step()
         got_canvas, got_grads = ours_step()
-        agrees = _agrees(got_canvas, expected_canvas) and all(_agrees(a, b) for a, b in zip(got_grads, expected_grads))
+        truth = _float64_step(theirs, scatter_theirs, state, voxels, num_points, coors, grad)
+        agrees = all(_within_upstream_error(a, b, t) for a, b, t in
+                     zip([got_canvas, *got_grads], [expected_canvas, *expected_grads], truth))
         theirs.load_state_dict(state)
         ours.load_state_dict(state)
         rows += _rows(name, "train step", {"mmdet3d": up_step, "livip3d drop-in": ours_step}, agrees, context,

@@ -58,15 +58,20 @@ def _differs(a: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
     return a != e
 
 
-def assert_same(actual: torch.Tensor, expected: torch.Tensor, name: str = "tensor", context: str = "") -> None:
-    """Same dtype, shape and bits (so NaNs compare equal and -0.0 differs from 0.0). On a mismatch
-    the message names the first differing row (dim 0) and element and shows both rows."""
+def assert_same(actual: torch.Tensor, expected: torch.Tensor, name: str = "tensor", context: str = "",
+                nan_bits: bool = True) -> None:
+    """Same dtype, shape and bits (so NaNs of the same bits compare equal and -0.0 differs from
+    0.0). nan_bits=False lets a NaN equal any NaN: for results of two devices, whose arithmetic
+    makes NaNs of different bits (inf - inf is 0xffc00000 on x86, 0x7fffffff on an NVIDIA GPU). On
+    a mismatch the message names the first differing row (dim 0) and element and shows both rows."""
     where = f" [{context}]" if context else ""
     assert isinstance(actual, torch.Tensor), f"{name}{where}: not a tensor: {type(actual)}"
     assert actual.dtype == expected.dtype, f"{name}{where}: dtype {actual.dtype} != {expected.dtype}"
     assert actual.shape == expected.shape, f"{name}{where}: shape {tuple(actual.shape)} != {tuple(expected.shape)}"
     a, e = actual.detach().cpu().contiguous(), expected.detach().cpu().contiguous()
     bad = _differs(a, e)
+    if not nan_bits and a.dtype.is_floating_point:
+        bad &= ~(a.isnan() & e.isnan())
     if not bool(bad.any()):
         return
     if a.dim() == 0:

@@ -98,3 +98,23 @@ def test_multi_camera_ops_under_autocast_promote_mixed_levels(device, np_rng):
                                                              image_size)[0], rtol=0, atol=0)
     with pytest.raises(TypeError, match="all levels must share one dtype"):  # outside autocast: the contract
         ops.multi_camera_sample(mixed, ref, lidar2img, logits, SMALL_RANGE, image_size)
+
+
+def test_bev_references_follow_the_fused_autocast_rule():
+    """The references of the BEV ops under autocast: the inputs cast to float32 and computed
+    outside autocast, as the fused ops, so a model on the reference backend runs under autocast
+    (a bf16 map meeting float32 reference points would otherwise be a dtype error)."""
+    from livip3d import reference
+    tensors, heads = _bev_inputs("cpu", torch.Generator().manual_seed(2))
+    mixed = [tensors[0].to(torch.bfloat16)] + tensors[1:]
+    with torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+        centre, context = reference.bev_deformable_attention(*mixed, num_heads=heads)
+        sampled = reference.bev_sample(mixed[0], torch.rand(2, 4, heads, 3, 2) * 2 - 1, heads)
+        fused = ops.bev_deformable_attention(*mixed, num_heads=heads)
+    assert centre.dtype == context.dtype == sampled.dtype == torch.float32
+    expected = reference.bev_deformable_attention(mixed[0].float(), *tensors[1:], num_heads=heads)
+    torch.testing.assert_close(centre, expected[0], rtol=0, atol=0)
+    torch.testing.assert_close(context, expected[1], rtol=0, atol=0)
+    torch.testing.assert_close(fused[1], context, rtol=1e-5, atol=1e-5)
+    with pytest.raises(TypeError, match="one dtype"):  # outside autocast: the contract
+        reference.bev_deformable_attention(*mixed, num_heads=heads)

@@ -441,15 +441,21 @@ def _camera_case(rng, dtype, gather):
     if gather:
         return dict(tensors=[feats, ref, lidar2img], names=["mlvl_feats", "reference_points", "lidar2img"],
                     differentiable=[True, True, False],
-                    fused=lambda f, r, l: ops.multi_camera_gather(f, r, l, CAMERA_RANGE, image_size),
+                    fused=lambda f, r, l: ops.multi_camera_gather(f, r, l, CAMERA_RANGE, _beside(image_size, l)),
                     reference=lambda f, r, l: reference_gather(f, r, l, CAMERA_RANGE, image_size), kwargs={})
     mode = ("softmax", "sigmoid")[int(rng.integers(0, 2))]
     return dict(tensors=[feats, ref, lidar2img, logits],
                 names=["mlvl_feats", "reference_points", "lidar2img", "logits"],
                 differentiable=[True, True, False, True],
-                fused=lambda f, r, l, g: ops.multi_camera_sample(f, r, l, g, CAMERA_RANGE, image_size, mode),
+                fused=lambda f, r, l, g: ops.multi_camera_sample(f, r, l, g, CAMERA_RANGE, _beside(image_size, l), mode),
                 reference=lambda f, r, l, g: reference_multi_camera(f, r, l, g, CAMERA_RANGE, image_size, mode),
                 kwargs={})
+
+
+def _beside(image_size, tensor):
+    """image_size (a per-camera tensor or an (H, W) pair) on the device of tensor: the op takes every
+    tensor argument on one device, and _on moves only the case's listed tensors."""
+    return image_size.to(tensor.device) if isinstance(image_size, torch.Tensor) else image_size
 
 
 def _bev_sample_case(rng, dtype):

@@ -435,4 +435,5 @@ def test_options_cuda_matches_cpu(seed, dtype, options):
     bad[1::4, 0, 0] = float("inf")
     assert_same(ops.pillar_features(bad.cuda(), num_points.cuda(), coors.cuda(), PAPER_VOXEL_SIZE, PAPER_RANGE,
                                     **options).cpu(),
-                ops.pillar_features(bad, num_points, coors, PAPER_VOXEL_SIZE, PAPER_RANGE, **options), "non-finite")
+                ops.pillar_features(bad, num_points, coors, PAPER_VOXEL_SIZE, PAPER_RANGE, **options), "non-finite",
+                nan_bits=False)

@@ -141,6 +141,20 @@ class PFNLayer(nn.Module):
         return torch.cat([x, pooled.repeat(1, inputs.shape[1], 1)], dim=2)
 
 
+def _linear_relu_max(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``max over P of relu(x W^T + b)`` for x (M, P, C) -> (M, F), without autograd, as
+    ``relu(max over P of (x W^T) + b)``: adding b and the ReLU are monotonic, and so is rounding,
+    so the two are the same bits (NaN propagates through both). On the CPU the (M, P, F) product
+    is taken 1024 pillars at a time (5 MiB at P = 20, F = 64): one (M, P, F) tensor of fresh
+    memory and the passes over it cost 15x the product itself (2-core VM, 31.6 k pillars: 154 ms
+    against 10.5 ms); on a GPU one product (its launches, not its bytes, set the time)."""
+    out = x.new_empty(x.shape[0], weight.shape[0])
+    step = 1024 if x.device.type == "cpu" else max(x.shape[0], 1)
+    for start in range(0, x.shape[0], step):
+        torch.amax(torch.matmul(x[start:start + step], weight.t()), dim=1, out=out[start:start + step])
+    return F.relu(out + bias)
+
+
 # ------------------------------------------------------------------------- PillarFeatureNet
 class PillarFeatureNet(nn.Module):
     """mmdet3d's ``PillarFeatureNet``: same constructor, attributes, ``pfn_layers.N.linear.weight``
@@ -330,7 +344,7 @@ class PillarFeatureNet(nn.Module):
         folded = None if wants_grad else self._eval_fold()
         if folded is not None:
             weight, bias = folded
-            return torch.max(F.relu(F.linear(x, weight.to(x.dtype), bias.to(x.dtype))), dim=1)[0]
+            return _linear_relu_max(x, weight.to(x.dtype), bias.to(x.dtype))
         x = self.pfn_layers[0](x, num_points, weight=self._first_weight())
         for pfn in self.pfn_layers[1:]:
             x = pfn(x, num_points)

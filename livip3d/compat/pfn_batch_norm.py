@@ -98,9 +98,13 @@ class _LinearBatchNormReluMax(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             # dx = dy W = a W + x (W^T diag(b) W) + the sparse rows times W
             dx = (a @ w).to(x.dtype) + x @ (w.t() @ (b[:, None] * w)).to(x.dtype)
-            slots = torch.zeros(m, p, w.shape[0], dtype=torch.float64, device=x.device)
-            slots.scatter_(1, index.unsqueeze(1), sparse.unsqueeze(1))
-            grad_x = dx + (slots.reshape(m * p, -1) @ w).reshape(m, p, c).to(x.dtype)
+            # The sparse rows as a one-hot (M, P, F) product (deterministic, unlike an index_add),
+            # in float32 at least: not a reduction over N, each entry sums the few channels whose
+            # selected slot it is, and float64 would double the largest tensor of the step.
+            acc = torch.promote_types(x.dtype, torch.float32)
+            slots = torch.zeros(m, p, w.shape[0], dtype=acc, device=x.device)
+            slots.scatter_(1, index.unsqueeze(1), sparse.to(acc).unsqueeze(1))
+            grad_x = dx + (slots.reshape(m * p, -1) @ w.to(acc)).reshape(m, p, c).to(x.dtype)
         if ctx.needs_input_grad[1]:
             # dW = dy^T x = a sum(x) + b (W sum(x x^T)) + sum over pillars of sparse x_selected
             sum_x = mean_x * n

@@ -4,7 +4,8 @@ with offset-attention aggregation.
 Written for clarity, not speed: every step is a plain torch call (``torch.tanh``, ``clamp``,
 ``F.grid_sample``, ``F.linear``, ``torch.softmax``), so torch autograd differentiates it with respect
 to every tensor input, and the fused CUDA/CPU op is tested against it. Everything is computed in the
-dtype of the inputs (all tensor arguments must share one floating dtype and one device).
+dtype of the inputs (all tensor arguments must share one floating dtype and one device; under
+torch.autocast, in float32, as the fused ops).
 
 Conventions (shared by every function here):
 
@@ -23,6 +24,8 @@ Conventions (shared by every function here):
   most ``offset_scale`` BEV cells along each axis.
 """
 from __future__ import annotations
+
+import functools
 
 import torch
 import torch.nn.functional as F
@@ -127,6 +130,27 @@ def bev_deformable_grid(
     return centre_grid, grid, delta
 
 
+def _float32_under_autocast(fn):
+    """The fused ops' autocast rule (livip3d/ops/_common.py, float32_under_autocast) for a
+    reference: under torch.autocast for the inputs' device, bf16 / fp16 tensor arguments are cast
+    to float32 (float64 stays) and the reference runs with autocast off, so a model on the
+    reference backend computes these ops as the fused backend does."""
+    def cast(x):
+        if isinstance(x, torch.Tensor) and x.is_floating_point() and x.dtype != torch.float64:
+            return x.float()
+        return x
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        device = next((x.device for x in (*args, *kwargs.values()) if isinstance(x, torch.Tensor)), None)
+        if device is None or not torch.is_autocast_enabled(device.type):
+            return fn(*args, **kwargs)
+        with torch.autocast(device.type, enabled=False):
+            return fn(*map(cast, args), **{k: cast(v) for k, v in kwargs.items()})
+    return wrapper
+
+
+@_float32_under_autocast
 def bev_sample(value: torch.Tensor, grid: torch.Tensor, num_heads: int) -> torch.Tensor:
     """Unfused per-head bilinear border sampling of the BEV map.
 
@@ -205,6 +229,7 @@ def bev_attention_weights(
     return torch.softmax(logits / temperature, dim=-1)
 
 
+@_float32_under_autocast
 def bev_deformable_attention(
     value: torch.Tensor,
     reference_xy: torch.Tensor,
