@@ -43,15 +43,6 @@ namespace livip3d {
 namespace bev_cpu {
 namespace {
 
-// A zero tensor with the sizes and strides of the dense map value, for its gradient (runtime.h).
-// It starts 512 bytes (mod 4 KiB) after value's address: the backward stores to the gradient and
-// loads value at the same offsets, which would otherwise alias in the low 12 address bits
-// (neighbours are 0 or +-1 KiB apart mod 4 KiB, channels 128 bytes).
-at::Tensor zeros_like_map(const at::Tensor& value, const at::TensorOptions& options) {
-  const uintptr_t shift = (reinterpret_cast<uintptr_t>(value.const_data_ptr()) + 512) & 4095;
-  return cpu::os_zeros(value.sizes(), value.strides(), options, shift);
-}
-
 // Which build runs: AVX2 + FMA where the CPU has both (checked once); LIVIP3D_CPU_ISA=portable in the
 // environment forces the portable build (to test it on such a CPU).
 bool use_avx2() {
@@ -134,7 +125,7 @@ bev_deformable_attention_backward_cpu(const at::Tensor& grad_centre_in, const at
     const int64_t hid = s.hidden, width1 = 2 * s.head_dim + 2;
     const int64_t tasks = s.batch * s.num_heads;
     const int64_t mlp_size = hid * width1 + hid + hid + 1;  // gw1, gb1, gw2, gb2
-    at::Tensor gv = zeros_like_map(value, acc_opts);  // the strides of value (dense: preserved)
+    at::Tensor gv = cpu::zeros_like_map(value, acc_opts);  // the strides of value (dense: preserved)
     TORCH_INTERNAL_ASSERT(gv.strides() == value.strides());
     at::Tensor gref_heads = at::zeros({s.batch, s.num_query, s.num_heads, 2}, acc_opts);
     at::Tensor goff = at::empty(offsets.sizes(), acc_opts);

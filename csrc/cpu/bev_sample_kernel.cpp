@@ -5,11 +5,11 @@
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
-#include <ATen/ops/zeros_like.h>
 #include <torch/library.h>
 
 #include "../bev_sample.h"
 #include "../common/bev_math.h"
+#include "runtime.h"
 
 namespace livip3d {
 namespace {
@@ -56,7 +56,7 @@ std::tuple<at::Tensor, at::Tensor> bev_sample_backward_cpu(const at::Tensor& gra
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, dtype, "bev_sample_backward_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const auto acc_opts = value.options().dtype(c10::CppTypeToScalarType<acc_t>::value);
-    at::Tensor gv = at::zeros_like(value, acc_opts);  // the strides of value (dense: preserved)
+    at::Tensor gv = cpu::zeros_like_map(value, acc_opts);  // fresh zero pages, the strides of value
     TORCH_INTERNAL_ASSERT(gv.strides() == value.strides());
     at::Tensor gg = at::empty(grid.sizes(), acc_opts);
     const scalar_t* pv = value.const_data_ptr<scalar_t>();

@@ -132,6 +132,15 @@ inline at::Tensor os_zeros(at::IntArrayRef sizes, at::IntArrayRef strides, const
   return at::empty_strided(sizes, strides, options).zero_();
 }
 
+// A zero tensor with the sizes and strides of the dense BEV map value, for its gradient (the BEV
+// backwards). It starts 512 bytes (mod 4 KiB) after value's address: the backward stores to the
+// gradient and loads value at the same offsets, which would otherwise alias in the low 12 address
+// bits (neighbours are 0 or +-1 KiB apart mod 4 KiB, channels 128 bytes).
+inline at::Tensor zeros_like_map(const at::Tensor& value, const at::TensorOptions& options) {
+  const uintptr_t shift = (reinterpret_cast<uintptr_t>(value.const_data_ptr()) + 512) & 4095;
+  return os_zeros(value.sizes(), value.strides(), options, shift);
+}
+
 // Mappings kept for reuse. Fresh pages cost a page fault each and the OS zeroes them about as fast
 // as a memset; faulted in one by one from inside a scatter's random updates they cost much more.
 // So a large gradient's memory is kept when it is freed, and the next backward of the same size
