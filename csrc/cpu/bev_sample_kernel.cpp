@@ -76,14 +76,22 @@ std::tuple<at::Tensor, at::Tensor> bev_sample_backward_cpu(const at::Tensor& gra
                 bev::bilinear_border(static_cast<acc_t>(pg[sample * 2]), static_cast<acc_t>(pg[sample * 2 + 1]),
                                      height, width, m.row, m.col);
             const scalar_t* g = pgrad + sample * head_dim;
+            // The value scatter corner by corner: on a channels-last map a corner's D channels are
+            // contiguous, a loop the compiler vectorizes. Each element gets the same adds in the
+            // same order as channel by channel (the corners of one sample are distinct cells).
+            for (int c = 0; c < 4; ++c) {
+              if (!bil.valid[c]) continue;
+              acc_t* gp = gvh + bil.offset[c];
+              const acc_t w = bil.weight[c];
+              if (m.channel == 1) {
+                for (int64_t d = 0; d < head_dim; ++d) gp[d] += w * static_cast<acc_t>(g[d]);
+              } else {
+                for (int64_t d = 0; d < head_dim; ++d) gp[d * m.channel] += w * static_cast<acc_t>(g[d]);
+              }
+            }
             acc_t gix = acc_t(0), giy = acc_t(0);
             for (int64_t d = 0; d < head_dim; ++d) {
-              const acc_t gd = static_cast<acc_t>(g[d]);
-              acc_t* gp = gvh + d * m.channel;
-              for (int c = 0; c < 4; ++c) {
-                if (bil.valid[c]) gp[bil.offset[c]] += bil.weight[c] * gd;
-              }
-              bev::sample_channel_pixel_grad(bil, vh + d * m.channel, gd, &gix, &giy);
+              bev::sample_channel_pixel_grad(bil, vh + d * m.channel, static_cast<acc_t>(g[d]), &gix, &giy);
             }
             pgg[sample * 2] = gix * bil.ax.grad_mult;
             pgg[sample * 2 + 1] = giy * bil.ay.grad_mult;

@@ -113,34 +113,6 @@ inline void unmap(const Mapping& m) {
 
 inline size_t round_up(size_t n, size_t multiple) { return (n + multiple - 1) / multiple * multiple; }
 
-// A dense zero tensor of the given sizes and strides (which must describe a non-overlapping, dense
-// layout), from fresh pages. shift: the start's offset modulo 4 KiB from a huge-page boundary (to
-// keep the buffer from aliasing another one in the low address bits; 0 for none).
-inline at::Tensor os_zeros(at::IntArrayRef sizes, at::IntArrayRef strides, const at::TensorOptions& options,
-                           uintptr_t shift = 0) {
-  int64_t numel = 1;
-  for (const int64_t s : sizes) numel *= s;
-  const size_t bytes = static_cast<size_t>(numel) * c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
-  if (bytes >= kMinMappedBytes) {
-    const size_t offset = shift & 4095;
-    const Mapping m = map_zero_pages(round_up(bytes + offset, kHugePage));
-    if (m.base != nullptr) {
-      return at::from_blob(
-          static_cast<char*>(m.base) + offset, sizes, strides, [m](void*) { unmap(m); }, options);
-    }
-  }
-  return at::empty_strided(sizes, strides, options).zero_();
-}
-
-// A zero tensor with the sizes and strides of the dense BEV map value, for its gradient (the BEV
-// backwards). It starts 512 bytes (mod 4 KiB) after value's address: the backward stores to the
-// gradient and loads value at the same offsets, which would otherwise alias in the low 12 address
-// bits (neighbours are 0 or +-1 KiB apart mod 4 KiB, channels 128 bytes).
-inline at::Tensor zeros_like_map(const at::Tensor& value, const at::TensorOptions& options) {
-  const uintptr_t shift = (reinterpret_cast<uintptr_t>(value.const_data_ptr()) + 512) & 4095;
-  return os_zeros(value.sizes(), value.strides(), options, shift);
-}
-
 // Mappings kept for reuse. Fresh pages cost a page fault each and the OS zeroes them about as fast
 // as a memset; faulted in one by one from inside a scatter's random updates they cost much more.
 // So a large gradient's memory is kept when it is freed, and the next backward of the same size
@@ -203,9 +175,39 @@ inline void stream_zero(char* d, size_t n) {
 #endif
 }
 
-// Contiguous zero tensors of the given sizes (or those of `like`), in the dtype of options: all in one mapping
-// from MappingPool when they are large together (zeroed by all threads, or faulted in up front when
-// fresh), else at::zeros each. The mapping goes back to the pool when the last of them is freed.
+// A zeroed block of at least `bytes` bytes (rounded up to huge pages) from MappingPool, starting on
+// a huge-page boundary, zeroed by all threads (or faulted in up front when fresh); the mapping goes
+// back to the pool when the last copy of owner is gone. base is nullptr below kMinMappedBytes or
+// where no mapping is available.
+struct ZeroBlock {
+  char* base = nullptr;
+  std::shared_ptr<Mapping> owner;
+};
+
+inline ZeroBlock pooled_zero_block(size_t bytes) {
+  constexpr size_t kPage = 4096;
+  const size_t length = round_up(bytes, kHugePage);
+  bool fresh = true;
+  const Mapping m = bytes >= kMinMappedBytes ? MappingPool::get().take(length, &fresh) : Mapping{nullptr, 0};
+  if (m.base == nullptr) return {};
+  char* base = static_cast<char*>(m.base);
+  parallel_tasks(static_cast<int64_t>(length / kHugePage), [&](int64_t chunk) {
+    char* d = base + chunk * kHugePage;
+    if (fresh) {
+      // Fault the (zero) pages in now, all threads at once, rather than one by one in the scatter.
+      for (size_t i = 0; i < kHugePage; i += kPage) d[i] = 0;
+    } else {
+      stream_zero(d, kHugePage);
+    }
+  });
+  return {base, std::shared_ptr<Mapping>(new Mapping(m), [](Mapping* mapping) {
+            MappingPool::get().give(*mapping);
+            delete mapping;
+          })};
+}
+
+// Contiguous zero tensors of the given sizes (or those of `like`), in the dtype of options: all in
+// one pooled_zero_block when they are large together, else at::zeros each.
 inline std::vector<at::Tensor> pooled_zeros(const std::vector<at::IntArrayRef>& sizes, const at::TensorOptions& options) {
   constexpr size_t kPage = 4096;
   const size_t elem = c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
@@ -217,30 +219,15 @@ inline std::vector<at::Tensor> pooled_zeros(const std::vector<at::IntArrayRef>& 
     offsets.push_back(total);
     total += round_up(numel * elem, kPage);
   }
-  const size_t length = round_up(total, kHugePage);
-  bool fresh = true;
-  const Mapping m = total >= kMinMappedBytes ? MappingPool::get().take(length, &fresh) : Mapping{nullptr, 0};
+  const ZeroBlock block = pooled_zero_block(total);
   std::vector<at::Tensor> out;
-  if (m.base == nullptr) {
-    for (const at::IntArrayRef shape : sizes) out.push_back(at::zeros(shape, options));
-    return out;
-  }
-  char* base = static_cast<char*>(m.base);
-  parallel_tasks(static_cast<int64_t>(length / kHugePage), [&](int64_t chunk) {
-    char* d = base + chunk * kHugePage;
-    if (fresh) {
-      // Fault the (zero) pages in now, all threads at once, rather than one by one in the scatter.
-      for (size_t i = 0; i < kHugePage; i += kPage) d[i] = 0;
-    } else {
-      stream_zero(d, kHugePage);
-    }
-  });
-  const std::shared_ptr<Mapping> owner(new Mapping(m), [](Mapping* mapping) {
-    MappingPool::get().give(*mapping);
-    delete mapping;
-  });
   for (size_t i = 0; i < sizes.size(); ++i) {
-    out.push_back(at::from_blob(base + offsets[i], sizes[i], [owner](void*) {}, options));
+    if (block.base == nullptr) {
+      out.push_back(at::zeros(sizes[i], options));
+    } else {
+      const std::shared_ptr<Mapping> owner = block.owner;
+      out.push_back(at::from_blob(block.base + offsets[i], sizes[i], [owner](void*) {}, options));
+    }
   }
   return out;
 }
@@ -249,6 +236,20 @@ inline std::vector<at::Tensor> pooled_zeros(at::ArrayRef<at::Tensor> like, const
   std::vector<at::IntArrayRef> sizes;
   for (const at::Tensor& t : like) sizes.push_back(t.sizes());
   return pooled_zeros(sizes, options);
+}
+
+// A zero tensor with the sizes and strides of the dense BEV map value, for its gradient (the BEV
+// backwards), from pooled_zero_block: a backward per training step then zeroes kept memory instead of
+// faulting in fresh pages. It starts 512 bytes (mod 4 KiB) after value's address: the backward
+// stores to the gradient and loads value at the same offsets, which would otherwise alias in the
+// low 12 address bits (neighbours are 0 or +-1 KiB apart mod 4 KiB, channels 128 bytes).
+inline at::Tensor zeros_like_map(const at::Tensor& value, const at::TensorOptions& options) {
+  const size_t shift = (reinterpret_cast<uintptr_t>(value.const_data_ptr()) + 512) & 4095;
+  const size_t bytes = static_cast<size_t>(value.numel()) * c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
+  const ZeroBlock block = pooled_zero_block(shift + bytes);
+  if (block.base == nullptr) return at::empty_strided(value.sizes(), value.strides(), options).zero_();
+  const std::shared_ptr<Mapping> owner = block.owner;
+  return at::from_blob(block.base + shift, value.sizes(), value.strides(), [owner](void*) {}, options);
 }
 
 }  // namespace cpu
