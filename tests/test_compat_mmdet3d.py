@@ -21,6 +21,7 @@ import pytest
 import torch
 import torch.nn as nn
 
+from helpers import devices
 from livip3d import ops
 from livip3d.data.synthetic import random_points
 
@@ -202,19 +203,21 @@ def test_state_dict_keys_and_attributes_are_mmdet3ds():
         assert ours.fused == FUSED_EXPECTED[name], name
 
 
+@pytest.mark.parametrize("device", devices)
 @pytest.mark.parametrize("name", list(CONFIGS))
 @pytest.mark.parametrize("training", [True, False], ids=["train", "eval"])
-def test_float64_matches_upstream(name, training):
+def test_float64_matches_upstream(name, training, device):
     """Forward, every gradient (the voxels and each parameter) and the BatchNorm running
-    statistics equal mmdet3d's to 1e-10 in float64."""
+    statistics equal mmdet3d's to 1e-10 in float64 (both on `device`)."""
     cfg, max_points = CONFIGS[name]
-    theirs, ours = _pair(cfg, seed=len(name))
+    theirs, ours = (m.to(device) for m in _pair(cfg, seed=len(name)))
     theirs.train(training)
     ours.train(training)
-    voxels, coors, num_points = _voxels(cfg, max_points, seed=3)
+    voxels, coors, num_points = (t.to(device) for t in _voxels(cfg, max_points, seed=3))
     assert bool((num_points == max_points).any()) and bool((num_points < max_points).any())
     out_theirs, _ = _run(theirs, voxels, num_points, coors)
-    grad_out = torch.randn(out_theirs.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    grad_out = torch.randn(out_theirs.shape, dtype=torch.float64,
+                           generator=torch.Generator().manual_seed(5)).to(device)
     theirs.load_state_dict(ours.state_dict())  # the first run moved the running statistics
     expected, expected_grads = _run(theirs, voxels, num_points, coors, grad_out)
     got, got_grads = _run(ours, voxels, num_points, coors, grad_out)
@@ -235,26 +238,30 @@ def test_does_not_modify_its_input():
     assert torch.equal(voxels, before)
 
 
+@pytest.mark.parametrize("device", devices)
 @pytest.mark.parametrize("name", ["pointpillars_kitti", "centerpoint_pillar_nus", "distance", "legacy_distance"])
 @pytest.mark.parametrize("training", [True, False], ids=["train", "eval"])
-def test_float32_within_4x_upstreams_error(name, training):
-    """float32 against the float64 truth (upstream in float64 on the same voxels): our error is
-    at most 4x upstream's own float32 error, forward and gradients."""
+def test_float32_within_4x_upstreams_error(name, training, device):
+    """float32 on `device` against the float64 truth (upstream in float64 on the CPU, same voxels):
+    our error is at most 4x upstream's own float32 error on that device, forward and gradients
+    and the BatchNorm running statistics."""
     cfg, max_points = CONFIGS[name]
     truth, _ = _pair(cfg, seed=11)
-    theirs32, ours32 = _pair(cfg, seed=11, dtype=torch.float32)
+    theirs32, ours32 = (m.to(device) for m in _pair(cfg, seed=11, dtype=torch.float32))
     voxels, coors, num_points = _voxels(cfg, max_points, seed=4, dtype=torch.float32)
     grad_out = None
     results = {}
-    for label, module, dtype in (("truth", truth, torch.float64), ("theirs", theirs32, torch.float32),
-                                 ("ours", ours32, torch.float32)):
+    for label, module, dtype, on in (("truth", truth, torch.float64, "cpu"), ("theirs", theirs32, torch.float32, device),
+                                     ("ours", ours32, torch.float32, device)):
         module.train(training)
-        out, _ = _run(module, voxels.to(dtype), num_points, coors)
+        args = (voxels.to(on, dtype), num_points.to(on), coors.to(on))
+        out, _ = _run(module, *args)
         if grad_out is None:
             grad_out = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
-        state = copy.deepcopy(module.state_dict())
+        state = {k: v.cpu() for k, v in copy.deepcopy(module.state_dict()).items()}
         module.load_state_dict(_pair(cfg, seed=11, dtype=dtype)[0].state_dict())
-        results[label] = _run(module, voxels.to(dtype), num_points, coors, grad_out.to(dtype)), state
+        out, grads = _run(module, *args, grad_out.to(on, dtype))
+        results[label] = (out.cpu(), [g.cpu() for g in grads]), state
     (truth_out, truth_grads), truth_state = results["truth"]
     for what, pick in (("forward", lambda r: [r[0][0]]), ("grads", lambda r: list(r[0][1])),
                        ("running stats", lambda r: [v for k, v in r[1].items() if "running" in k])):

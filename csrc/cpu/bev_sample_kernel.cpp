@@ -56,7 +56,7 @@ std::tuple<at::Tensor, at::Tensor> bev_sample_backward_cpu(const at::Tensor& gra
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, dtype, "bev_sample_backward_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const auto acc_opts = value.options().dtype(c10::CppTypeToScalarType<acc_t>::value);
-    at::Tensor gv = cpu::zeros_like_map(value, acc_opts);  // fresh zero pages, the strides of value
+    at::Tensor gv = cpu::zeros_like_map(value, acc_opts);  // pooled zero pages, the strides of value
     TORCH_INTERNAL_ASSERT(gv.strides() == value.strides());
     at::Tensor gg = at::empty(grid.sizes(), acc_opts);
     const scalar_t* pv = value.const_data_ptr<scalar_t>();
