@@ -447,3 +447,18 @@ def test_eval_without_grad_folds_the_norm_and_agrees(name):
     unfolded = ours(voxels.clone().requires_grad_(True), num_points, coors)
     _close(folded, want, 1e-10, f"{name} folded")
     _close(unfolded.detach(), want, 1e-10, f"{name} unfolded")
+
+
+def test_eval_under_autocast_runs_in_low_precision():
+    """The folded eval path under torch.autocast: bf16 features (as F.linear gives there), close
+    to the float32 result."""
+    cfg, max_points = CONFIGS["centerpoint_pillar_nus"]
+    _, ours = _pair(cfg, dtype=torch.float32)
+    ours.eval()
+    voxels, coors, num_points = _voxels(cfg, max_points, seed=6, dtype=torch.float32)
+    with torch.no_grad():
+        expected = ours(voxels, num_points, coors)
+        with torch.autocast("cpu", torch.bfloat16):
+            got = ours(voxels, num_points, coors)
+    assert got.dtype == torch.bfloat16
+    torch.testing.assert_close(got.float(), expected, rtol=2 ** -7, atol=2 ** -7 * float(expected.abs().max()))

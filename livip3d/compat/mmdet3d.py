@@ -147,12 +147,15 @@ def _linear_relu_max(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) 
     so the two are the same bits (NaN propagates through both). On the CPU the (M, P, F) product
     is taken 1024 pillars at a time (5 MiB at P = 20, F = 64): one (M, P, F) tensor of fresh
     memory and the passes over it cost 15x the product itself (2-core VM, 31.6 k pillars: 154 ms
-    against 10.5 ms); on a GPU one product (its launches, not its bytes, set the time)."""
-    out = x.new_empty(x.shape[0], weight.shape[0])
+    against 10.5 ms); on a GPU one product (its launches, not its bytes, set the time). The
+    result has the product's dtype (bf16 under autocast, as F.linear's)."""
     step = 1024 if x.device.type == "cpu" else max(x.shape[0], 1)
-    for start in range(0, x.shape[0], step):
-        torch.amax(torch.matmul(x[start:start + step], weight.t()), dim=1, out=out[start:start + step])
-    return F.relu(out + bias)
+    if x.shape[0] <= step:
+        y = torch.matmul(x, weight.t()).amax(dim=1)
+    else:
+        y = torch.cat([torch.matmul(x[start:start + step], weight.t()).amax(dim=1)
+                       for start in range(0, x.shape[0], step)])
+    return F.relu(y + bias.to(y.dtype))
 
 
 # ------------------------------------------------------------------------- PillarFeatureNet
