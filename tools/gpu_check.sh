@@ -16,7 +16,10 @@
 # With the benchmarks, tools/profile_ops.py writes the per-kernel GPU times to profile.txt.
 #
 # Peers for the benchmarks (spconv) are used when .peers/activate.sh exists (the peer wheels come
-# from it: see docs/contributing.md §4). Exit status: non-zero when the build or a test step failed.
+# from it: see docs/contributing.md §4). PEER_WHEELS=DIR installs the wheels in DIR (mmengine,
+# mmdet3d --no-deps and their pure-Python requirements) into a temporary folder on PYTHONPATH first, for the
+# tests held against upstream OpenMMLab code on a machine without a package index.
+# Exit status: non-zero when the build or a test step failed.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-$PWD/gpu-out}
@@ -35,6 +38,12 @@ while [ $# -gt 0 ]; do
 done
 export FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-$(nproc)}
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
+if [ -n "${PEER_WHEELS:-}" ]; then
+  site=$(mktemp -d)  # not under $OUT, which PACK archives
+  python -m pip install --no-index --no-deps --target "$site" "$PEER_WHEELS"/*.whl > "$out/peer-wheels.log" 2>&1 \
+    || echo "PEER_WHEELS: install failed (see peer-wheels.log)"
+  export PYTHONPATH=$PYTHONPATH:$site
+fi
 status=0
 # With PACK=FILE.tgz, $OUT is packed into FILE at every step, so that a run stopped at its time limit
 # still returns what the finished steps wrote (the device tool returns at most 8 files).
