@@ -17,7 +17,9 @@ namespace {
 // How many samples ahead the backward prefetches (a few: each asks for ~16 lines).
 constexpr int64_t kAhead = 4;
 
-// Prefetches the lines of n contiguous channels starting at p (write intent for a gradient).
+// Prefetches the lines of n contiguous channels starting at p (write intent for a gradient). The
+// BEV attention kernels' prefetch helpers (bev_deformable_attention/prefetch.h) live in the
+// namespace of each instruction-set build, which this translation unit is not part of.
 template <typename T>
 inline void prefetch_channels(const T* p, int64_t n, bool write) {
   const uintptr_t last = reinterpret_cast<uintptr_t>(p + n - 1);

@@ -55,6 +55,21 @@ void gather_columns(const scalar_t* features, const CanvasRows& rows, int64_t ch
   });
 }
 
+// The inverse of gather_columns: out[rows.row[j] * channels + k] = columns[k * kept + j].
+template <typename scalar_t>
+void scatter_columns(const scalar_t* columns, const CanvasRows& rows, int64_t channels, scalar_t* out) {
+  const int64_t kept = rows.size();
+  at::parallel_for(0, (kept + kTransposeTile - 1) / kTransposeTile, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t tile = begin; tile < end; ++tile) {
+      const int64_t j0 = tile * kTransposeTile, j1 = std::min(kept, j0 + kTransposeTile);
+      for (int64_t k = 0; k < channels; ++k) {
+        const scalar_t* src = columns + k * kept;
+        for (int64_t j = j0; j < j1; ++j) out[rows.row[j] * channels + k] = src[j];
+      }
+    }
+  });
+}
+
 // canvas[b, f, yx] = features[r, f] for every row r with cell[r] = b * plane + yx >= 0. The canvas
 // must be zeroed beforehand; rows with cell -1 are skipped. At most one row may own a cell.
 template <typename scalar_t>
@@ -90,15 +105,7 @@ void gather_rows(const scalar_t* canvas, const int64_t* cell, int64_t rows, int6
     }
   });
   std::fill(out, out + rows * channels, scalar_t(0));
-  at::parallel_for(0, (n + kTransposeTile - 1) / kTransposeTile, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t tile = begin; tile < end; ++tile) {
-      const int64_t j0 = tile * kTransposeTile, j1 = std::min(n, j0 + kTransposeTile);
-      for (int64_t k = 0; k < channels; ++k) {
-        const scalar_t* src = columns.data() + k * n;
-        for (int64_t j = j0; j < j1; ++j) out[kept.row[j] * channels + k] = src[j];
-      }
-    }
-  });
+  scatter_columns(columns.data(), kept, channels, out);
 }
 
 }  // namespace cpu

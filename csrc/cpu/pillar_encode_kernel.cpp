@@ -6,6 +6,7 @@
 
 #include "../pillar_encode.h"
 #include "canvas_scatter.h"
+#include "runtime.h"
 #include "voxel_assign.h"
 
 namespace livip3d {
@@ -36,8 +37,7 @@ at::Tensor pillar_encode_cpu(const at::Tensor& points_in, c10::SymIntArrayRef sa
   const int64_t width = decorated_width(channels, with_center_z, with_distance);
   const int64_t nx = problem.grid.dims[0], ny = problem.grid.dims[1], plane = nx * ny;
   // From pooled zero pages, as pillar_scatter's canvas (runtime.h): no page fault per 4 KiB.
-  const std::vector<int64_t> canvas_sizes{problem.num_samples(), out_channels, ny, nx};
-  at::Tensor canvas = cpu::pooled_zeros(std::vector<at::IntArrayRef>{canvas_sizes}, points.options())[0];
+  at::Tensor canvas = cpu::pooled_zero_tensor({problem.num_samples(), out_channels, ny, nx}, points.options());
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "pillar_encode_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const auto grid = problem.grid.as<acc_t>();

@@ -23,8 +23,7 @@ std::tuple<at::Tensor, at::Tensor> pillar_scatter_cpu(const at::Tensor& features
   at::Tensor cell_rows = at::full({batch_size, ny, nx}, -1, coors.options());
   // The canvas (64 x 512 x 512 floats: 64 MiB) from pooled zero pages: at::zeros of fresh memory
   // costs a page fault per 4 KiB and a fill pass, most of the op's time (runtime.h).
-  const std::vector<int64_t> canvas_sizes{batch_size, f, ny, nx};
-  at::Tensor canvas = cpu::pooled_zeros(std::vector<at::IntArrayRef>{canvas_sizes}, features.options())[0];
+  at::Tensor canvas = cpu::pooled_zero_tensor({batch_size, f, ny, nx}, features.options());
   int32_t* rows = cell_rows.mutable_data_ptr<int32_t>();
   const int32_t* c = coors.const_data_ptr<int32_t>();
   for (int64_t r = 0; r < m; ++r) {

@@ -238,6 +238,11 @@ inline std::vector<at::Tensor> pooled_zeros(at::ArrayRef<at::Tensor> like, const
   return pooled_zeros(sizes, options);
 }
 
+// One contiguous zero tensor of the given sizes, as pooled_zeros.
+inline at::Tensor pooled_zero_tensor(at::IntArrayRef sizes, const at::TensorOptions& options) {
+  return pooled_zeros(std::vector<at::IntArrayRef>{sizes}, options)[0];
+}
+
 // A zero tensor with the sizes and strides of the dense BEV map value, for its gradient (the BEV
 // backwards), from pooled_zero_block: a backward per training step then zeroes kept memory instead of
 // faulting in fresh pages. It starts 512 bytes (mod 4 KiB) after value's address: the backward

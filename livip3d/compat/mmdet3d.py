@@ -149,12 +149,12 @@ def _linear_relu_max(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) 
     memory and the passes over it cost 15x the product itself (2-core VM, 31.6 k pillars: 154 ms
     against 10.5 ms); on a GPU one product (its launches, not its bytes, set the time). The
     result has the product's dtype (bf16 under autocast, as F.linear's)."""
-    step = 1024 if x.device.type == "cpu" else max(x.shape[0], 1)
-    if x.shape[0] <= step:
+    chunk = 1024
+    if x.device.type != "cpu" or x.shape[0] <= chunk:
         y = torch.matmul(x, weight.t()).amax(dim=1)
     else:
-        y = torch.cat([torch.matmul(x[start:start + step], weight.t()).amax(dim=1)
-                       for start in range(0, x.shape[0], step)])
+        y = torch.cat([torch.matmul(x[start:start + chunk], weight.t()).amax(dim=1)
+                       for start in range(0, x.shape[0], chunk)])
     return F.relu(y + bias.to(y.dtype))
 
 
