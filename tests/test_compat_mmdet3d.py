@@ -449,6 +449,46 @@ def test_eval_without_grad_folds_the_norm_and_agrees(name):
     _close(unfolded.detach(), want, 1e-10, f"{name} unfolded")
 
 
+def test_eval_fold_is_cached_and_never_stale():
+    """The folded (weight, bias) is computed once and served again while nothing changed; an
+    optimizer step, an in-place write to a running statistic, ``load_state_dict`` and a new
+    ``.data`` each give a fresh fold, so the output always equals upstream's with the same state."""
+    cfg, max_points = CONFIGS["centerpoint_pillar_nus"]
+    theirs, ours = _pair(cfg, seed=5)
+    theirs.eval(), ours.eval()
+    voxels, coors, num_points = _voxels(cfg, max_points, seed=6)
+    first = ours._eval_fold(voxels.dtype)
+    assert ours._eval_fold(voxels.dtype) is first  # served from the cache
+
+    clouds = [c.double() for c in _clouds(cfg, seed=6)]  # the clouds `voxels` came from
+    ny, nx = _grid(cfg)
+    scatter = UpstreamScatter(cfg["feat_channels"][-1], [ny, nx])
+
+    def check(label):
+        theirs.load_state_dict(ours.state_dict())
+        with torch.no_grad():
+            expected = theirs(voxels.clone(), num_points, coors)
+            _close(ours(voxels, num_points, coors), expected, 1e-10, label)
+            canvas = scatter(expected, coors, batch_size=2)
+            _close(ours.forward_points(clouds, max_points, 20000), canvas, 1e-10, f"{label}, forward_points")
+            _close(ours.forward_points(clouds[0], max_points, 20000), canvas[:1], 1e-10, f"{label}, one cloud")
+
+    check("fresh")
+    optimizer = torch.optim.SGD(ours.parameters(), lr=0.1)
+    ours.pfn_layers[0].linear.weight.grad = torch.ones_like(ours.pfn_layers[0].linear.weight)
+    optimizer.step()
+    assert ours._eval_fold(voxels.dtype) is not first
+    check("after an optimizer step")
+    ours.pfn_layers[0].norm.running_var.mul_(2.0)
+    check("after an in-place running_var write")
+    state = copy.deepcopy(ours.state_dict())
+    state["pfn_layers.0.norm.bias"] += 0.5
+    ours.load_state_dict(state)
+    check("after load_state_dict")
+    ours.pfn_layers[0].norm.weight.data = ours.pfn_layers[0].norm.weight.data * -1.0
+    check("after a new .data")
+
+
 def test_eval_under_autocast_runs_in_low_precision():
     """The folded eval path under torch.autocast: bf16 features (as F.linear gives there), close
     to the float32 result."""

@@ -183,7 +183,8 @@ class PillarFeatureNet(nn.Module):
       truth as mmdet3d's). Otherwise the PFN layers are torch layers, the BatchNorm over
       (M, F, P) as in mmdet3d. In eval mode
       with one ``mode='max'`` layer and no gradient asked for (``torch.no_grad``, or nothing
-      requiring grad) the BatchNorm is folded into the linear layer (one pass fewer); when
+      requiring grad) the BatchNorm is folded into the linear layer (one pass fewer; the fold is
+      cached until a weight or running statistic changes); when
       gradients are asked for, the layer runs unfolded, as mmdet3d's does, so that they carry
       mmdet3d's float32 rounding (the folded scale adds a rounding step to the weight gradient).
     * `forward_points` (ours; mmdet3d has no such method) goes from points to the BEV canvas; in
@@ -322,15 +323,37 @@ class PillarFeatureNet(nn.Module):
         if num_points.shape != features.shape[:1]:
             raise ValueError(f"num_points must have shape ({features.shape[0]},), got {tuple(num_points.shape)}")
 
-    def _eval_fold(self) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """(weight, bias) of the single 'max' layer with its eval BatchNorm folded in, else None."""
+    def _eval_fold(self, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(weight, bias) of the single 'max' layer with its eval BatchNorm folded in, in `dtype`
+        (default: the weight's), else None.
+
+        Cached: folding is ~10 small ops, which on a GPU cost more host time than the layer itself
+        (H200: 0.75 ms of launches against 0.25 ms of kernels per eval call). The cache key is each
+        source tensor's identity, storage address and version counter (bumped by every in-place
+        write: an optimizer step, ``load_state_dict``, ``p.data.copy_``), so a changed weight or
+        running statistic is never served stale."""
         if self.training or len(self.pfn_layers) != 1 or self.mode != "max":
             return None
-        folded = _fold_norm(self.pfn_layers[0].norm)
-        if folded is None:
+        layer = self.pfn_layers[0]
+        norm = layer.norm
+        if not isinstance(norm, nn.modules.batchnorm._BatchNorm) or norm.training or norm.running_var is None:
             return None
-        scale, shift = folded
-        return self._first_weight() * scale[:, None], shift
+        sources = (layer.linear.weight, norm.running_mean, norm.running_var, norm.weight, norm.bias)
+        try:
+            key = (dtype, norm.eps, norm.affine) + tuple(
+                None if t is None else (id(t), t.data_ptr(), t._version, t.dtype, t.device) for t in sources)
+        except RuntimeError:  # inference tensors have no version counter: fold every call
+            key = None
+        cached = self.__dict__.get("_fold_cache")
+        if key is not None and cached is not None and cached[0] == key:
+            return cached[1]
+        with torch.no_grad():
+            scale, shift = _fold_norm(norm)
+            weight = self._first_weight() * scale[:, None]
+            folded = (weight, shift) if dtype is None else (weight.to(dtype), shift.to(dtype))
+        if key is not None:
+            self.__dict__["_fold_cache"] = (key, folded)
+        return folded
 
     def forward(self, features: torch.Tensor, num_points: torch.Tensor, coors: torch.Tensor, *args: Any,
                 **kwargs: Any) -> torch.Tensor:
@@ -344,10 +367,9 @@ class PillarFeatureNet(nn.Module):
             return x.squeeze(1)
         x = self._decorate(features, num_points, coors)
         wants_grad = torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.parameters()))
-        folded = None if wants_grad else self._eval_fold()
+        folded = None if wants_grad else self._eval_fold(x.dtype)
         if folded is not None:
-            weight, bias = folded
-            return _linear_relu_max(x, weight.to(x.dtype), bias.to(x.dtype))
+            return _linear_relu_max(x, *folded)
         x = self.pfn_layers[0](x, num_points, weight=self._first_weight())
         for pfn in self.pfn_layers[1:]:
             x = pfn(x, num_points)
@@ -362,15 +384,13 @@ class PillarFeatureNet(nn.Module):
             raise ValueError("forward_points needs a pillar grid: point_cloud_range must be a whole number of voxels "
                              f"with one z cell, got voxel_size {self.voxel_size} over {self._range}")
         nx, ny, _ = self.grid
-        folded = self._eval_fold() if self.fused else None
         clouds = [points] if isinstance(points, torch.Tensor) else list(points)
+        folded = self._eval_fold(clouds[0].dtype) if self.fused and clouds else None
         if folded is not None:
-            weight, bias = folded
-            dtype = clouds[0].dtype
-            canvas = ops.pillar_encode(clouds, weight.to(dtype), bias.to(dtype), self.voxel_size, self._range,
-                                       max_num_points, max_voxels, with_center_z=True,
-                                       with_distance=self._with_distance)
-            return canvas
+            # a single cloud goes in as one tensor (B = 1), not as a list torch.cat would copy
+            return ops.pillar_encode(points if isinstance(points, torch.Tensor) else clouds, *folded,
+                                     self.voxel_size, self._range, max_num_points, max_voxels, with_center_z=True,
+                                     with_distance=self._with_distance)
         voxels, coors, num_points = ops.hard_voxelize(clouds, self.voxel_size, self._range, max_num_points,
                                                       max_voxels)
         return ops.pillar_scatter(self(voxels, num_points, coors), coors, (ny, nx), len(clouds))
