@@ -3,8 +3,10 @@ assignments of the track queries, focal classification, L1 box and min-over-K tr
 on every decoder layer."""
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -27,13 +29,29 @@ def metric_box_code(code: torch.Tensor, pc_range: Sequence[float]) -> torch.Tens
     On the normalized code a 1 m centre error costs 1 / 102.4 of what a 1 m velocity error or a
     doubled box length costs, so neither the loss nor the Hungarian matching would care where a
     box is; in metres the centre terms dominate the box loss, as they must for detection."""
-    low = code.new_tensor(pc_range[:3])
-    extent = code.new_tensor(pc_range[3:]) - low
-    scale = torch.ones(code.shape[-1], dtype=code.dtype, device=code.device)
-    offset = torch.zeros_like(scale)
-    scale[list(_CENTRE_ENTRIES)] = extent
-    offset[list(_CENTRE_ENTRIES)] = low
+    scale, offset = _metric_scale_offset(tuple(float(v) for v in pc_range), code.shape[-1], code.dtype, code.device)
     return code * scale + offset
+
+
+@functools.lru_cache(maxsize=64)
+def _metric_scale_offset(pc_range: tuple[float, ...], width: int, dtype: torch.dtype,
+                         device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """`metric_box_code`'s per-entry scale (the range's extent on the centres, else 1) and offset
+    (its low corner on the centres, else 0), made once per range, width, dtype and device: a
+    host-to-device copy per call would be a host sync per call on a GPU. The extent is taken in
+    `dtype`, as the difference of the two rounded corners."""
+    low = torch.tensor(pc_range[:3], dtype=dtype)
+    scale = torch.ones(width, dtype=dtype)
+    offset = torch.zeros(width, dtype=dtype)
+    scale[list(_CENTRE_ENTRIES)] = torch.tensor(pc_range[3:], dtype=dtype) - low
+    offset[list(_CENTRE_ENTRIES)] = low
+    return scale.to(device), offset.to(device)
+
+
+@functools.lru_cache(maxsize=16)
+def _box_code_weights(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """`BOX_CODE_WEIGHTS` as a tensor, made once per dtype and device (no copy per call)."""
+    return torch.tensor(BOX_CODE_WEIGHTS, dtype=dtype).to(device)
 
 
 def assign_queries(cls_logits: torch.Tensor, box_code: torch.Tensor, track_gt_ids: torch.Tensor,
@@ -54,27 +72,30 @@ def assign_queries(cls_logits: torch.Tensor, box_code: torch.Tensor, track_gt_id
     Returns: (Nq,) int64 row of the matched agent in the ground truth, -1 for none.
     """
     num_query, num_tracks = cls_logits.shape[0], track_gt_ids.shape[0]
-    gt_index = torch.full((num_query,), -1, dtype=torch.int64, device=cls_logits.device)
-    taken = torch.zeros(gt_boxes.shape[0], dtype=torch.bool, device=cls_logits.device)
-    if gt_boxes.shape[0] == 0:
+    device = cls_logits.device
+    gt_index = torch.full((num_query,), -1, dtype=torch.int64, device=device)
+    num_gt = gt_boxes.shape[0]
+    if num_gt == 0:
         return gt_index
-    for row, gt_id in enumerate(track_gt_ids.tolist()):
-        hits = (gt_track_ids == gt_id).nonzero()
-        if gt_id >= 0 and hits.numel():
-            gt_index[row] = hits[0, 0]
-            taken[hits[0, 0]] = True
-    free = (~taken).nonzero().squeeze(1)
+    # Tracks, all at once (no host sync): each keeps the first ground-truth row with its id.
+    same = (track_gt_ids[:, None] == gt_track_ids[None, :]) & (track_gt_ids[:, None] >= 0)  # (T, M)
+    first = same.to(torch.uint8).argmax(dim=1)  # the first hit (argmax returns the first maximum)
+    gt_index[:num_tracks] = torch.where(same.any(dim=1), first, -1)
+    taken = (same & (torch.arange(num_gt, device=device)[None, :] == first[:, None])).any(dim=0)
+    free = (~taken).nonzero().squeeze(1)  # a host sync: the matching below runs on the host anyway
     if free.numel() == 0 or num_query == num_tracks:
         return gt_index
     with torch.no_grad():
         probs = torch.sigmoid(cls_logits[num_tracks:].float())  # (Nl, C)
         target = metric_box_code(encode_boxes(gt_boxes[free].float(), pc_range), pc_range)  # (F, 10)
         predicted = metric_box_code(box_code[num_tracks:].float(), pc_range)
-        weights = target.new_tensor(BOX_CODE_WEIGHTS)
-        l1 = (torch.abs(predicted[:, None] - target[None]) * weights).sum(-1)
+        l1 = (torch.abs(predicted[:, None] - target[None]) * _box_code_weights(target.dtype, device)).sum(-1)
         cost = -probs[:, gt_labels[free]] + box_weight * l1
     rows, cols = linear_sum_assignment(cost.cpu().numpy())
-    gt_index[num_tracks + torch.as_tensor(rows, device=gt_index.device)] = free[torch.as_tensor(cols, device=free.device)]
+    pairs = torch.from_numpy(np.stack([np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)]))
+    # one copy back for both, from pinned memory on a GPU so that the host does not wait for it
+    pairs = pairs.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else pairs.to(device)
+    gt_index[num_tracks + pairs[0]] = free[pairs[1]]
     return gt_index
 
 
@@ -96,12 +117,12 @@ def trajectory_loss(trajectories: torch.Tensor, mode_logits: torch.Tensor, futur
     bool, all in one frame. Agents without a valid step are skipped.
     Returns: (regression sum over agents, classification sum over agents).
     """
-    has_future = future_valid.any(dim=1)
-    if not bool(has_future.any()):
+    agents = future_valid.any(dim=1).nonzero().squeeze(1)  # one host sync; integer indexing below
+    if agents.numel() == 0:
         zero = trajectories.sum() * 0
         return zero, zero
-    trajectories, mode_logits = trajectories[has_future], mode_logits[has_future]
-    future, valid = future[has_future], future_valid[has_future].to(trajectories.dtype)
+    trajectories, mode_logits = trajectories[agents], mode_logits[agents]
+    future, valid = future[agents], future_valid[agents].to(trajectories.dtype)
     steps = valid.sum(dim=1).clamp(min=1)
     l2 = torch.linalg.vector_norm(trajectories - future[:, None], dim=-1)  # (A, K, T)
     ade = (l2 * valid[:, None]).sum(-1) / steps[:, None]
@@ -130,14 +151,14 @@ def frame_loss(output: dict, frame, pc_range: Sequence[float], weights: LossWeig
     """
     weights = weights or LossWeights()
     gt_index = output["gt_index"]
-    matched = gt_index >= 0
+    matched = (gt_index >= 0).nonzero().squeeze(1)  # the one host sync: integer indexing below
     rows = gt_index[matched]
-    num_matched = max(int(matched.sum()), 1)
+    num_matched = max(matched.numel(), 1)
     cls_logits, box_code = output["cls_logits"], output["box_code"]  # (layers, Nq, C), (layers, Nq, 10)
     targets = torch.zeros_like(cls_logits[0])
-    targets[matched.nonzero().squeeze(1), frame.labels[rows]] = 1
+    targets[matched, frame.labels[rows]] = 1
     box_target = metric_box_code(encode_boxes(frame.boxes[rows].to(box_code.dtype), pc_range), pc_range)
-    code_weights = box_code.new_tensor(BOX_CODE_WEIGHTS)
+    code_weights = _box_code_weights(box_code.dtype, box_code.device)
     classification = sum(sigmoid_focal_loss(layer, targets) for layer in cls_logits) / num_matched
     box = sum((torch.abs(metric_box_code(layer[matched], pc_range) - box_target) * code_weights).sum()
               for layer in box_code) / num_matched

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -56,6 +57,8 @@ class TrackState:
 
     def select(self, keep: torch.Tensor) -> "TrackState":
         """The tracks where `keep` (T,) bool is True (or the given indices)."""
+        if keep.dtype == torch.bool:
+            keep = keep.nonzero().squeeze(1)  # one host sync, not one per field's boolean indexing
         return replace(self, query=self.query[keep], query_pos=self.query_pos[keep],
                        reference_points=self.reference_points[keep], track_ids=self.track_ids[keep],
                        misses=self.misses[keep], memory=self.memory[keep], memory_valid=self.memory_valid[keep],
@@ -101,28 +104,34 @@ def suppress_births(candidates: torch.Tensor, is_track: torch.Tensor, kept_track
         radius: metres; <= 0 keeps every candidate.
     Returns: (Nq,) bool, the candidates that are born.
     """
-    if radius <= 0 or not bool(candidates.any()):
+    if radius <= 0:
         return candidates
-    device = candidates.device
-    # the few candidates and tracks are handled on the host (a handful per frame)
-    cand = candidates.nonzero().squeeze(1).cpu()
-    order = torch.argsort(-scores.detach().cpu()[cand].double(), stable=True)
-    cand = cand[order]
-    xy = centers.detach().cpu().double()
-    lab = labels.cpu() if labels is not None else None
-    anchors = (kept_tracks & is_track).nonzero().squeeze(1).cpu().tolist()
-    born = torch.zeros_like(candidates, device="cpu")
-    for index in cand.tolist():
+    # The few candidates and tracks are handled on the host (a handful per frame), from one copy:
+    # candidate flag, surviving-track flag, centre x, y, score, label (all exact in float64).
+    columns = [candidates, kept_tracks & is_track, *centers.detach().unbind(-1), scores.detach()]
+    if labels is not None:
+        columns.append(labels)
+    host = torch.stack([c.double() for c in columns], dim=1).cpu().numpy()  # the one host sync
+    cand = np.flatnonzero(host[:, 0])
+    if cand.size == 0:
+        return candidates
+    cand = cand[np.argsort(-host[cand, 4], kind="stable")]
+    xy, lab = host[:, 2:4], (host[:, 5] if labels is not None else None)
+    anchors = list(np.flatnonzero(host[:, 1]))
+    born = np.zeros(host.shape[0], dtype=bool)
+    for index in cand:
         if anchors:
-            others = torch.tensor(anchors)
-            near = torch.linalg.vector_norm(xy[others] - xy[index], dim=-1) <= radius
+            near = np.sqrt(((xy[anchors] - xy[index]) ** 2).sum(-1)) <= radius
             if lab is not None:
-                near &= lab[others] == lab[index]
-            if bool(near.any()):
+                near &= lab[anchors] == lab[index]
+            if near.any():
                 continue
         born[index] = True
         anchors.append(index)
-    return born.to(device)
+    result = torch.from_numpy(born)
+    if candidates.device.type == "cuda":  # pinned, so that the copy back does not wait either
+        return result.pin_memory().to(candidates.device, non_blocking=True)
+    return result.to(candidates.device)
 
 
 class TemporalMemoryAttention(nn.Module):
@@ -142,10 +151,9 @@ class TemporalMemoryAttention(nn.Module):
         self.norm2 = nn.LayerNorm(embed_dims)
 
     def forward(self, embedding: torch.Tensor, memory: torch.Tensor, memory_valid: torch.Tensor) -> torch.Tensor:
-        has_memory = memory_valid.any(dim=1)
-        if not bool(has_memory.any()):
+        rows = memory_valid.any(dim=1).nonzero().squeeze(1)  # the one host sync
+        if rows.numel() == 0:
             return embedding
-        rows = has_memory.nonzero().squeeze(1)
         target = embedding[rows][:, None]  # (T', 1, E): batch = track, so no attention across tracks
         attended = self.attention(target, memory[rows], memory[rows], key_padding_mask=~memory_valid[rows],
                                   need_weights=False)[0]
@@ -259,8 +267,8 @@ class Tracker(nn.Module):
         ids = torch.full((num_query,), -1, dtype=torch.int64, device=embedding.device)
         ids[:num_tracks] = state.track_ids
         born = keep & ~is_track
-        num_born = int(born.sum())
-        ids[born] = torch.arange(state.next_id, state.next_id + num_born, device=ids.device)
+        num_born = int(born.sum())  # a host sync: next_id is a Python int
+        ids = torch.where(born, state.next_id + born.cumsum(0) - 1, ids)  # in query order, as an index_put
         ids = torch.where(keep, ids, torch.full_like(ids, -1))
         memory, valid = self.memory_of_queries(state, num_query)
         memory = torch.cat([memory[:, 1:], embedding[:, None]], dim=1)
