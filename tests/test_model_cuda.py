@@ -133,8 +133,8 @@ def _syncs(fn) -> Counter:
 
 
 def test_host_syncs_per_frame_on_cuda(frames):
-    """The model's host syncs per frame on CUDA, docs/design.md §12.5: at inference the tracker's
-    three, the birth suppression's copy (tiny: radius 3 m) and hard_voxelize's count (§3); a
+    """The model's host syncs per frame on CUDA, docs/design.md §12.5: at inference the image
+    size's read, the tracker's three and the birth suppression's copy (tiny: radius 3 m); a
     training step adds the losses' four."""
     torch.manual_seed(0)
     clip_frames = on_cuda(frames)

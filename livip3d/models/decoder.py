@@ -6,6 +6,8 @@ Box code (DETR3D): 10 numbers per query, (cx, cy, w, l, cz, h, sin, cos, vx, vy)
 """
 from __future__ import annotations
 
+import functools
+
 from typing import Sequence
 
 import torch
@@ -46,11 +48,19 @@ def decode_boxes(code: torch.Tensor, pc_range: Sequence[float]) -> torch.Tensor:
     return torch.cat([centre, size, yaw[..., None], code[..., 8:10]], dim=-1)
 
 
+@functools.lru_cache(maxsize=64)
+def _range_corner_extent(pc_range: tuple[float, ...], dtype: torch.dtype,
+                         device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The range's low corner (3,) and extent (3,) in `dtype` on `device`, made once per range,
+    dtype and device (a host-to-device copy per call would be a host sync per call on a GPU)."""
+    low = torch.tensor(pc_range[:3], dtype=dtype)
+    return low.to(device), (torch.tensor(pc_range[3:], dtype=dtype) - low).to(device)
+
+
 def encode_boxes(boxes: torch.Tensor, pc_range: Sequence[float]) -> torch.Tensor:
     """(..., 9) boxes (x, y, z, w, l, h, yaw, vx, vy) -> (..., 10) box code; the inverse of
     `decode_boxes` (sizes clamped to >= 1 cm before the log)."""
-    low = boxes.new_tensor(pc_range[:3])
-    extent = boxes.new_tensor(pc_range[3:]) - low
+    low, extent = _range_corner_extent(tuple(float(v) for v in pc_range), boxes.dtype, boxes.device)
     centre = (boxes[..., 0:3] - low) / extent
     size = boxes[..., 3:6].clamp(min=1e-2).log()
     yaw = boxes[..., 6]

@@ -254,7 +254,7 @@ class LiViP3D(nn.Module):
         missing = ~present
         images = images.masked_fill(missing[:, None, None, None], 0.0)
         sees_nothing = torch.zeros(4, 4, dtype=frame.lidar2img.dtype, device=frame.lidar2img.device)
-        sees_nothing[2, 3] = -1.0  # depth -1 < eps for every point: invalid in the projection mask
+        sees_nothing[2, 3].fill_(-1.0)  # depth -1 < eps for every point: invalid in the projection mask
         lidar2img = torch.where(missing.to(frame.lidar2img.device)[:, None, None], sees_nothing, frame.lidar2img)
         return images, lidar2img
 

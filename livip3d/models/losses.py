@@ -127,7 +127,7 @@ def trajectory_loss(trajectories: torch.Tensor, mode_logits: torch.Tensor, futur
     l2 = torch.linalg.vector_norm(trajectories - future[:, None], dim=-1)  # (A, K, T)
     ade = (l2 * valid[:, None]).sum(-1) / steps[:, None]
     best = ade.detach().argmin(dim=1)
-    chosen = trajectories[torch.arange(best.shape[0]), best]  # (A, T, 2)
+    chosen = trajectories[torch.arange(best.shape[0], device=best.device), best]  # (A, T, 2)
     regression = ((chosen - future).abs().sum(-1) * valid).sum(-1) / (2 * steps)
     return regression.sum(), F.cross_entropy(mode_logits, best, reduction="sum")
 
@@ -156,7 +156,7 @@ def frame_loss(output: dict, frame, pc_range: Sequence[float], weights: LossWeig
     num_matched = max(matched.numel(), 1)
     cls_logits, box_code = output["cls_logits"], output["box_code"]  # (layers, Nq, C), (layers, Nq, 10)
     targets = torch.zeros_like(cls_logits[0])
-    targets[matched, frame.labels[rows]] = 1
+    targets.index_put_((matched, frame.labels[rows]), targets.new_ones(()))  # a device 1: no copy from the host
     box_target = metric_box_code(encode_boxes(frame.boxes[rows].to(box_code.dtype), pc_range), pc_range)
     code_weights = _box_code_weights(box_code.dtype, box_code.device)
     classification = sum(sigmoid_focal_loss(layer, targets) for layer in cls_logits) / num_matched
