@@ -16,19 +16,7 @@ VoxelizeProblem check_pillar_encode(const at::Tensor& points, c10::SymIntArrayRe
                     "pillar_encode needs a pillar grid (one z cell): voxel_size z must equal the z "
                     "extent of point_cloud_range, got ",
                     problem.grid.dims[2], " z cells");
-  const int64_t width = decorated_width(points.size(1), with_center_z, with_distance);
-  TORCH_CHECK_VALUE(weight.dim() == 2 && weight.size(1) == width, "weight must have shape (F, ", width,
-                    ") for points with ", points.size(1), " channels",
-                    with_center_z || with_distance ? " and the optional decorations" : "", ", got ",
-                    weight.sizes());
-  TORCH_CHECK_VALUE(bias.dim() == 1 && bias.size(0) == weight.size(0), "bias must have shape (",
-                    weight.size(0), ",), got ", bias.sizes());
-  TORCH_CHECK_TYPE(weight.scalar_type() == points.scalar_type() && bias.scalar_type() == points.scalar_type(),
-                   "weight (", weight.scalar_type(), ") and bias (", bias.scalar_type(),
-                   ") must have the dtype of points (", points.scalar_type(), ")");
-  TORCH_CHECK_VALUE(weight.device() == points.device() && bias.device() == points.device(),
-                    "weight (", weight.device(), ") and bias (", bias.device(),
-                    ") must be on the device of points (", points.device(), ")");
+  check_folded_pfn(weight, bias, points, "points", points.size(1), with_center_z, with_distance);
   return problem;
 }
 

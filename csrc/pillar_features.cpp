@@ -29,6 +29,23 @@ GridSpec check_pillar_features(const at::Tensor& voxels, const at::Tensor& num_p
   return make_grid_spec(voxel_size, point_cloud_range);
 }
 
+void check_folded_pfn(const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& like,
+                      const char* like_name, int64_t channels, bool with_center_z, bool with_distance) {
+  const int64_t width = decorated_width(channels, with_center_z, with_distance);
+  TORCH_CHECK_VALUE(weight.dim() == 2 && weight.size(1) == width, "weight must have shape (F, ", width, ") for ",
+                    like_name, " with ", channels, " channels",
+                    with_center_z || with_distance ? " and the optional decorations" : "", ", got ",
+                    weight.sizes());
+  TORCH_CHECK_VALUE(bias.dim() == 1 && bias.size(0) == weight.size(0), "bias must have shape (",
+                    weight.size(0), ",), got ", bias.sizes());
+  TORCH_CHECK_TYPE(weight.scalar_type() == like.scalar_type() && bias.scalar_type() == like.scalar_type(),
+                   "weight (", weight.scalar_type(), ") and bias (", bias.scalar_type(),
+                   ") must have the dtype of ", like_name, " (", like.scalar_type(), ")");
+  TORCH_CHECK_VALUE(weight.device() == like.device() && bias.device() == like.device(),
+                    "weight (", weight.device(), ") and bias (", bias.device(),
+                    ") must be on the device of ", like_name, " (", like.device(), ")");
+}
+
 TORCH_LIBRARY_FRAGMENT(livip3d, m) {
   m.def(
       "pillar_features(Tensor voxels, Tensor num_points, Tensor coors, float[] voxel_size, "

@@ -23,6 +23,11 @@ inline int64_t decorated_width(int64_t channels, bool with_center_z, bool with_d
   return channels + 5 + (with_center_z ? 1 : 0) + (with_distance ? 1 : 0);
 }
 
+// Validates a folded Pillar Feature Net layer for inputs `like` (named `like_name`) with `channels`
+// raw channels: weight (F, decorated_width) and bias (F,), in the dtype and on the device of `like`.
+void check_folded_pfn(const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& like,
+                      const char* like_name, int64_t channels, bool with_center_z, bool with_distance);
+
 // Validates voxels (M, P, C >= 3), num_points (M,) int32 and coors (M, 3 or 4) int32 on one
 // device, and returns the grid.
 GridSpec check_pillar_features(const at::Tensor& voxels, const at::Tensor& num_points,

@@ -433,6 +433,18 @@ def _scatter_case(rng, dtype):
                 reference=lambda x: reference.pillar_scatter(x, coors, (6, 7), batch), kwargs={})
 
 
+def _pfn_case(rng, dtype):
+    n = int(rng.integers(1, 60))
+    points = torch.from_numpy(rng.uniform(-2.5, 2.5, size=(n, 4))).to(dtype)
+    points[:, 2] = torch.from_numpy(rng.uniform(-1.2, 1.2, size=n)).to(dtype)
+    voxels, coors, num_points = ops.hard_voxelize(points, SIZE, RANGE, 3, 20)
+    weight = torch.from_numpy(rng.normal(size=(int(rng.integers(1, 5)), 9))).to(dtype)
+    bias = torch.from_numpy(rng.normal(size=weight.shape[0])).to(dtype)
+    return dict(tensors=[voxels, weight, bias], names=["voxels", "weight", "bias"], differentiable=[False] * 3,
+                fused=lambda v, w, b: ops.pillar_pfn(v, num_points.to(v.device), coors.to(v.device), w, b, SIZE, RANGE),
+                reference=lambda v, w, b: reference.pillar_pfn(v, num_points, coors, w, b, SIZE, RANGE), kwargs={})
+
+
 def _camera_case(rng, dtype, gather):
     feats, ref, lidar2img, logits, image_size = random_problem(
         rng, batch=int(rng.integers(1, 3)), queries=int(rng.integers(1, 12)), cams=int(rng.integers(1, 4)),
@@ -481,6 +493,7 @@ def _bev_attention_case(rng, dtype):
 SWEEP_OPS = {
     "hard_voxelize": _voxel_case,
     "pillar_scatter": _scatter_case,
+    "pillar_pfn": _pfn_case,
     "multi_camera_sample": lambda rng, dtype: _camera_case(rng, dtype, gather=False),
     "multi_camera_gather": lambda rng, dtype: _camera_case(rng, dtype, gather=True),
     "bev_sample": _bev_sample_case,
@@ -551,6 +564,11 @@ def test_empty_inputs(op, device):
             tensors[3] = tensors[3][:, :0]
     elif op == "bev_sample":
         tensors[1] = tensors[1][:, :0]
+    elif op == "pillar_pfn":  # no pillars
+        empty = (torch.zeros(0, dtype=torch.int32), torch.zeros(0, 3, dtype=torch.int32))
+        case = dict(case, fused=lambda v, w, b: ops.pillar_pfn(v, *(t.to(v.device) for t in empty), w, b, SIZE, RANGE),
+                    reference=lambda v, w, b: reference.pillar_pfn(v, *empty, w, b, SIZE, RANGE))
+        tensors[0] = tensors[0][:0]
     else:
         tensors[1], tensors[2], tensors[3] = tensors[1][:, :0], tensors[2][:, :0], tensors[3][:, :0]
     got = _grads(_on(device, case["fused"]), tensors, case["differentiable"], 0, case["kwargs"])

@@ -2,25 +2,14 @@
 // and reduced through the PFN, then the pillars scattered into the canvas plane by plane.
 #include <torch/library.h>
 
-#include <cstring>
-
 #include "../pillar_encode.h"
 #include "canvas_scatter.h"
+#include "folded_pfn.h"
 #include "runtime.h"
 #include "voxel_assign.h"
 
 namespace livip3d {
 namespace {
-
-// 16 output channels as 4 SIMD vectors (the gcc/clang vector extension): gcc does not vectorize
-// the PFN's accumulation loop by itself.
-constexpr int kVectors = 4;
-constexpr int64_t kBlock = 16;
-template <typename T>
-struct Block {
-  typedef T Vec __attribute__((vector_size(4 * sizeof(T))));
-  Vec v[kVectors];
-};
 
 at::Tensor pillar_encode_cpu(const at::Tensor& points_in, c10::SymIntArrayRef sample_sizes,
                              at::ArrayRef<double> voxel_size, at::ArrayRef<double> point_cloud_range,
@@ -43,22 +32,12 @@ at::Tensor pillar_encode_cpu(const at::Tensor& points_in, c10::SymIntArrayRef sa
     const auto grid = problem.grid.as<acc_t>();
     const auto extra = make_decorations<acc_t>(problem.grid, with_center_z, with_distance);
     const acc_t cz = extra.centre(0);  // a pillar grid: every voxel is in z cell 0
-    // Weights transposed to (width, F), F padded to whole blocks: the inner loop then runs over a
-    // block of output channels held in registers; each channel still sums its features in f
-    // order, as pfn_channel does.
-    const int64_t padded_channels = (out_channels + kBlock - 1) / kBlock * kBlock;
-    std::vector<acc_t> wt(width * padded_channels, acc_t(0)), b(padded_channels, acc_t(0));
-    std::vector<acc_t> padded_value(padded_channels, acc_t(0));
-    const scalar_t* w = weight.const_data_ptr<scalar_t>();
-    for (int64_t o = 0; o < out_channels; ++o) {
-      b[o] = static_cast<acc_t>(bias.const_data_ptr<scalar_t>()[o]);
-      for (int64_t f = 0; f < width; ++f) wt[f * padded_channels + o] = static_cast<acc_t>(w[o * width + f]);
-      padded_value[o] = pfn_padded_value<acc_t>(static_cast<int>(width), [&](int f) { return w[o * width + f]; }, b[o]);
-    }
+    const cpu::FoldedPfn<acc_t> pfn(weight.const_data_ptr<scalar_t>(), bias.const_data_ptr<scalar_t>(), out_channels,
+                                    width);
     const scalar_t* p = points.const_data_ptr<scalar_t>();
     std::vector<scalar_t> pillars(a.num_rows * out_channels);
     at::parallel_for(0, a.num_rows, 64, [&](int64_t begin, int64_t end) {
-      std::vector<acc_t> feature(width), best(padded_channels);
+      std::vector<acc_t> feature(width), best = pfn.make_best();
       for (int64_t r = begin; r < end; ++r) {
         const int count = a.row_count[r];
         const int32_t* slots = a.slot_point.data() + r * max_points;
@@ -67,25 +46,11 @@ at::Tensor pillar_encode_cpu(const at::Tensor& points_in, c10::SymIntArrayRef sa
         voxel_mean<acc_t>(slot, count, mean);
         const int64_t cell = a.row_cell[r];  // one z cell: the cell is y * nx + x
         const acc_t cx = grid.centre(0, cell % nx), cy = grid.centre(1, cell / nx);
-        for (int64_t o = 0; o < padded_channels; ++o) best[o] = pfn_start(padded_value[o], count < max_points);
+        pfn.start(best.data(), count < max_points);
         for (int k = 0; k < count; ++k) {
           decorate_point<acc_t>(slot(k), static_cast<int>(channels), mean, cx, cy, extra, cz,
                                 [&](int ch, acc_t value) { feature[ch] = value; });
-          for (int64_t o0 = 0; o0 < padded_channels; o0 += kBlock) {
-            Block<acc_t> y, best_block, w;
-            std::memcpy(&y, b.data() + o0, sizeof(y));
-            for (int64_t f = 0; f < width; ++f) {
-              std::memcpy(&w, wt.data() + f * padded_channels + o0, sizeof(w));
-              const acc_t x = feature[f];
-              for (int j = 0; j < kVectors; ++j) y.v[j] += w.v[j] * x;
-            }
-            std::memcpy(&best_block, best.data() + o0, sizeof(best_block));
-            // pfn_max, lane-wise: NaN wins (y != y), as torch.amax and torch.relu propagate it.
-            for (int j = 0; j < kVectors; ++j) {
-              best_block.v[j] = ((y.v[j] > best_block.v[j]) | (y.v[j] != y.v[j])) ? y.v[j] : best_block.v[j];
-            }
-            std::memcpy(best.data() + o0, &best_block, sizeof(best_block));
-          }
+          pfn.add(feature.data(), best.data());
         }
         for (int64_t o = 0; o < out_channels; ++o) pillars[r * out_channels + o] = static_cast<scalar_t>(best[o]);
       }

@@ -1,6 +1,6 @@
 // pillar_encode on the GPU: the first-come order of voxel_assign.cuh, then one warp per voxel
-// decorates its points into shared memory and reduces them through the folded PFN (weights staged
-// once per block), then the canvas is gathered cell by cell. No host synchronization.
+// decorates its points into shared memory and reduces them through the folded PFN (folded_pfn.cuh),
+// then the canvas is gathered cell by cell. No host synchronization.
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/cuda/CUDAContext.h>
@@ -10,6 +10,7 @@
 #include "../common/pillar_math.h"
 #include "../pillar_encode.h"
 #include "canvas_gather.cuh"
+#include "folded_pfn.cuh"
 #include "cuda_helpers.cuh"
 #include "voxel_assign.cuh"
 
@@ -17,15 +18,13 @@ namespace livip3d {
 namespace cuda {
 namespace {
 
-constexpr int kWarpsPerBlock = 4;
-
 struct PfnShape {
   int channels, width, out_channels, max_points;
   int64_t nx, num_cells;
 };
 
 template <typename scalar_t>
-__global__ void __launch_bounds__(kWarpsPerBlock * 32)
+__global__ void __launch_bounds__(kPfnWarpsPerBlock * 32)
     encode_pillars(const scalar_t* __restrict__ points, const uint32_t* __restrict__ sorted_rows,
                    const int32_t* __restrict__ sorted_index, int64_t n, const int32_t* __restrict__ row_start,
                    const int32_t* __restrict__ row_key,
@@ -34,44 +33,20 @@ __global__ void __launch_bounds__(kWarpsPerBlock * 32)
                    const scalar_t* __restrict__ weight, const scalar_t* __restrict__ bias,
                    scalar_t* __restrict__ pillars) {
   using acc_t = at::opmath_type<scalar_t>;
-  extern __shared__ unsigned char shared_bytes[];
-  acc_t* w = reinterpret_cast<acc_t*>(shared_bytes);
-  acc_t* b = w + shape.out_channels * shape.width;
+  acc_t *w, *b;
+  acc_t* features = stage_pfn<scalar_t, acc_t>(weight, bias, shape.out_channels, shape.width, shape.max_points, w, b);
   const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
-  acc_t* features = b + shape.out_channels + warp * shape.max_points * shape.width;
-  for (int i = threadIdx.x; i < shape.out_channels * shape.width; i += blockDim.x) w[i] = weight[i];
-  for (int i = threadIdx.x; i < shape.out_channels; i += blockDim.x) b[i] = bias[i];
-  __syncthreads();
-
   const int64_t used = *total_rows;
-  for (int64_t r = blockIdx.x * static_cast<int64_t>(kWarpsPerBlock) + warp; r < used;
-       r += static_cast<int64_t>(gridDim.x) * kWarpsPerBlock) {
+  for (int64_t r = blockIdx.x * static_cast<int64_t>(kPfnWarpsPerBlock) + warp; r < used;
+       r += static_cast<int64_t>(gridDim.x) * kPfnWarpsPerBlock) {
     const int32_t start = row_start[r];
     const int count = voxel_slots_warp(sorted_rows, n, start, shape.max_points, lane);
-    // Stage the raw channels of the slots in parallel (lane k loads slot k), then every lane sums the
-    // mean from shared memory in slot order (same bits as the CPU) and decorates its own rows.
-    for (int k = lane; k < count; k += 32) {
-      const scalar_t* point = points + static_cast<int64_t>(sorted_index[start + k]) * shape.channels;
-      acc_t* row = features + k * shape.width;
-      for (int c = 0; c < shape.channels; ++c) row[c] = static_cast<acc_t>(point[c]);
-    }
-    __syncwarp();
-    acc_t mean[3];
-    voxel_mean<acc_t>([&](int k) { return features + k * shape.width; }, count, mean);
     const int64_t cell = static_cast<uint32_t>(row_key[r]) % shape.num_cells;  // one z cell: y * nx + x
-    const acc_t cx = grid.centre(0, cell % shape.nx), cy = grid.centre(1, cell / shape.nx);
-    const acc_t cz = extra.centre(0);  // a pillar grid: every voxel is in z cell 0
-    for (int k = lane; k < count; k += 32) {
-      acc_t* row = features + k * shape.width;  // decorations go after the raw channels they read
-      decorate_point<acc_t>(row, shape.channels, mean, cx, cy, extra, cz, [&](int c, acc_t value) { row[c] = value; });
-    }
-    __syncwarp();
-    for (int o = lane; o < shape.out_channels; o += 32) {
-      const acc_t* wo = w + o * shape.width;
-      pillars[r * shape.out_channels + o] = static_cast<scalar_t>(pfn_channel<acc_t>(
-          features, count, shape.width, count < shape.max_points, [&](int f) { return wo[f]; }, b[o]));
-    }
-    __syncwarp();
+    pfn_voxel_warp<scalar_t, acc_t>(
+        [&](int k) { return points + static_cast<int64_t>(sorted_index[start + k]) * shape.channels; }, count,
+        shape.channels, shape.width, shape.max_points, grid.centre(0, cell % shape.nx), grid.centre(1, cell / shape.nx),
+        extra.centre(0) /* a pillar grid: every voxel is in z cell 0 */, extra, w, b, shape.out_channels, features,
+        pillars + r * shape.out_channels);
   }
 }
 
@@ -104,14 +79,10 @@ at::Tensor pillar_encode_cuda(const at::Tensor& points_in, c10::SymIntArrayRef s
                        static_cast<int>(out_channels), static_cast<int>(max_points), nx, problem.grid.num_cells()};
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "pillar_encode_cuda", [&] {
     using acc_t = at::opmath_type<scalar_t>;
-    const size_t shared = sizeof(acc_t) * (shape.out_channels * (shape.width + 1) +
-                                           static_cast<size_t>(kWarpsPerBlock) * shape.max_points * shape.width);
-    TORCH_CHECK_VALUE(shared <= 48 * 1024, "pillar_encode: max_points (", max_points, ") x ", shape.width,
-                      " features and ", out_channels, " output channels need ", shared,
-                      " bytes of shared memory per block, more than 48 KiB");
+    const size_t shared = pfn_shared_bytes<acc_t>("pillar_encode", shape.out_channels, shape.width, shape.max_points);
     if (points.size(0) > 0) {
-      const unsigned int blocks = blocks_for(rows, kWarpsPerBlock);
-      encode_pillars<scalar_t><<<blocks, kWarpsPerBlock * 32, shared, stream>>>(
+      const unsigned int blocks = blocks_for(rows, kPfnWarpsPerBlock);
+      encode_pillars<scalar_t><<<blocks, kPfnWarpsPerBlock * 32, shared, stream>>>(
           points.const_data_ptr<scalar_t>(),
           reinterpret_cast<const uint32_t*>(order.sorted_rows.const_data_ptr<int32_t>()),
           order.sorted_index.const_data_ptr<int32_t>(), points.size(0), order.row_start.const_data_ptr<int32_t>(),

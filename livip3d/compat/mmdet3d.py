@@ -141,23 +141,6 @@ class PFNLayer(nn.Module):
         return torch.cat([x, pooled.repeat(1, inputs.shape[1], 1)], dim=2)
 
 
-def _linear_relu_max(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """``max over P of relu(x W^T + b)`` for x (M, P, C) -> (M, F), without autograd, as
-    ``relu(max over P of (x W^T) + b)``: adding b and the ReLU are monotonic, and so is rounding,
-    so the two are the same bits (NaN propagates through both). On the CPU the (M, P, F) product
-    is taken 1024 pillars at a time (5 MiB at P = 20, F = 64): one (M, P, F) tensor of fresh
-    memory and the passes over it cost 15x the product itself (2-core VM, 31.6 k pillars: 154 ms
-    against 10.5 ms); on a GPU one product (its launches, not its bytes, set the time). The
-    result has the product's dtype (bf16 under autocast, as F.linear's)."""
-    chunk = 1024
-    if x.device.type != "cpu" or x.shape[0] <= chunk:
-        y = torch.matmul(x, weight.t()).amax(dim=1)
-    else:
-        y = torch.cat([torch.matmul(x[start:start + chunk], weight.t()).amax(dim=1)
-                       for start in range(0, x.shape[0], chunk)])
-    return F.relu(y + bias.to(y.dtype))
-
-
 # ------------------------------------------------------------------------- PillarFeatureNet
 class PillarFeatureNet(nn.Module):
     """mmdet3d's ``PillarFeatureNet``: same constructor, attributes, ``pfn_layers.N.linear.weight``
@@ -183,8 +166,9 @@ class PillarFeatureNet(nn.Module):
       truth as mmdet3d's). Otherwise the PFN layers are torch layers, the BatchNorm over
       (M, F, P) as in mmdet3d. In eval mode
       with one ``mode='max'`` layer and no gradient asked for (``torch.no_grad``, or nothing
-      requiring grad) the BatchNorm is folded into the linear layer (one pass fewer; the fold is
-      cached until a weight or running statistic changes); when
+      requiring grad) the BatchNorm is folded into the linear layer (the fold is cached until a
+      weight or running statistic changes) and the decoration, the layer and the max run as the
+      fused `livip3d.ops.pillar_pfn` (no (M, P, W) or (M, P, F) tensor); when
       gradients are asked for, the layer runs unfolded, as mmdet3d's does, so that they carry
       mmdet3d's float32 rounding (the folded scale adds a rounding step to the weight gradient).
     * `forward_points` (ours; mmdet3d has no such method) goes from points to the BEV canvas; in
@@ -365,11 +349,16 @@ class PillarFeatureNet(nn.Module):
             for pfn in self.pfn_layers:
                 x = pfn(x, num_points)
             return x.squeeze(1)
-        x = self._decorate(features, num_points, coors)
-        wants_grad = torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.parameters()))
-        folded = None if wants_grad else self._eval_fold(x.dtype)
+        wants_grad = torch.is_grad_enabled() and (features.requires_grad or
+                                                  any(p.requires_grad for p in self.parameters()))
+        folded = None if wants_grad else self._eval_fold(features.dtype)
         if folded is not None:
-            return _linear_relu_max(x, *folded)
+            out = ops.pillar_pfn(features, num_points.to(torch.int32), coors.to(torch.int32), *folded,
+                                 self.voxel_size, self._range, with_center_z=True, with_distance=self._with_distance)
+            if torch.is_autocast_enabled(out.device.type):  # F.linear's dtype there, as mmdet3d's layer gives
+                out = out.to(torch.get_autocast_dtype(out.device.type))
+            return out
+        x = self._decorate(features, num_points, coors)
         x = self.pfn_layers[0](x, num_points, weight=self._first_weight())
         for pfn in self.pfn_layers[1:]:
             x = pfn(x, num_points)

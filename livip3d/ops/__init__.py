@@ -19,6 +19,7 @@ __all__ = [
     "multi_camera_sample",
     "pillar_encode",
     "pillar_features",
+    "pillar_pfn",
     "pillar_scatter",
 ]
 
@@ -31,6 +32,7 @@ if try_load():  # the op modules register fake kernels and autograd on the compi
     from .multi_camera_sample import multi_camera_sample
     from .pillar_encode import pillar_encode
     from .pillar_features import pillar_features
+    from .pillar_pfn import pillar_pfn
     from .pillar_scatter import pillar_scatter
 else:
     def _missing(name: str):
@@ -50,4 +52,5 @@ else:
     multi_camera_sample = _missing("multi_camera_sample")
     pillar_encode = _missing("pillar_encode")
     pillar_features = _missing("pillar_features")
+    pillar_pfn = _missing("pillar_pfn")
     pillar_scatter = _missing("pillar_scatter")

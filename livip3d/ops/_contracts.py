@@ -124,17 +124,24 @@ def check_pillar_encode(points: torch.Tensor, sample_sizes: Sequence[int], voxel
     nx, ny, nz = grid_dims(voxel_size, point_cloud_range)
     if nz != 1:
         raise ValueError(f"pillar_encode needs a pillar grid (one z cell), got {nz} z cells")
-    width = points.shape[1] + 5 + int(with_center_z) + int(with_distance)
+    _check_folded_pfn(weight, bias, points, "points", points.shape[1], with_center_z, with_distance)
+    return ny, nx
+
+
+def _check_folded_pfn(weight: torch.Tensor, bias: torch.Tensor, like: torch.Tensor, like_name: str, channels: int,
+                      with_center_z: bool, with_distance: bool) -> None:
+    """check_folded_pfn (csrc/pillar_features.cpp): weight (F, decorated width) and bias (F,) in
+    the dtype and on the device of `like`."""
+    width = channels + 5 + int(with_center_z) + int(with_distance)
     if weight.dim() != 2 or weight.shape[1] != width:
         raise ValueError(f"weight must have shape (F, {width}), got {tuple(weight.shape)}")
     if bias.dim() != 1 or bias.shape[0] != weight.shape[0]:
         raise ValueError(f"bias must have shape ({weight.shape[0]},), got {tuple(bias.shape)}")
     for name, tensor in (("weight", weight), ("bias", bias)):
-        if tensor.dtype != points.dtype:
-            raise TypeError(f"{name} ({tensor.dtype}) must have the dtype of points ({points.dtype})")
-        if tensor.device != points.device:
-            raise ValueError(f"{name} ({tensor.device}) must be on the device of points ({points.device})")
-    return ny, nx
+        if tensor.dtype != like.dtype:
+            raise TypeError(f"{name} ({tensor.dtype}) must have the dtype of {like_name} ({like.dtype})")
+        if tensor.device != like.device:
+            raise ValueError(f"{name} ({tensor.device}) must be on the device of {like_name} ({like.device})")
 
 
 # ------------------------------------------------------------------ pillar_features, pillar_scatter
@@ -155,6 +162,14 @@ def check_pillar_features(voxels: torch.Tensor, num_points: torch.Tensor, coors:
         if tensor.device != voxels.device:
             raise ValueError(f"{name} ({tensor.device}) must be on the device of voxels ({voxels.device})")
     return grid_dims(voxel_size, point_cloud_range)
+
+
+def check_pillar_pfn(voxels: torch.Tensor, num_points: torch.Tensor, coors: torch.Tensor, voxel_size: Sequence[float],
+                     point_cloud_range: Sequence[float], weight: torch.Tensor, bias: torch.Tensor,
+                     with_center_z: bool = False, with_distance: bool = False) -> None:
+    """check_pillar_pfn (csrc/pillar_pfn.cpp)."""
+    check_pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range)
+    _check_folded_pfn(weight, bias, voxels, "voxels", voxels.shape[2], with_center_z, with_distance)
 
 
 def check_pillar_scatter(pillar_features: torch.Tensor, coors: torch.Tensor, ny: int, nx: int,

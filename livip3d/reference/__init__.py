@@ -5,7 +5,7 @@ from .dynamic_voxelize import dynamic_voxelize
 from .hard_voxelize_static import hard_voxelize_static
 from .multi_camera import detr3d_feature_sampling, multi_camera_sample, project_reference_points
 from .multi_camera_gather import multi_camera_gather
-from .pillars import hard_voxelize, pillar_encode, pillar_features, pillar_scatter, voxel_cells
+from .pillars import hard_voxelize, pillar_encode, pillar_features, pillar_pfn, pillar_scatter, voxel_cells
 
 __all__ = [
     "bev_attention_weights",
@@ -20,6 +20,7 @@ __all__ = [
     "multi_camera_sample",
     "pillar_encode",
     "pillar_features",
+    "pillar_pfn",
     "pillar_scatter",
     "project_reference_points",
     "voxel_cells",

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from ..ops._common import Clouds, flatten_clouds, float_list, grid_dims
+from ..ops._contracts import check_pillar_pfn
 
 
 def _accumulate_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -155,6 +156,26 @@ def pillar_features(
         parts.append(distance[:, :, None])
     out = torch.cat(parts, dim=2)
     return torch.where(slot_used[:, :, None], out, 0).to(voxels.dtype)
+
+
+def pillar_pfn(
+    voxels: torch.Tensor,
+    num_points: torch.Tensor,
+    coors: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    voxel_size: Sequence[float],
+    point_cloud_range: Sequence[float],
+    *,
+    with_center_z: bool = False,
+    with_distance: bool = False,
+) -> torch.Tensor:
+    """Reference of `livip3d.ops.pillar_pfn`: the unfused chain, materializing everything."""
+    check_pillar_pfn(voxels, num_points, coors, voxel_size, point_cloud_range, weight, bias, with_center_z,
+                     with_distance)
+    features = pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range,
+                               with_center_z=with_center_z, with_distance=with_distance)
+    return F.relu(F.linear(features, weight, bias)).amax(dim=1)
 
 
 def pillar_scatter(
