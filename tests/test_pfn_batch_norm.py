@@ -105,3 +105,39 @@ def test_float32_error_no_worse_than_plain():
         errors[label] = [float((r - t).abs().max() / t.abs().max()) for r, t in zip(result, truth)]
     for i, what in enumerate(("forward", "weight gradient")):
         assert errors["gram"][i] <= 4 * max(errors["plain"][i], 2 ** -24), (what, errors)
+
+
+# ------------------------------------------------------------------ the op itself (C++, ATen calls)
+@pytest.mark.parametrize("device", devices)
+@pytest.mark.parametrize("affine", [True, False])
+def test_op_opcheck_and_gradcheck(device, affine):
+    """torch.ops.livip3d.pfn_batch_norm_max: schema, fake tensors, autograd registration, and
+    float64 gradients against finite differences (x, weight, gamma, beta; no padded slots, whose
+    ties would make the max's derivative undefined)."""
+    gen = torch.Generator().manual_seed(3)
+    x = (torch.randn(20, 5, 6, generator=gen, dtype=torch.float64) * 3 + 5).to(device)
+    weight = (torch.randn(7, 6, generator=gen, dtype=torch.float64) * 0.3).to(device)
+    gamma = (torch.randn(7, generator=gen, dtype=torch.float64) + 0.5).to(device) if affine else None
+    beta = torch.randn(7, generator=gen, dtype=torch.float64).to(device) if affine else None
+    leaves = [t.requires_grad_(True) for t in (x, weight, gamma, beta) if t is not None]
+    torch.library.opcheck(torch.ops.livip3d.pfn_batch_norm_max, (x, weight, gamma, beta, 1e-3))
+
+    def out(*tensors):
+        args = list(tensors) + [None, None] if not affine else list(tensors)
+        return torch.ops.livip3d.pfn_batch_norm_max(*args, 1e-3)[0]
+    assert torch.autograd.gradcheck(out, tuple(leaves))
+
+
+@pytest.mark.parametrize("make, error, match", [
+    (lambda x, w: (x[0], w, None, None), ValueError, r"x must be a 3-D tensor \(M, P, C\)"),
+    (lambda x, w: (x, w[:, :-1], None, None), ValueError, r"weight must have shape \(F, 9\)"),
+    (lambda x, w: (x, w.float(), None, None), TypeError, r"must share one floating dtype"),
+    (lambda x, w: (x, w, torch.ones(16, dtype=torch.float64), None), ValueError, r"gamma and beta must be given together"),
+    (lambda x, w: (x, w, torch.ones(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64)), ValueError,
+     r"gamma and beta must have shape \(16,\)"),
+    (lambda x, w: (x[:, :0], w, None, None), ValueError, r"at least one slot"),
+], ids=["x 2-D", "weight width", "dtypes differ", "gamma alone", "gamma shape", "no slots"])
+def test_op_bad_input(make, error, match):
+    x, weight, _ = _case(4, m=10, p=4)
+    with pytest.raises(error, match=match):
+        torch.ops.livip3d.pfn_batch_norm_max(*make(x, weight), 1e-3)

@@ -349,9 +349,11 @@ class PillarFeatureNet(nn.Module):
             for pfn in self.pfn_layers:
                 x = pfn(x, num_points)
             return x.squeeze(1)
-        wants_grad = torch.is_grad_enabled() and (features.requires_grad or
-                                                  any(p.requires_grad for p in self.parameters()))
-        folded = None if wants_grad else self._eval_fold(features.dtype)
+        folded = None
+        if not self.training:  # (training mode never folds; asking the parameters costs host time)
+            wants_grad = torch.is_grad_enabled() and (features.requires_grad or
+                                                      any(p.requires_grad for p in self.parameters()))
+            folded = None if wants_grad else self._eval_fold(features.dtype)
         if folded is not None:
             out = ops.pillar_pfn(features, num_points.to(torch.int32), coors.to(torch.int32), *folded,
                                  self.voxel_size, self._range, with_center_z=True, with_distance=self._with_distance)

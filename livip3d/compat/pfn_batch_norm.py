@@ -15,6 +15,11 @@ Two facts make most of that unnecessary:
   function of y plus one entry per (pillar, channel) (the selected slot), so ``dW = dy^T x`` and
   ``dx = dy W`` again reduce to the Gram matrix, the column sums and a gather of the selected rows.
 
+The op is ``torch.ops.livip3d.pfn_batch_norm_max`` (``csrc/pfn_batch_norm.cpp``, its autograd in
+``csrc/autograd/pfn_batch_norm.cpp``): the same ATen calls as a Python ``autograd.Function``
+would make, from C++, because on a GPU this layer's ~70 small calls cost more host time than its
+kernels take (H200: ~4 ms of host time per step against ~1 ms of kernels).
+
 The statistics and the reductions over N are taken in float64 (the Gram matrix of centred x, no
 cancellation), so the float32 result is at least as close to a float64 truth as mmdet3d's.
 Padded slots count in the statistics, as in mmdet3d (they are rows of x like any other).
@@ -27,6 +32,8 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+
+from .. import ops  # loads the compiled library (pfn_batch_norm_max)
 
 
 def applies(norm: nn.Module) -> bool:
@@ -47,78 +54,6 @@ def _update_running_stats(norm: nn.BatchNorm1d, mean: torch.Tensor, var: torch.T
     norm.running_var.mul_(1 - factor).add_(unbiased.to(norm.running_var.dtype), alpha=factor)
 
 
-class _LinearBatchNormReluMax(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x, weight, gamma, beta, eps):
-        m, p, c = x.shape
-        n = m * p
-        rows = x.reshape(n, c).double()
-        mean_x = rows.mean(dim=0) if n else rows.new_zeros(c)
-        centred = rows - mean_x
-        cov = centred.t() @ centred / max(n, 1)  # (C, C)
-        del rows, centred
-        w = weight.double()
-        mean = w @ mean_x  # (F,)
-        var = ((w @ cov) * w).sum(dim=1)  # (F,), biased, as the normalisation uses
-        invstd = torch.rsqrt(var + eps)
-        scale = invstd if gamma is None else invstd * gamma.double()
-        shift = -mean * scale if beta is None else beta.double() - mean * scale
-        # One max over the slots: the channels with s_f < 0 take the max of -y (their weight rows
-        # negated, which negates y exactly), i.e. minus the min of y, first slot on ties as min's.
-        sign = torch.where(scale < 0, -1.0, 1.0).to(weight.dtype)
-        signed, index = torch.matmul(x, (weight * sign[:, None]).t()).max(dim=1)  # (M, F)
-        # s_f == 0: every slot gives the same z, so slot 0, as torch.max over equal values (always
-        # computed, 1/P of the matmul above: no host sync to ask whether any channel is flat)
-        flat = scale == 0
-        signed = torch.where(flat, torch.matmul(x[:, 0, :], weight.t()), signed)
-        index = torch.where(flat, torch.zeros_like(index), index)
-        selected = signed * sign  # y at the selected slot
-        z = selected * scale.to(x.dtype) + shift.to(x.dtype)
-        out = torch.relu(z)
-        ctx.save_for_backward(x, weight, gamma, selected, index, z, mean_x, cov, mean, invstd, scale)
-        ctx.n = n
-        ctx.mark_non_differentiable(mean, var)
-        return out, mean, var
-
-    @staticmethod
-    def backward(ctx, grad_out, _grad_mean, _grad_var):
-        x, weight, gamma, selected, index, z, mean_x, cov, mean, invstd, scale = ctx.saved_tensors
-        n = ctx.n
-        m, p, c = x.shape
-        w = weight.double()
-        dz = torch.where(z > 0, grad_out, 0).double()  # (M, F): relu'(0) = 0, as torch's
-        y_hat = (selected.double() - mean) * invstd  # the selected slots' normalised values
-        d_beta = dz.sum(dim=0)  # (F,)
-        d_gamma = (dz * y_hat).sum(dim=0)
-        # dy = s dz_sel - s d_beta / N - s d_gamma / N * y_hat  =  sparse + a + b * y
-        b = -scale * d_gamma * invstd / n
-        a = -scale * d_beta / n - b * mean
-        sparse = scale * dz  # (M, F): dy at each pillar's selected slot, beyond a + b y
-        grad_x = grad_weight = None
-        if ctx.needs_input_grad[0]:
-            # dx = dy W = a W + x (W^T diag(b) W) + the sparse rows times W
-            dx = (a @ w).to(x.dtype) + x @ (w.t() @ (b[:, None] * w)).to(x.dtype)
-            # The sparse rows as a one-hot (M, P, F) product (deterministic, unlike an index_add),
-            # in float32 at least: not a reduction over N, each entry sums the few channels whose
-            # selected slot it is, and float64 would double the largest tensor of the step.
-            acc = torch.promote_types(x.dtype, torch.float32)
-            slots = torch.zeros(m, p, w.shape[0], dtype=acc, device=x.device)
-            slots.scatter_(1, index.unsqueeze(1), sparse.to(acc).unsqueeze(1))
-            grad_x = dx + (slots.reshape(m * p, -1) @ w.to(acc)).reshape(m, p, c).to(x.dtype)
-        if ctx.needs_input_grad[1]:
-            # dW = dy^T x = a sum(x) + b (W sum(x x^T)) + sum over pillars of sparse x_selected
-            sum_x = mean_x * n
-            second = cov * n + torch.outer(sum_x, mean_x)  # sum over rows of x x^T
-            # each pillar's selected row of x per channel: rows m * P + index[m, f] of the (M * P, C) view
-            flat_index = (index + torch.arange(m, device=x.device)[:, None] * p).reshape(-1)
-            picked = x.reshape(m * p, c).index_select(0, flat_index).view(m, -1, c)  # (M, F, C)
-            sparse_term = (picked * sparse.to(x.dtype).unsqueeze(-1)).sum(dim=0, dtype=torch.float64)
-            grad_weight = (a[:, None] * sum_x + b[:, None] * (w @ second) + sparse_term).to(weight.dtype)
-        grad_gamma = (d_gamma.to(gamma.dtype) if gamma is not None and ctx.needs_input_grad[2] else None)
-        grad_beta = (d_beta.to(gamma.dtype) if gamma is not None and ctx.needs_input_grad[3] else None)
-        return grad_x, grad_weight, grad_gamma, grad_beta, None
-
-
 def linear_batch_norm_relu_max(x: torch.Tensor, weight: torch.Tensor, norm: nn.BatchNorm1d) -> torch.Tensor:
     """``max over P of relu(norm(x @ weight.T))`` for x (M, P, C), weight (F, C), `norm` a
     BatchNorm1d(F) normalising with batch statistics (`applies(norm)`): (M, 1, F), with the
@@ -126,7 +61,7 @@ def linear_batch_norm_relu_max(x: torch.Tensor, weight: torch.Tensor, norm: nn.B
     rounding (module docstring)."""
     gamma = norm.weight if norm.affine else None
     beta = norm.bias if norm.affine else None
-    out, mean, var = _LinearBatchNormReluMax.apply(x, weight, gamma, beta, norm.eps)
+    out, mean, var = torch.ops.livip3d.pfn_batch_norm_max(x, weight, gamma, beta, norm.eps)
     with torch.no_grad():
         _update_running_stats(norm, mean, var, x.shape[0] * x.shape[1])
     return out.unsqueeze(1)
