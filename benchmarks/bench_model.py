@@ -31,6 +31,7 @@ labelled "tiny, CPU"; its times say nothing about the paper targets.
 from __future__ import annotations
 
 import contextlib
+from collections import Counter
 from dataclasses import replace
 import os
 import statistics
@@ -214,13 +215,13 @@ def _agree_outputs(got: dict, want: dict, tol: float) -> tuple[bool, float]:
 
 # --- host syncs ------------------------------------------------------------------------------
 
-def _sync_sites(fn: Callable[[], Any], device: torch.device) -> list[str] | None:
-    """The source lines (innermost livip3d frame, and the innermost frame) of every host sync fn
-    makes, by torch.cuda.set_sync_debug_mode("warn"); None off CUDA."""
+def sync_sites(fn: Callable[[], Any], device: torch.device) -> Counter | None:
+    """The host syncs fn makes (torch.cuda.set_sync_debug_mode("warn")), counted by source line
+    (the innermost livip3d frame, else the innermost frame); None off CUDA."""
     if device.type != "cuda":
         return None
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    sites: list[str] = []
+    sites: Counter = Counter()
 
     def show(message, category, filename, lineno, file=None, line=None):
         # the sync warnings, not set_sync_debug_mode's own "Synchronization debug mode is a
@@ -231,8 +232,7 @@ def _sync_sites(fn: Callable[[], Any], device: torch.device) -> list[str] | None
         ours = [f for f in stack if os.path.abspath(f.filename).startswith(os.path.join(root, "livip3d"))]
         where = ours[-1] if ours else stack[-1]
         site = f"{os.path.relpath(where.filename, root)}:{where.lineno} ({where.line.strip() if where.line else '?'})"
-        if site not in sites:
-            sites.append(site)
+        sites[site] += 1
 
     _sync(device)
     with warnings.catch_warnings():
@@ -458,8 +458,8 @@ def _bench_decoder_and_qgdf(case: _Case, quick: bool) -> list[dict[str, Any]]:
                 model.set_backend(backend)
                 with torch.no_grad():
                     return model.decoder(query, query_pos, reference, sensors)
-            verdicts[backend] = _sync_sites(decode, device)
-        frame_sites = _sync_sites(case.frame_fn("fused", FP32), device)
+            verdicts[backend] = sync_sites(decode, device)
+        frame_sites = sync_sites(case.frame_fn("fused", FP32), device)
         fused = verdicts["fused"]
         rows.append(dict(info=f"host sync inside the decoder ({case.label}, fused): "
                               + ("none (no sync-debug warning)" if not fused else "YES at " + "; ".join(fused))))

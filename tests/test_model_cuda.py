@@ -1,12 +1,9 @@
 """The Li-ViP3D++ model on the GPU: the fused CUDA ops inside the whole model, against the
 reference backend on the same device and against the CPU; a training step; the paper shape."""
-import traceback
-import warnings
-from collections import Counter
-
 import pytest
 import torch
 
+from benchmarks.bench_model import sync_sites
 from livip3d.data.scenes import clip, make_scene, tiny_config
 from livip3d.models import build_model, clip_loss
 
@@ -111,27 +108,6 @@ def test_decoder_makes_no_host_sync(frames):
     assert out["box_code"].is_cuda and torch.isfinite(out["box_code"]).all()
 
 
-def _syncs(fn) -> Counter:
-    """The host syncs `fn` makes on CUDA (torch.cuda.set_sync_debug_mode("warn")), by livip3d line."""
-    sites = Counter()
-
-    def record(message, category, filename, lineno, file=None, line=None):
-        if "prototype feature" in str(message):  # the mode's own notice
-            return
-        frame = [f for f in traceback.extract_stack() if "/livip3d/" in f.filename]
-        sites[f"{frame[-1].filename.split('livip3d/')[-1]}:{frame[-1].lineno}" if frame else f"{filename}:{lineno}"] += 1
-
-    with warnings.catch_warnings():  # restores warnings.showwarning on exit
-        warnings.simplefilter("always")
-        warnings.showwarning = record
-        torch.cuda.set_sync_debug_mode("warn")
-        try:
-            fn()
-        finally:
-            torch.cuda.set_sync_debug_mode(0)
-    return sites
-
-
 def test_host_syncs_per_frame_on_cuda(frames):
     """The model's host syncs per frame on CUDA, docs/design.md §12.5: at inference the image
     size's read, the tracker's three and the birth suppression's copy (tiny: radius 3 m); a
@@ -141,11 +117,12 @@ def test_host_syncs_per_frame_on_cuda(frames):
     model = build_model("tiny").cuda()
     with torch.no_grad():
         model.eval()(clip_frames)  # warm-up: lazy initialization may sync
-        inference = _syncs(lambda: model(clip_frames))
+        inference = sync_sites(lambda: model(clip_frames), torch.device("cuda"))
     assert sum(inference.values()) <= 5 * len(clip_frames), inference
     model.train()
     clip_loss(model(clip_frames), clip_frames, model.pc_range)["total"].backward()
-    training = _syncs(lambda: clip_loss(model(clip_frames), clip_frames, model.pc_range)["total"].backward())
+    training = sync_sites(lambda: clip_loss(model(clip_frames), clip_frames, model.pc_range)["total"].backward(),
+                          torch.device("cuda"))
     assert sum(training.values()) <= 9 * len(clip_frames), training
 
 
