@@ -161,8 +161,20 @@ def _bench_pfn_scatter(points, voxelized, context, device, quick) -> list[dict]:
     params = tensor_bytes(linear.weight, norm.weight, norm.bias, norm.running_mean, norm.running_var)
     bench = OpBench("pfn + scatter (fwd)", context, device, quick,
                     tensor_bytes(voxels, num_points, coors, expected) + params, log=_log)
+    # The inference form of the same layer: the BatchNorm folded into the weight, then
+    # decoration + Linear + ReLU + max in one op (pillar_pfn), then the scatter.
+    with torch.no_grad():
+        scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)
+        weight, bias = linear.weight * scale[:, None], norm.bias - norm.running_mean * scale
+
+    def folded_fn() -> torch.Tensor:
+        pillars = ops.pillar_pfn(voxels, num_points, coors, weight, bias, VOXEL_SIZE, POINT_CLOUD_RANGE)
+        return ops.pillar_scatter(pillars, coors, (NY, NX))
+
+    folded_agrees, folded_err = _close(folded_fn(), expected)
     bench.add("reference", reference_fn, None)
     bench.add("fused", fused_fn, agrees, max_abs_err=err)
+    bench.add("pillar_pfn (BN folded)", folded_fn, folded_agrees and _nonzero(expected), max_abs_err=folded_err)
     return bench.finish()
 
 
