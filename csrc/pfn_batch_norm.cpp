@@ -27,8 +27,7 @@ void check_pfn_batch_norm(const at::Tensor& x, const at::Tensor& weight, const s
 
 }  // namespace
 
-// The same ATen calls, in the same order, as the Python implementation it replaced, so that the
-// results are those bits.
+// The derivation of livip3d/compat/pfn_batch_norm.py, step by step.
 PfnBatchNormForward pfn_batch_norm_max_forward(const at::Tensor& x, const at::Tensor& weight,
                                                const std::optional<at::Tensor>& gamma,
                                                const std::optional<at::Tensor>& beta, double eps) {

@@ -1,8 +1,7 @@
 // Autograd of pfn_batch_norm_max (livip3d/compat/pfn_batch_norm.py has the derivation): the
 // gradient of y is, per channel, an affine function of y plus one entry per (pillar, channel) at
 // the selected slot, so dW = dy^T x and dx = dy W reduce to the Gram matrix of x, its column sums
-// and a gather of the selected rows. In ATen ops, the calls in the order of the Python
-// implementation it replaced (the same bits).
+// and one product with a one-hot matrix of the selected slots. In ATen ops.
 #include "../pfn_batch_norm.h"
 
 #include <ATen/ATen.h>
@@ -45,25 +44,29 @@ class PfnBatchNormMax : public torch::autograd::Function<PfnBatchNormMax> {
     const at::Tensor a = scale.neg().mul(d_beta).div(n).sub(b.mul(mean));
     const at::Tensor sparse = scale.mul(dz);  // (M, F)
     at::Tensor grad_x, grad_weight, grad_gamma, grad_beta;
+    // The sparse part of dy as a one-hot (M * P, F) matrix: `sparse` at each pillar's selected
+    // slot, zero elsewhere (deterministic, unlike an index_add), in float32 at least. Both
+    // gradients are one product with it.
+    at::Tensor slots;
+    const auto acc = at::promote_types(x.scalar_type(), at::kFloat);
+    if (ctx->needs_input_grad(0) || ctx->needs_input_grad(1)) {
+      slots = at::zeros({m, p, w.size(0)}, x.options().dtype(acc));
+      slots.scatter_(1, index.unsqueeze(1), cast(sparse, acc).unsqueeze(1));
+      slots = slots.reshape({m * p, -1});
+    }
     if (ctx->needs_input_grad(0)) {
-      // dx = a W + x (W^T diag(b) W) + the sparse rows times W; the sparse rows as a one-hot
-      // (M, P, F) product (deterministic), in float32 at least.
+      // dx = a W + x (W^T diag(b) W) + the sparse rows times W
       const at::Tensor dx = cast(at::matmul(a, w), x.scalar_type())
                                 .add(at::matmul(x, cast(at::matmul(w.t(), b.unsqueeze(1).mul(w)), x.scalar_type())));
-      const auto acc = at::promote_types(x.scalar_type(), at::kFloat);
-      at::Tensor slots = at::zeros({m, p, w.size(0)}, x.options().dtype(acc));
-      slots.scatter_(1, index.unsqueeze(1), cast(sparse, acc).unsqueeze(1));
-      grad_x = dx.add(cast(at::matmul(slots.reshape({m * p, -1}), cast(w, acc)).reshape({m, p, c}), x.scalar_type()));
+      grad_x = dx.add(cast(at::matmul(slots, cast(w, acc)).reshape({m, p, c}), x.scalar_type()));
     }
     if (ctx->needs_input_grad(1)) {
-      // dW = dy^T x = a sum(x) + b (W sum(x x^T)) + sum over pillars of sparse x_selected
+      // dW = dy^T x = a sum(x) + b (W sum(x x^T)) + the sparse rows' transpose times x (a product
+      // over the N rows in `acc`, as mmdet3d's own dW = dy^T x is in the input's precision)
       const at::Tensor sum_x = mean_x.mul(n);
       const at::Tensor second = cov.mul(n).add(at::outer(sum_x, mean_x));  // sum over rows of x x^T
-      const at::Tensor flat_index =
-          index.add(at::arange(m, index.options()).unsqueeze(1).mul(p)).reshape({-1});
-      const at::Tensor picked = x.reshape({m * p, c}).index_select(0, flat_index).view({m, -1, c});  // (M, F, C)
-      const at::Tensor sparse_term =
-          picked.mul(cast(sparse, x.scalar_type()).unsqueeze(-1)).sum(at::IntArrayRef{0}, false, at::kDouble);
+      // as (x^T slots)^T: the same product, 3x faster than slots^T x on a CPU BLAS (N ~ 600 k rows)
+      const at::Tensor sparse_term = cast(at::matmul(cast(x.reshape({m * p, c}), acc).t(), slots).t(), at::kDouble);
       grad_weight = cast(a.unsqueeze(1).mul(sum_x).add(b.unsqueeze(1).mul(at::matmul(w, second))).add(sparse_term),
                          weight.scalar_type());
     }

@@ -13,15 +13,17 @@ Two facts make most of that unnecessary:
   column sums and the C x C Gram matrix of x (C ~ 10, F ~ 64): ``mean = W mean_x``,
   ``var = diag(W Cov_x W^T)``. In the backward the gradient of y is, per channel, an affine
   function of y plus one entry per (pillar, channel) (the selected slot), so ``dW = dy^T x`` and
-  ``dx = dy W`` again reduce to the Gram matrix, the column sums and a gather of the selected rows.
+  ``dx = dy W`` again reduce to the Gram matrix, the column sums and one product each with the
+  one-hot (N, F) matrix of those entries.
 
 The op is ``torch.ops.livip3d.pfn_batch_norm_max`` (``csrc/pfn_batch_norm.cpp``, its autograd in
-``csrc/autograd/pfn_batch_norm.cpp``): the same ATen calls as a Python ``autograd.Function``
-would make, from C++, because on a GPU this layer's ~70 small calls cost more host time than its
-kernels take (H200: ~4 ms of host time per step against ~1 ms of kernels).
+``csrc/autograd/pfn_batch_norm.cpp``): ATen calls from C++, because on a GPU this layer's small
+calls cost more host time than its kernels take when a Python ``autograd.Function`` makes them
+(H200: ~4 ms of host time per step against ~1 ms of kernels).
 
-The statistics and the reductions over N are taken in float64 (the Gram matrix of centred x, no
-cancellation), so the float32 result is at least as close to a float64 truth as mmdet3d's.
+The statistics are taken in float64 (the Gram matrix of centred x, no cancellation); the products
+with the one-hot matrix in float32 at least, as mmdet3d's own ``dy^T x`` and ``dy W`` are. The
+float32 result is at least as close to a float64 truth as mmdet3d's (tested within 4x of its error).
 Padded slots count in the statistics, as in mmdet3d (they are rows of x like any other).
 Ties: where two slots give the same y the first is selected, as torch.max / torch.min return;
 where s_f == 0 every slot gives the same z and slot 0 is selected, as torch.max over equal values
