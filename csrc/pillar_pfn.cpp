@@ -10,6 +10,8 @@ GridSpec check_pillar_pfn(const at::Tensor& voxels, const at::Tensor& num_points
                           const at::Tensor& weight, const at::Tensor& bias, bool with_center_z,
                           bool with_distance) {
   const GridSpec grid = check_pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range);
+  TORCH_CHECK_VALUE(voxels.size(1) >= 1, "voxels must have at least one slot (max_points >= 1) for the max over "
+                    "the slots, got shape ", voxels.sizes());
   check_folded_pfn(weight, bias, voxels, "voxels", voxels.size(2), with_center_z, with_distance);
   return grid;
 }

@@ -171,6 +171,7 @@ BAD_INPUTS = [
     ("num_points int64", lambda: (_V, _N.long(), _C, _W, _B), TypeError, r"num_points must be int32"),
     ("coors 2 columns", lambda: (_V, _N, _C[:, :2], _W, _B), ValueError, r"coors must have shape"),
     ("weight a list", lambda: (_V, _N, _C, _W.tolist(), _B), TypeError, r"weight must be a torch.Tensor"),
+    ("no slots", lambda: (_V[:, :0], _N, _C, _W, _B), ValueError, r"voxels must have at least one slot"),
 ]
 
 

@@ -169,6 +169,9 @@ def check_pillar_pfn(voxels: torch.Tensor, num_points: torch.Tensor, coors: torc
                      with_center_z: bool = False, with_distance: bool = False) -> None:
     """check_pillar_pfn (csrc/pillar_pfn.cpp)."""
     check_pillar_features(voxels, num_points, coors, voxel_size, point_cloud_range)
+    if voxels.shape[1] < 1:
+        raise ValueError(f"voxels must have at least one slot (max_points >= 1) for the max over the slots, "
+                         f"got shape {tuple(voxels.shape)}")
     _check_folded_pfn(weight, bias, voxels, "voxels", voxels.shape[2], with_center_z, with_distance)
 
 
