@@ -7,8 +7,9 @@ scene (6 cameras at ``--size``, 10-sweep LiDAR), fused backend against the refer
 each under ``torch.autocast("cuda", torch.bfloat16)`` and in fp32 with TF32 on, timed
 interleaved (CUDA events around whole steps, medians). Peak memory is
 ``torch.cuda.max_memory_allocated`` over the timed steps of one variant, with the model, its
-gradients and the AdamW state counted in. ``--profile`` adds the top CUDA kernels of one fused
-bf16 step (torch.profiler). CPU: the tiny model on a tiny scene, a smoke run of the same code.
+gradients and the AdamW state counted in. ``--profile`` adds, for one fused bf16 step, its kernel
+time against its wall time, the aten calls and launches the host made, its host syncs by source
+line and its top CUDA kernels (torch.profiler). CPU: the tiny model on a tiny scene, a smoke run of the same code.
 
     python -m benchmarks.bench_train                       # on CUDA when there is a GPU
     python -m benchmarks.bench_train --size 544x900 --profile --json train.json
@@ -88,14 +89,38 @@ def _time_steps(case: _Case, backend: str, precision: str, steps: int) -> tuple[
     return times, peak
 
 
+def host_summary(events, wall_ms: float) -> str:
+    """One line on where a profiled step's time went: kernel time (each kernel counted once, as
+    the profiler's device rows), the aten calls and kernel launches the host made, against the
+    step's wall time. `events`: ``prof.key_averages()`` of a profile with CUDA activity."""
+    kernels = sum(e.self_device_time_total for e in events if e.device_type == torch.autograd.DeviceType.CUDA) / 1e3
+    calls = sum(e.count for e in events if e.key.startswith(("aten::", "livip3d::")))
+    launches = sum(e.count for e in events if e.key.startswith(("cudaLaunchKernel", "cuLaunchKernel")))
+    launch_ms = sum(e.self_cpu_time_total for e in events if e.key.startswith(("cudaLaunchKernel", "cuLaunchKernel"))) / 1e3
+    return (f"one step: {wall_ms:.1f} ms wall, {kernels:.1f} ms of kernels; {calls} aten calls (nested ones "
+            f"included), {launches} kernel launches ({launch_ms:.1f} ms of host time in the launch calls)")
+
+
 def _profile(case: _Case, rows: int = 20) -> str:
     from torch.profiler import ProfilerActivity, profile
 
+    from .bench_model import sync_sites
+
     case.step("fused", "bf16")
+    torch.cuda.synchronize(case.device)
+    began = time.perf_counter()
+    case.step("fused", "bf16")
+    torch.cuda.synchronize(case.device)
+    wall_ms = (time.perf_counter() - began) * 1e3
     with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
         case.step("fused", "bf16")
         torch.cuda.synchronize(case.device)
-    return prof.key_averages().table(sort_by="cuda_time_total", row_limit=rows, max_name_column_width=60)
+    events = prof.key_averages()
+    sites = sync_sites(lambda: case.step("fused", "bf16"), case.device) or {}
+    syncs = f"{sum(sites.values())} host syncs (torch.cuda.set_sync_debug_mode)" + "".join(
+        f"\n  {count} x {site}" for site, count in sorted(sites.items(), key=lambda kv: -kv[1])[:12])
+    return "\n".join([host_summary(events, wall_ms), syncs,
+                      events.table(sort_by="cuda_time_total", row_limit=rows, max_name_column_width=60)])
 
 
 def run(device: torch.device | str, image_size: tuple[int, int] = (900, 1600), clip_length: int = 3,
@@ -152,7 +177,8 @@ def run(device: torch.device | str, image_size: tuple[int, int] = (900, 1600), c
             row["target_met"] = met
             rows.append(row)
         if profile and cuda and fused not in errors:
-            rows.append(dict(info="top CUDA kernels of one fused bf16 training step:\n" + _profile(case)))
+            rows.append(dict(info="one fused bf16 training step, profiled (host time, syncs, top CUDA kernels):\n"
+                                  + _profile(case)))
         return rows
     finally:
         torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32, torch.backends.cudnn.benchmark = previous
@@ -166,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clip-length", type=int, default=3, help="key frames per clip (default 3)")
     parser.add_argument("--steps", type=int, default=5, help="timed steps per variant and round (default 5)")
     parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds over the variants (default 2)")
-    parser.add_argument("--profile", action="store_true", help="also the top CUDA kernels of a fused bf16 step")
+    parser.add_argument("--profile", action="store_true", help="also where one fused bf16 step's time goes (kernels against wall time, launches, host syncs, top kernels)")
     parser.add_argument("--json", metavar="PATH", help="write the rows as JSON here")
     args = parser.parse_args(argv)
     height, width = (int(v) for v in args.size.lower().split("x"))
