@@ -83,10 +83,13 @@ def build_norm_1d(norm_cfg: Mapping[str, Any] | None, num_features: int) -> nn.M
     return norm
 
 
-def _fold_norm(norm: nn.Module) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """(scale, shift) of an eval-mode batch norm with running statistics, else None."""
-    if not isinstance(norm, nn.modules.batchnorm._BatchNorm) or norm.training or norm.running_var is None:
-        return None
+def _foldable(norm: nn.Module) -> bool:
+    """Whether `norm` is an eval-mode batch norm with running statistics (an affine map)."""
+    return isinstance(norm, nn.modules.batchnorm._BatchNorm) and not norm.training and norm.running_var is not None
+
+
+def _fold_norm(norm: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+    """(scale, shift) of a `_foldable` batch norm."""
     scale = torch.rsqrt(norm.running_var + norm.eps)
     shift = -norm.running_mean * scale
     if norm.affine:
@@ -320,7 +323,7 @@ class PillarFeatureNet(nn.Module):
             return None
         layer = self.pfn_layers[0]
         norm = layer.norm
-        if not isinstance(norm, nn.modules.batchnorm._BatchNorm) or norm.training or norm.running_var is None:
+        if not _foldable(norm):
             return None
         sources = (layer.linear.weight, norm.running_mean, norm.running_var, norm.weight, norm.bias)
         try:

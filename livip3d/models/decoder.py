@@ -49,10 +49,11 @@ def decode_boxes(code: torch.Tensor, pc_range: Sequence[float]) -> torch.Tensor:
 
 
 @functools.lru_cache(maxsize=64)
-def _range_corner_extent(pc_range: tuple[float, ...], dtype: torch.dtype,
+def range_corner_extent(pc_range: tuple[float, ...], dtype: torch.dtype,
                          device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """The range's low corner (3,) and extent (3,) in `dtype` on `device`, made once per range,
-    dtype and device (a host-to-device copy per call would be a host sync per call on a GPU)."""
+    dtype and device (a host-to-device copy per call would be a host sync per call on a GPU). The
+    extent is taken in `dtype`, as the difference of the two rounded corners."""
     low = torch.tensor(pc_range[:3], dtype=dtype)
     return low.to(device), (torch.tensor(pc_range[3:], dtype=dtype) - low).to(device)
 
@@ -60,7 +61,7 @@ def _range_corner_extent(pc_range: tuple[float, ...], dtype: torch.dtype,
 def encode_boxes(boxes: torch.Tensor, pc_range: Sequence[float]) -> torch.Tensor:
     """(..., 9) boxes (x, y, z, w, l, h, yaw, vx, vy) -> (..., 10) box code; the inverse of
     `decode_boxes` (sizes clamped to >= 1 cm before the log)."""
-    low, extent = _range_corner_extent(tuple(float(v) for v in pc_range), boxes.dtype, boxes.device)
+    low, extent = range_corner_extent(tuple(float(v) for v in pc_range), boxes.dtype, boxes.device)
     centre = (boxes[..., 0:3] - low) / extent
     size = boxes[..., 3:6].clamp(min=1e-2).log()
     yaw = boxes[..., 6]

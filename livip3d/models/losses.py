@@ -11,7 +11,8 @@ import torch
 import torch.nn.functional as F
 
 from ..metrics.assignment import linear_sum_assignment
-from .decoder import encode_boxes
+from .decoder import encode_boxes, range_corner_extent
+from .tracking import from_host
 
 __all__ = ["assign_queries", "sigmoid_focal_loss", "trajectory_loss", "LossWeights", "frame_loss", "clip_loss",
            "metric_box_code"]
@@ -38,12 +39,11 @@ def _metric_scale_offset(pc_range: tuple[float, ...], width: int, dtype: torch.d
                          device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """`metric_box_code`'s per-entry scale (the range's extent on the centres, else 1) and offset
     (its low corner on the centres, else 0), made once per range, width, dtype and device: a
-    host-to-device copy per call would be a host sync per call on a GPU. The extent is taken in
-    `dtype`, as the difference of the two rounded corners."""
-    low = torch.tensor(pc_range[:3], dtype=dtype)
+    host-to-device copy per call would be a host sync per call on a GPU."""
+    low, extent = range_corner_extent(pc_range, dtype, torch.device("cpu"))
     scale = torch.ones(width, dtype=dtype)
     offset = torch.zeros(width, dtype=dtype)
-    scale[list(_CENTRE_ENTRIES)] = torch.tensor(pc_range[3:], dtype=dtype) - low
+    scale[list(_CENTRE_ENTRIES)] = extent
     offset[list(_CENTRE_ENTRIES)] = low
     return scale.to(device), offset.to(device)
 
@@ -92,9 +92,8 @@ def assign_queries(cls_logits: torch.Tensor, box_code: torch.Tensor, track_gt_id
         l1 = (torch.abs(predicted[:, None] - target[None]) * _box_code_weights(target.dtype, device)).sum(-1)
         cost = -probs[:, gt_labels[free]] + box_weight * l1
     rows, cols = linear_sum_assignment(cost.cpu().numpy())
-    pairs = torch.from_numpy(np.stack([np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)]))
-    # one copy back for both, from pinned memory on a GPU so that the host does not wait for it
-    pairs = pairs.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else pairs.to(device)
+    pairs = from_host(torch.from_numpy(np.stack([np.asarray(rows, dtype=np.int64),
+                                                 np.asarray(cols, dtype=np.int64)])), device)  # one copy for both
     gt_index[num_tracks + pairs[0]] = free[pairs[1]]
     return gt_index
 

@@ -128,10 +128,15 @@ def suppress_births(candidates: torch.Tensor, is_track: torch.Tensor, kept_track
                 continue
         born[index] = True
         anchors.append(index)
-    result = torch.from_numpy(born)
-    if candidates.device.type == "cuda":  # pinned, so that the copy back does not wait either
-        return result.pin_memory().to(candidates.device, non_blocking=True)
-    return result.to(candidates.device)
+    return from_host(torch.from_numpy(born), candidates.device)
+
+
+def from_host(tensor: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """A host tensor on `device`; to a GPU from pinned memory without blocking, so that the host
+    does not wait for the copy (the caching host allocator keeps the pinned buffer until it is done)."""
+    if device.type == "cuda":
+        return tensor.pin_memory().to(device, non_blocking=True)
+    return tensor.to(device)
 
 
 class TemporalMemoryAttention(nn.Module):
