@@ -79,7 +79,9 @@ at::Tensor pillar_encode_cuda(const at::Tensor& points_in, c10::SymIntArrayRef s
                        static_cast<int>(out_channels), static_cast<int>(max_points), nx, problem.grid.num_cells()};
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "pillar_encode_cuda", [&] {
     using acc_t = at::opmath_type<scalar_t>;
-    const size_t shared = pfn_shared_bytes<acc_t>("pillar_encode", shape.out_channels, shape.width, shape.max_points);
+    // from the int64 sizes, before the int fields of `shape` are trusted (the 48 KiB bound keeps them small)
+    const size_t shared = pfn_shared_bytes<acc_t>(
+        "pillar_encode", out_channels, decorated_width(points.size(1), with_center_z, with_distance), max_points);
     if (points.size(0) > 0) {
       const unsigned int blocks = blocks_for(rows, kPfnWarpsPerBlock);
       encode_pillars<scalar_t><<<blocks, kPfnWarpsPerBlock * 32, shared, stream>>>(

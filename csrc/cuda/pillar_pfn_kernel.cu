@@ -67,7 +67,9 @@ at::Tensor pillar_pfn_cuda(const at::Tensor& voxels_in, const at::Tensor& num_po
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, voxels.scalar_type(), "pillar_pfn_cuda", [&] {
     using acc_t = at::opmath_type<scalar_t>;
-    const size_t shared = pfn_shared_bytes<acc_t>("pillar_pfn", shape.out_channels, shape.width, shape.max_points);
+    // from the int64 sizes, before the int fields of `shape` are trusted (the 48 KiB bound keeps them small)
+    const size_t shared = pfn_shared_bytes<acc_t>(
+        "pillar_pfn", weight.size(0), decorated_width(voxels.size(2), with_center_z, with_distance), voxels.size(1));
     voxel_pfn<scalar_t><<<blocks_for(shape.rows, kPfnWarpsPerBlock), kPfnWarpsPerBlock * 32, shared, stream>>>(
         voxels.const_data_ptr<scalar_t>(), num_points.const_data_ptr<int32_t>(), coors.const_data_ptr<int32_t>(),
         spec.as<acc_t>(), make_decorations<acc_t>(spec, with_center_z, with_distance), shape,
