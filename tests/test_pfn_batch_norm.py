@@ -86,15 +86,16 @@ def test_applies_only_to_batch_statistics():
     assert not pfn_batch_norm.applies(nn.SyncBatchNorm(4))
 
 
-def test_float32_error_no_worse_than_plain():
+@pytest.mark.parametrize("device", devices)
+def test_float32_error_no_worse_than_plain(device):
     """float32 against the float64 truth: within the plain float32 composition's own error."""
-    x, weight, gen = _case(3, m=2000, p=20, c=10, f=64)
-    g = torch.randn(2000, 1, 64, generator=gen, dtype=torch.float64)
+    x, weight, gen = _case(3, m=2000, p=20, c=10, f=64, device=device)
+    g = torch.randn(2000, 1, 64, generator=gen, dtype=torch.float64).to(device)
     errors = {}
     truth = None
     for label, fn, dtype in (("truth", _plain, torch.float64), ("plain", _plain, torch.float32),
                              ("gram", pfn_batch_norm.linear_batch_norm_relu_max, torch.float32)):
-        norm = nn.BatchNorm1d(64, eps=1e-3, momentum=0.01).to(dtype).train()
+        norm = nn.BatchNorm1d(64, eps=1e-3, momentum=0.01).to(device, dtype).train()
         w = weight.to(dtype).requires_grad_()
         out = fn(x.to(dtype), w, norm)
         (grad_w,) = torch.autograd.grad((out * g.to(dtype)).sum(), [w])
@@ -141,3 +142,118 @@ def test_op_bad_input(make, error, match):
     x, weight, _ = _case(4, m=10, p=4)
     with pytest.raises(error, match=match):
         torch.ops.livip3d.pfn_batch_norm_max(*make(x, weight), 1e-3)
+
+
+def test_op_backward_bad_input():
+    """The backward op checks what it is given (its CUDA kernels index with it)."""
+    x, weight, _ = _case(4, m=10, p=4)
+    r = torch.ops.livip3d._pfn_batch_norm_max_forward(x, weight, None, None, 1e-3)
+    out, mean, var, selected, index, mean_x, cov, invstd, scale = r
+    args = [torch.ones_like(out), x, weight, None, out, selected, index, mean_x, cov, mean, invstd, scale, [True, True]]
+    torch.ops.livip3d._pfn_batch_norm_max_backward(*args)
+    with pytest.raises(ValueError, match=r"grad, out, selected and index must have shape \(10, 16\)"):
+        torch.ops.livip3d._pfn_batch_norm_max_backward(*([out[:5]] + args[1:]))
+    with pytest.raises(TypeError, match="index int64"):
+        torch.ops.livip3d._pfn_batch_norm_max_backward(*(args[:6] + [index.int()] + args[7:]))
+    with pytest.raises(ValueError, match=r"mean, invstd and scale must have shape \(16,\)"):
+        torch.ops.livip3d._pfn_batch_norm_max_backward(*(args[:11] + [scale[:3]] + args[12:]))
+
+
+@pytest.mark.parametrize("device", devices)
+def test_no_pillars(device):
+    """M = 0: an empty output, statistics of nothing (mean 0, var 0) and zero gradients, not NaN."""
+    weight = torch.randn(16, 9, dtype=torch.float64, device=device, requires_grad=True)
+    gamma = torch.ones(16, dtype=torch.float64, device=device, requires_grad=True)
+    beta = torch.zeros(16, dtype=torch.float64, device=device, requires_grad=True)
+    x = torch.zeros(0, 4, 9, dtype=torch.float64, device=device, requires_grad=True)
+    out, mean, var = torch.ops.livip3d.pfn_batch_norm_max(x, weight, gamma, beta, 1e-3)
+    assert out.shape == (0, 16) and not mean.any() and not var.any()
+    grads = torch.autograd.grad(out.sum(), [x, weight, gamma, beta])
+    assert grads[0].shape == x.shape
+    for g in grads[1:]:
+        assert torch.equal(g, torch.zeros_like(g))
+
+
+# ---------------------------------------------------------------- the CUDA kernels against the CPU
+def _run_op(x, weight, gamma, beta, g):
+    leaves = [t.detach().clone().requires_grad_() for t in (x, weight, gamma, beta)]
+    out, mean, var = torch.ops.livip3d.pfn_batch_norm_max(*leaves, 1e-3)
+    grads = torch.autograd.grad((out * g).sum(), leaves)
+    return [out, mean, var, *grads]
+
+
+def _paper_case(seed, m=3000, p=20, c=11, f=64, dtype=torch.float64):
+    x, weight, gen = _case(seed, m=m, p=p, c=c, f=f, dtype=dtype)
+    gamma = (torch.randn(f, generator=gen, dtype=torch.float64) + 0.3).to(dtype)  # some negative
+    gamma[5] = 0.0
+    beta = torch.randn(f, generator=gen, dtype=torch.float64).to(dtype)
+    g = torch.randn(m, f, generator=gen, dtype=torch.float64).to(dtype)
+    return x, weight, gamma, beta, g
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("shape", [dict(), dict(m=7, p=3, c=4, f=5), dict(m=2, p=1, c=20, f=130), dict(c=100, f=8)],
+                         ids=["paper", "small", "one-slot-wide", "past-the-kernels"])
+def test_cuda_matches_cpu_float64(shape):
+    """float64 on the GPU (the kernels; the last shape falls back to the ATen version) against the
+    CPU: outputs, statistics and every gradient to 1e-10, the same slots selected."""
+    x, weight, gamma, beta, g = _paper_case(0, **shape)
+    cpu = _run_op(x, weight, gamma, beta, g)
+    cuda = _run_op(*(t.cuda() for t in (x, weight, gamma, beta, g)))
+    names = ["out", "mean", "var", "grad x", "grad weight", "grad gamma", "grad beta"]
+    for name, a, b in zip(names, cpu, cuda):
+        torch.testing.assert_close(b.cpu(), a, rtol=1e-10, atol=1e-10, msg=lambda s: f"{name}: {s}")
+    fwd = [torch.ops.livip3d._pfn_batch_norm_max_forward(*(t.to(d) for t in (x, weight, gamma, beta)), 1e-3)
+           for d in ("cpu", "cuda")]
+    assert torch.equal(fwd[1][4].cpu(), fwd[0][4]), "selected slots differ"
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+def test_cuda_low_precision_against_float64(dtype):
+    """float32, float16 and bfloat16 on the GPU against the float64 truth: within 4x the CPU's own
+    error at that dtype (the ATen version), or that dtype's resolution on a value of 1."""
+    x, weight, gamma, beta, g = _paper_case(1, m=1500)
+    truth = _run_op(x, weight, gamma, beta, g)
+    low = [t.to(dtype) for t in (x, weight, gamma, beta, g)]
+    cpu = _run_op(*low)
+    cuda = _run_op(*(t.cuda() for t in low))
+    eps = torch.finfo(dtype).eps
+    for i, name in enumerate(["out", "mean", "var", "grad x", "grad weight", "grad gamma", "grad beta"]):
+        scale = truth[i].abs().max().clamp_min(1e-30)
+        err = {k: float((r[i].double().cpu() - truth[i]).abs().max() / scale) for k, r in (("cpu", cpu), ("cuda", cuda))}
+        assert err["cuda"] <= 4 * max(err["cpu"], eps), (name, err)
+
+
+@pytest.mark.cuda
+def test_cuda_deterministic():
+    """No atomics: forward and backward bitwise equal run to run, under deterministic mode too."""
+    x, weight, gamma, beta, g = (t.float().cuda() for t in _paper_case(2, m=8000))
+    first = _run_op(x, weight, gamma, beta, g)
+    with _deterministic():
+        for _ in range(5):
+            again = _run_op(x, weight, gamma, beta, g)
+            for a, b in zip(first, again):
+                assert torch.equal(a, b)
+
+
+class _deterministic:
+    def __enter__(self):
+        self.before = torch.are_deterministic_algorithms_enabled()
+        torch.use_deterministic_algorithms(True)
+
+    def __exit__(self, *exc):
+        torch.use_deterministic_algorithms(self.before)
+
+
+@pytest.mark.cuda
+def test_cuda_non_finite_like_cpu():
+    """A NaN or an inf in one pillar's slot: NaN and inf land where the CPU's do."""
+    x, weight, gamma, beta, g = _paper_case(3, m=200)
+    for value in (float("nan"), float("inf")):
+        bad = x.clone()
+        bad[17, 2, 1] = value
+        cpu = _run_op(bad, weight, gamma, beta, g)
+        cuda = _run_op(*(t.cuda() for t in (bad, weight, gamma, beta, g)))
+        for a, b in zip(cpu, cuda):
+            assert torch.equal(a.isnan(), b.cpu().isnan()) and torch.equal(a.isinf(), b.cpu().isinf())
