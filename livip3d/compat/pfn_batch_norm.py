@@ -16,10 +16,9 @@ Two facts make most of that unnecessary:
   ``dx = dy W`` again reduce to the Gram matrix, the column sums and one product each with the
   one-hot (N, F) matrix of those entries.
 
-The op is ``torch.ops.livip3d.pfn_batch_norm_max`` (``csrc/pfn_batch_norm.cpp``, its autograd in
-``csrc/autograd/pfn_batch_norm.cpp``): ATen calls from C++, because on a GPU this layer's small
-calls cost more host time than its kernels take when a Python ``autograd.Function`` makes them
-(H200: ~4 ms of host time per step against ~1 ms of kernels).
+The op is ``torch.ops.livip3d.pfn_batch_norm_max`` (``csrc/pfn_batch_norm.cpp``; docs/design.md
+§6.2): ATen calls on the CPU, and on a GPU six CUDA kernels per forward + backward instead of ~60
+small ATen calls, because there the layer's launches cost more host time than its arithmetic.
 
 The statistics are taken in float64 (the Gram matrix of centred x, no cancellation); the products
 with the one-hot matrix in float32 at least, as mmdet3d's own ``dy^T x`` and ``dy W`` are. The
