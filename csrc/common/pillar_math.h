@@ -29,7 +29,9 @@ struct VoxelGrid {
 LIVIP3D_UNROLL
     for (int d = 0; d < 3; ++d) {
       if (!(p[d] >= lo[d] && p[d] < hi[d])) return false;  // false for NaN as well
-      const int64_t q = static_cast<int64_t>(::floor((p[d] - lo[d]) / size[d]));
+      // p >= lo makes the quotient >= +0 and finite, where truncation is floor (and, unlike
+      // ::floor without SSE4.1, no library call per axis on the CPU)
+      const int64_t q = static_cast<int64_t>((p[d] - lo[d]) / size[d]);
       c[d] = static_cast<int32_t>(q < dims[d] ? q : dims[d] - 1);
     }
     return true;

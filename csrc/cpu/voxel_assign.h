@@ -25,32 +25,35 @@ struct VoxelAssignment {
 };
 
 // Open addressing over the cells that received a voxel; at most max_voxels per sample, so the
-// table never grows.
+// table never grows. A cell's key and row share one entry (one cache line per probe), and
+// prefetch() lets the pass over the points ask for a later point's entry ahead of time: the
+// table is larger than the L1 and the points visit it in no particular order.
 class CellTable {
  public:
   explicit CellTable(int64_t max_entries) {
     int64_t capacity = 16;
     while (capacity < 2 * max_entries) capacity <<= 1;
-    keys_.assign(capacity, -1);
-    rows_.assign(capacity, 0);
+    entries_.assign(capacity, Entry{});
     mask_ = static_cast<uint64_t>(capacity - 1);
   }
-  void clear() { std::fill(keys_.begin(), keys_.end(), int64_t{-1}); }
+  void clear() { std::fill(entries_.begin(), entries_.end(), Entry{}); }
+  void prefetch(int64_t cell) const { __builtin_prefetch(&entries_[home(cell)]); }
   // The row of `cell`, or -1 when the cell has none.
   int64_t find(int64_t cell, uint64_t* slot) const {
-    uint64_t h = (static_cast<uint64_t>(cell) * 0x9E3779B97F4A7C15ull) >> 20 & mask_;
-    while (keys_[h] != -1 && keys_[h] != cell) h = (h + 1) & mask_;
+    uint64_t h = home(cell);
+    while (entries_[h].key != -1 && entries_[h].key != cell) h = (h + 1) & mask_;
     *slot = h;
-    return keys_[h] == cell ? rows_[h] : -1;
+    return entries_[h].key == cell ? entries_[h].row : -1;
   }
-  void insert_at(uint64_t slot, int64_t cell, int64_t row) {
-    keys_[slot] = cell;
-    rows_[slot] = row;
-  }
+  void insert_at(uint64_t slot, int64_t cell, int64_t row) { entries_[slot] = Entry{cell, row}; }
 
  private:
-  std::vector<int64_t> keys_;
-  std::vector<int64_t> rows_;
+  struct Entry {
+    int64_t key = -1;
+    int64_t row = 0;
+  };
+  uint64_t home(int64_t cell) const { return (static_cast<uint64_t>(cell) * 0x9E3779B97F4A7C15ull) >> 20 & mask_; }
+  std::vector<Entry> entries_;
   uint64_t mask_;
 };
 
@@ -86,7 +89,10 @@ inline VoxelAssignment assign_voxels(const at::Tensor& points, const VoxelizePro
     if (b > 0) table.clear();
     const int64_t first_row = a.num_rows;
     int64_t last_cell = -1, last_row = -1;  // LiDAR points come in runs through one cell
-    for (int64_t i = problem.offsets[b]; i < problem.offsets[b + 1]; ++i) {
+    constexpr int64_t kAhead = 16;           // points between a prefetch and its lookup
+    const int64_t end = problem.offsets[b + 1];
+    for (int64_t i = problem.offsets[b]; i < end; ++i) {
+      if (i + kAhead < end && cell[i + kAhead] >= 0) table.prefetch(cell[i + kAhead]);
       const int64_t c = cell[i];
       if (c < 0) continue;
       int64_t row = last_row;
