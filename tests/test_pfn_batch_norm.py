@@ -185,7 +185,7 @@ def _run_op(x, weight, gamma, beta, g):
 def _paper_case(seed, m=3000, p=20, c=11, f=64, dtype=torch.float64):
     x, weight, gen = _case(seed, m=m, p=p, c=c, f=f, dtype=dtype)
     gamma = (torch.randn(f, generator=gen, dtype=torch.float64) + 0.3).to(dtype)  # some negative
-    gamma[5] = 0.0
+    gamma[min(5, f - 1)] = 0.0
     beta = torch.randn(f, generator=gen, dtype=torch.float64).to(dtype)
     g = torch.randn(m, f, generator=gen, dtype=torch.float64).to(dtype)
     return x, weight, gamma, beta, g
