@@ -29,7 +29,8 @@ namespace livip3d {
 namespace cuda {
 namespace {
 
-constexpr int kReduceThreads = 256;   // gram_partials, finalize_*, channel_partials
+constexpr int kReduceThreads = 256;   // gram_partials, channel_partials
+constexpr int kFinalizeThreads = 1024;  // finalize_*: one block, one warp per entry of the partials
 constexpr int kTileRows = 64;         // rows of x per gram_partials tile
 constexpr int kTilePillars = 32;      // pillars per channel_partials tile
 constexpr int kMaxPerThread = 16;     // accumulators per thread in the partial kernels
@@ -137,7 +138,7 @@ __global__ void __launch_bounds__(kReduceThreads)
 
 // One block: the statistics of the rows and of y = x W^T per channel.
 template <typename scalar_t>
-__global__ void __launch_bounds__(kReduceThreads)
+__global__ void __launch_bounds__(kFinalizeThreads)
     finalize_stats(const double* __restrict__ partials, int blocks, const scalar_t* __restrict__ x, int64_t rows,
                    int c, const scalar_t* __restrict__ weight, int channels, const scalar_t* __restrict__ gamma,
                    const scalar_t* __restrict__ beta, double eps, double* __restrict__ mean_x, double* __restrict__ cov,
@@ -297,13 +298,13 @@ __global__ void __launch_bounds__(kReduceThreads)
 
 // One block: dz's sums, then the gradients of gamma, beta and the weight, and what input_grad
 // needs (A = W^T diag(b) W (c, c) and a W (c,), in `dx_terms`).
-template <typename scalar_t, typename param_t>
-__global__ void __launch_bounds__(kReduceThreads)
+template <typename scalar_t>
+__global__ void __launch_bounds__(kFinalizeThreads)
     finalize_grads(const double* __restrict__ partials, int blocks, int64_t rows, int c, int channels,
                    const scalar_t* __restrict__ weight, const double* __restrict__ mean_x,
                    const double* __restrict__ cov, const double* __restrict__ mean, const double* __restrict__ invstd,
-                   const double* __restrict__ scale, scalar_t* __restrict__ grad_weight, param_t* __restrict__ grad_gamma,
-                   param_t* __restrict__ grad_beta, double* __restrict__ dx_terms) {
+                   const double* __restrict__ scale, scalar_t* __restrict__ grad_weight, scalar_t* __restrict__ grad_gamma,
+                   scalar_t* __restrict__ grad_beta, double* __restrict__ dx_terms) {
   extern __shared__ double grads_shared[];
   const int width = c + 2, entries = channels * width;
   double* totals = grads_shared;     // (channels, width)
@@ -317,8 +318,8 @@ __global__ void __launch_bounds__(kReduceThreads)
     b[f] = -scale[f] * d_gamma * invstd[f] / n;
     a[f] = -scale[f] * d_beta / n - b[f] * mean[f];
     if (grad_gamma) {
-      grad_gamma[f] = static_cast<param_t>(d_gamma);
-      grad_beta[f] = static_cast<param_t>(d_beta);
+      grad_gamma[f] = static_cast<scalar_t>(d_gamma);
+      grad_beta[f] = static_cast<scalar_t>(d_beta);
     }
   }
   __syncthreads();
@@ -472,7 +473,7 @@ ForwardTuple forward_cuda(const at::Tensor& x_in, const at::Tensor& weight_in, c
     gram_partials<scalar_t><<<blocks, kReduceThreads, gram_shared_bytes(c), stream>>>(xp, rows, static_cast<int>(c),
                                                                                       partials);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
-    finalize_stats<scalar_t><<<1, kReduceThreads, stats_shared_bytes(c), stream>>>(
+    finalize_stats<scalar_t><<<1, kFinalizeThreads, stats_shared_bytes(c), stream>>>(
         partials, blocks, xp, rows, static_cast<int>(c), wp, static_cast<int>(channels),
         g.defined() ? g.const_data_ptr<scalar_t>() : nullptr, bt.defined() ? bt.const_data_ptr<scalar_t>() : nullptr,
         eps, r.mean_x.mutable_data_ptr<double>(), r.cov.mutable_data_ptr<double>(), r.mean.mutable_data_ptr<double>(),
@@ -527,7 +528,7 @@ PfnBatchNormGrads backward_cuda(const at::Tensor& grad_in, const at::Tensor& x_i
         invstd.const_data_ptr<double>(), m, static_cast<int>(p), static_cast<int>(c), static_cast<int>(channels),
         partials);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
-    finalize_grads<scalar_t, scalar_t><<<1, kReduceThreads, grads_shared_bytes(c, channels), stream>>>(
+    finalize_grads<scalar_t><<<1, kFinalizeThreads, grads_shared_bytes(c, channels), stream>>>(
         partials, blocks, m * p, static_cast<int>(c), static_cast<int>(channels), weight.const_data_ptr<scalar_t>(),
         mx.const_data_ptr<double>(), cv.const_data_ptr<double>(), mean.const_data_ptr<double>(),
         invstd.const_data_ptr<double>(), scale.const_data_ptr<double>(),
