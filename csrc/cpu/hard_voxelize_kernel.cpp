@@ -11,6 +11,22 @@
 namespace livip3d {
 namespace {
 
+// Copies one point's `channels` values. A loop of a fixed, small count compiles to a few moves;
+// std::copy of a run-time count is a memmove call per point (~7 % of hard_voxelize's CPU time).
+template <typename scalar_t>
+inline void copy_point(const scalar_t* src, scalar_t* dst, int64_t channels) {
+  switch (channels) {
+    case 4:
+      for (int c = 0; c < 4; ++c) dst[c] = src[c];
+      return;
+    case 5:
+      for (int c = 0; c < 5; ++c) dst[c] = src[c];
+      return;
+    default:
+      std::copy(src, src + channels, dst);
+  }
+}
+
 // Fills voxels (rows, max_points, C), coors and num_points for `rows` rows (>= a.num_rows; the
 // rest is padding).
 void fill_outputs(const at::Tensor& points, const cpu::VoxelAssignment& a, const VoxelizeProblem& problem,
@@ -29,7 +45,7 @@ void fill_outputs(const at::Tensor& points, const cpu::VoxelAssignment& a, const
         scalar_t* dst = v + r * max_points * channels;
         for (int64_t s = 0; s < count; ++s) {
           const scalar_t* src = p + static_cast<int64_t>(a.slot_point[r * max_points + s]) * channels;
-          std::copy(src, src + channels, dst + s * channels);
+          copy_point(src, dst + s * channels, channels);
         }
         std::fill(dst + count * channels, dst + max_points * channels, scalar_t(0));
       }
