@@ -92,6 +92,9 @@ def _check_frame(frame, config: SceneConfig):
         value = getattr(frame, name)
         assert tuple(value.shape) == shape and value.dtype == dtype, f"{name}: {tuple(value.shape)} {value.dtype}"
     assert frame.image_size.tolist() == [height, width]
+    moved = frame.to("meta")  # every tensor moves but the image size, which the model reads on the host
+    assert all(getattr(moved, n).device.type == "meta" for n in TENSOR_FIELDS if n != "image_size")
+    assert moved.image_size.device.type == "cpu" and torch.equal(moved.image_size, frame.image_size)
     assert frame.camera_valid.all()  # synthetic cameras never fail
     assert frame.images.min() >= 0 and frame.images.max() <= 1
     assert torch.isfinite(frame.points).all() and torch.isfinite(frame.boxes).all()

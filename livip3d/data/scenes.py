@@ -212,7 +212,7 @@ class Frame:
     Attributes:
         points: (N, 5) float32 x, y, z (m, LiDAR frame), intensity (0..255), Δt (s).
         images: (6, 3, H, W) float32 RGB in [0, 1], cameras in `CAMERA_NAMES` order.
-        image_size: (2,) int64 (H, W) pixels.
+        image_size: (2,) int64 (H, W) pixels, on the CPU (`Frame.to` leaves it there).
         intrinsics: (6, 3, 3) float32 pinhole K per camera.
         lidar2cam: (6, 4, 4) float32 extrinsics, LiDAR to camera frame (x right, y down, z forward).
         lidar2img: (6, 4, 4) float32 intrinsics @ lidar2cam.
@@ -250,10 +250,13 @@ class Frame:
     camera_valid: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> "Frame":
-        """A copy with every tensor on `device`."""
+        """A copy with every tensor on `device` but `image_size`, which stays where it is (the
+        CPU): it is two numbers the model reads on the host, so on a GPU it would cost a
+        device-to-host copy, and a synchronization, every frame."""
         return dataclasses.replace(self, **{f.name: getattr(self, f.name).to(device)
                                             for f in dataclasses.fields(self)
-                                            if isinstance(getattr(self, f.name), torch.Tensor)})
+                                            if isinstance(getattr(self, f.name), torch.Tensor)
+                                            and f.name != "image_size"})
 
 
 @dataclass
