@@ -30,7 +30,9 @@ class TrackState:
         misses: (T,) int64, consecutive frames with a score below the death threshold.
         memory: (T, M, E) past output embeddings, oldest first; memory_valid: (T, M) bool.
         gt_ids: (T,) int64, the ground-truth track id a track is assigned to in training (-1: none).
-        next_id: the id the next new track gets.
+        next_id: the id the next new track gets: 0 for no tracks yet, then a 0-dim int64 tensor on
+            the tracks' device (kept there: counting the births on the host would be a
+            synchronization per frame).
     """
 
     query: torch.Tensor
@@ -41,7 +43,7 @@ class TrackState:
     memory: torch.Tensor
     memory_valid: torch.Tensor
     gt_ids: torch.Tensor
-    next_id: int = 0
+    next_id: int | torch.Tensor = 0
 
     @staticmethod
     def empty(embed_dims: int, memory_length: int, device=None, dtype=torch.float32) -> "TrackState":
@@ -272,7 +274,6 @@ class Tracker(nn.Module):
         ids = torch.full((num_query,), -1, dtype=torch.int64, device=embedding.device)
         ids[:num_tracks] = state.track_ids
         born = keep & ~is_track
-        num_born = int(born.sum())  # a host sync: next_id is a Python int
         ids = torch.where(born, state.next_id + born.cumsum(0) - 1, ids)  # in query order, as an index_put
         ids = torch.where(keep, ids, torch.full_like(ids, -1))
         memory, valid = self.memory_of_queries(state, num_query)
@@ -280,5 +281,5 @@ class Tracker(nn.Module):
         valid = torch.cat([valid[:, 1:], valid.new_ones(num_query, 1)], dim=1)
         next_query = self.query_norm(embedding + self.query_update(embedding))
         full = TrackState(next_query, query_pos, next_reference_points, ids, misses, memory, valid, gt_ids,
-                          state.next_id + num_born)
+                          state.next_id + born.sum())  # on the device: no sync
         return full.select(keep), ids
