@@ -30,7 +30,7 @@ namespace cuda {
 namespace {
 
 constexpr int kReduceThreads = 256;   // gram_partials, channel_partials
-constexpr int kFinalizeThreads = 1024;  // finalize_*: one block, one thread per entry of the partials
+constexpr int kFinalizeThreads = 1024;  // finalize_*: one block, one warp per entry of the partials
 constexpr int kTileRows = 64;         // rows of x per gram_partials tile
 constexpr int kTilePillars = 32;      // pillars per channel_partials tile
 constexpr int kMaxPerThread = 16;     // accumulators per thread in the partial kernels
@@ -49,23 +49,21 @@ __device__ inline void pair_of(int q, int c, int& i, int& j) {  // q-th upper-tr
   j = i + q;
 }
 
-// Sum of partials[0..blocks)[e] for every entry e < entries into totals (shared): one thread per
-// entry, so a warp's loads are 32 consecutive entries of one block's row; four running sums
-// (blocks b = 0, 1, 2, 3 mod 4) keep four loads in flight, and are added in that order: the same
-// bits every run.
+// Fixed-order warp sum: every lane ends with the same value, the same bits every run.
+__device__ inline double warp_sum(double v) {
+  for (int o = 16; o > 0; o >>= 1) v += __shfl_xor_sync(0xffffffffu, v, o);
+  return v;
+}
+
+// Sum of partials[0..blocks)[e] for every entry e < entries into totals (shared), one warp per
+// entry, lanes striding over the blocks: fixed order, so deterministic.
 __device__ inline void reduce_partials(const double* __restrict__ partials, int blocks, int entries, double* totals) {
-  for (int e = threadIdx.x; e < entries; e += blockDim.x) {
-    double s[4] = {0, 0, 0, 0};
-    int b = 0;
-    for (; b + 4 <= blocks; b += 4) {
-#pragma unroll
-      for (int k = 0; k < 4; ++k) s[k] += partials[static_cast<int64_t>(b + k) * entries + e];
-    }
-#pragma unroll
-    for (int k = 0; k < 3; ++k) {  // the last blocks % 4
-      if (b + k < blocks) s[k] += partials[static_cast<int64_t>(b + k) * entries + e];
-    }
-    totals[e] = (s[0] + s[1]) + (s[2] + s[3]);
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32, warps = blockDim.x / 32;
+  for (int e = warp; e < entries; e += warps) {
+    double s = 0;
+    for (int b = lane; b < blocks; b += 32) s += partials[static_cast<int64_t>(b) * entries + e];
+    s = warp_sum(s);
+    if (lane == 0) totals[e] = s;
   }
   __syncthreads();
 }
@@ -126,10 +124,8 @@ __global__ void __launch_bounds__(kReduceThreads)
         const int i = first_of[k], j = second_of[k];
         double s = 0;
         if (j < 0) {
-#pragma unroll 4
           for (int r = group; r < n; r += groups) s += tile[r * c + i];
         } else {
-#pragma unroll 4
           for (int r = group; r < n; r += groups) s += tile[r * c + i] * tile[r * c + j];
         }
         acc[k] += s;
@@ -287,8 +283,7 @@ __global__ void __launch_bounds__(kReduceThreads)
       } else if (col == 1) {
         for (int r = 0; r < n; ++r) s += dzy[r * channels + f];
       } else {
-#pragma unroll 4
-        for (int r = 0; r < n; ++r) {  // the gathers of four pillars in flight at once
+        for (int r = 0; r < n; ++r) {
           const int64_t row = (start + r) * slots + at[r * channels + f];
           s += dz[r * channels + f] * static_cast<double>(x[row * c + col - 2]);
         }
