@@ -110,7 +110,7 @@ def test_decoder_makes_no_host_sync(frames):
 
 def test_host_syncs_per_frame_on_cuda(frames):
     """The model's host syncs per frame on CUDA, docs/design.md §12.5: at inference the tracker's
-    two and the birth suppression's copy (tiny: radius 3 m; the image size stays on the CPU);
+    one and the birth suppression's copy (tiny: radius 3 m; the image size stays on the CPU);
     a training step adds the losses' four."""
     torch.manual_seed(0)
     clip_frames = on_cuda(frames)
@@ -119,12 +119,12 @@ def test_host_syncs_per_frame_on_cuda(frames):
         model.eval()(clip_frames)  # warm-up: lazy initialization may sync
         inference = sync_sites(lambda: model(clip_frames), torch.device("cuda"))
     assert clip_frames[0].image_size.device.type == "cpu"
-    assert sum(inference.values()) <= 3 * len(clip_frames), inference
+    assert sum(inference.values()) <= 2 * len(clip_frames), inference
     model.train()
     clip_loss(model(clip_frames), clip_frames, model.pc_range)["total"].backward()
     training = sync_sites(lambda: clip_loss(model(clip_frames), clip_frames, model.pc_range)["total"].backward(),
                           torch.device("cuda"))
-    assert sum(training.values()) <= 7 * len(clip_frames), training
+    assert sum(training.values()) <= 6 * len(clip_frames), training
 
 
 def test_decoder_cuda_graphs_match_eager(frames):

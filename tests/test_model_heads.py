@@ -2,6 +2,7 @@
 import math
 
 import torch
+import torch.utils._python_dispatch
 
 from livip3d.models.decoder import Decoder, decode_boxes, encode_boxes
 from livip3d.models.prediction import MapFreeInteraction, TrajectoryDecoder
@@ -45,6 +46,44 @@ def test_memory_attention_sees_only_own_history():
     changed[0, 0] += 5.0  # a masked slot of its own
     out2 = attention(embedding, changed, valid)
     torch.testing.assert_close(out2[0], out[0])
+
+
+def test_memory_attention_without_host_sync_matches_per_query():
+    """Every query is computed at once (no nonzero to pick those with a memory): each result equals
+    the attention of that query alone, a query without memory keeps its embedding, even when
+    its memory slots hold NaN (as may a masked slot of one with a memory), and every gradient is
+    finite."""
+    torch.manual_seed(1)
+    attention = TemporalMemoryAttention(16, 4, 32, dropout=0.0).eval()
+    embedding = torch.randn(5, 16, requires_grad=True)
+    memory = torch.randn(5, 3, 16)
+    memory[1] = float("nan")  # never read: no valid slot
+    memory[0, 1] = float("nan")  # an invalid slot of a query with memory
+    valid = torch.tensor([[True, False, True], [False] * 3, [True] * 3, [False] * 3, [False, False, True]])
+    out = attention(embedding, memory, valid)
+    for t in range(5):
+        if valid[t].any():
+            alone = attention(embedding[t:t + 1], memory[t:t + 1], valid[t:t + 1])
+            torch.testing.assert_close(out[t], alone[0])
+        else:
+            assert torch.equal(out[t], embedding[t])
+    out.sum().backward()
+    assert torch.isfinite(embedding.grad).all()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in attention.parameters())
+    with _CountNonzero() as count:
+        attention(embedding, memory, valid)
+    assert count.calls == 0
+
+
+class _CountNonzero(torch.utils._python_dispatch.TorchDispatchMode):
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.__name__.split(".")[0] in ("nonzero", "_local_scalar_dense", "masked_select"):
+            self.calls += 1
+        return func(*args, **(kwargs or {}))
 
 
 def test_tracker_birth_death_and_fifo():

@@ -145,6 +145,7 @@ class TemporalMemoryAttention(nn.Module):
     """Each query attends to its own past embeddings only (never to other tracks):
     MHA (Hh heads) with the query as the single target and its M memory slots as keys/values ->
     residual + LN -> FFN -> residual + LN. Queries with an empty memory pass through unchanged.
+    No host synchronization: every query is computed, and those without a memory keep their input.
 
     Forward: embedding (T, E), memory (T, M, E), memory_valid (T, M) bool. Returns (T, E).
     """
@@ -158,15 +159,21 @@ class TemporalMemoryAttention(nn.Module):
         self.norm2 = nn.LayerNorm(embed_dims)
 
     def forward(self, embedding: torch.Tensor, memory: torch.Tensor, memory_valid: torch.Tensor) -> torch.Tensor:
-        rows = memory_valid.any(dim=1).nonzero().squeeze(1)  # the one host sync
-        if rows.numel() == 0:
+        if embedding.shape[0] == 0:
             return embedding
-        target = embedding[rows][:, None]  # (T', 1, E): batch = track, so no attention across tracks
-        attended = self.attention(target, memory[rows], memory[rows], key_padding_mask=~memory_valid[rows],
-                                  need_weights=False)[0]
+        # Every query attends (no host sync to pick the ones with a memory): one without any valid
+        # slot gets its slot 0 unmasked, so that its softmax stays finite (and its gradient too),
+        # and keeps its embedding. Invalid slots are zeroed: a masked key gets no weight, but a
+        # NaN in its value would still reach the output through 0 * NaN.
+        has_memory = memory_valid.any(dim=1)
+        invalid = ~memory_valid
+        memory = memory.masked_fill(invalid[:, :, None], 0)
+        padding = torch.cat([invalid[:, :1] & has_memory[:, None], invalid[:, 1:]], dim=1)
+        target = embedding[:, None]  # (T, 1, E): batch = query, so no attention across queries
+        attended = self.attention(target, memory, memory, key_padding_mask=padding, need_weights=False)[0]
         x = self.norm1(target + attended)
         x = self.norm2(x + self.ffn(x)).squeeze(1)
-        return embedding.index_put((rows,), x)
+        return torch.where(has_memory[:, None], x, embedding)
 
 
 class Tracker(nn.Module):
