@@ -145,11 +145,9 @@ PfnBatchNormGrads pfn_batch_norm_max_backward_aten(const at::Tensor& grad, const
 
 namespace {
 
-using ForwardTuple = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor,
-                                at::Tensor, at::Tensor>;
-
-ForwardTuple forward_aten(const at::Tensor& x, const at::Tensor& weight, const std::optional<at::Tensor>& gamma,
-                          const std::optional<at::Tensor>& beta, double eps) {
+PfnBatchNormForwardTuple forward_aten(const at::Tensor& x, const at::Tensor& weight,
+                                      const std::optional<at::Tensor>& gamma, const std::optional<at::Tensor>& beta,
+                                      double eps) {
   return pfn_batch_norm_max_forward_aten(x, weight, gamma, beta, eps).as_tuple();
 }
 
@@ -157,11 +155,12 @@ ForwardTuple forward_aten(const at::Tensor& x, const at::Tensor& weight, const s
 std::tuple<at::Tensor, at::Tensor, at::Tensor> pfn_batch_norm_max(const at::Tensor& x, const at::Tensor& weight,
                                                                   const std::optional<at::Tensor>& gamma,
                                                                   const std::optional<at::Tensor>& beta, double eps) {
+  using Opt = std::optional<at::Tensor>;
+  using Signature = PfnBatchNormForwardTuple(const at::Tensor&, const at::Tensor&, const Opt&, const Opt&, double);
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("livip3d::_pfn_batch_norm_max_forward", "")
-                       .typed<ForwardTuple(const at::Tensor&, const at::Tensor&, const std::optional<at::Tensor>&,
-                                           const std::optional<at::Tensor>&, double)>();
-  const ForwardTuple r = op.call(x, weight, gamma, beta, eps);
+                       .typed<Signature>();
+  const PfnBatchNormForwardTuple r = op.call(x, weight, gamma, beta, eps);
   return {std::get<0>(r), std::get<1>(r), std::get<2>(r)};
 }
 

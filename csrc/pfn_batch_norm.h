@@ -18,15 +18,17 @@
 
 namespace livip3d {
 
+// _pfn_batch_norm_max_forward's outputs, in schema order (PfnBatchNormForward's fields).
+using PfnBatchNormForwardTuple = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor,
+                                            at::Tensor, at::Tensor, at::Tensor>;
+
 // The forward and what its backward needs, in _pfn_batch_norm_max_forward's output order.
 struct PfnBatchNormForward {
   at::Tensor out, mean, var;              // (M, F) in x's dtype; (F,), (F,) float64, biased variance
   at::Tensor selected, index;             // y = x W^T at each (pillar, channel)'s selected slot, that slot (int64)
   at::Tensor mean_x, cov, invstd, scale;  // float64: mean (C,) and covariance (C, C) of the rows of x;
                                           // 1 / sqrt(var + eps) and gamma / sqrt(var + eps) (F,)
-  std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor,
-             at::Tensor>
-  as_tuple() const {
+  PfnBatchNormForwardTuple as_tuple() const {
     return {out, mean, var, selected, index, mean_x, cov, invstd, scale};
   }
 };

@@ -10,16 +10,14 @@ namespace livip3d::autograd {
 namespace pfn_batch_norm_impl {
 
 using Opt = std::optional<at::Tensor>;
-using ForwardTuple = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor,
-                                at::Tensor, at::Tensor>;
-
 class PfnBatchNormMax : public torch::autograd::Function<PfnBatchNormMax> {
  public:
   static variable_list forward(AutogradContext* ctx, const at::Tensor& x, const at::Tensor& weight, const Opt& gamma,
                                const Opt& beta, double eps) {
-    static auto op = typed_op<ForwardTuple(const at::Tensor&, const at::Tensor&, const Opt&, const Opt&, double)>(
-        "_pfn_batch_norm_max_forward");
-    ForwardTuple r;
+    static auto op =
+        typed_op<PfnBatchNormForwardTuple(const at::Tensor&, const at::Tensor&, const Opt&, const Opt&, double)>(
+            "_pfn_batch_norm_max_forward");
+    PfnBatchNormForwardTuple r;
     {
       at::AutoDispatchBelowADInplaceOrView below;
       r = op.call(x, weight, gamma, beta, eps);

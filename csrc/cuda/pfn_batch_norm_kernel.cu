@@ -435,11 +435,9 @@ int reduce_blocks(int64_t work_tiles) {
   return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(work_tiles, 2 * sms)));
 }
 
-using ForwardTuple = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor,
-                                at::Tensor, at::Tensor>;
-
-ForwardTuple forward_cuda(const at::Tensor& x_in, const at::Tensor& weight_in, const std::optional<at::Tensor>& gamma,
-                          const std::optional<at::Tensor>& beta, double eps) {
+PfnBatchNormForwardTuple forward_cuda(const at::Tensor& x_in, const at::Tensor& weight_in,
+                                      const std::optional<at::Tensor>& gamma, const std::optional<at::Tensor>& beta,
+                                      double eps) {
   check_pfn_batch_norm(x_in, weight_in, gamma, beta);
   if (!kernels_apply(x_in, weight_in, gamma)) {
     return pfn_batch_norm_max_forward_aten(x_in, weight_in, gamma, beta, eps).as_tuple();
