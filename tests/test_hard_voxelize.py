@@ -409,6 +409,25 @@ def test_batch_equals_per_cloud(seed, max_voxels):
         assert counts[0] > 150 and counts[3] > 150 and counts[1] == 0
 
 
+@pytest.mark.parametrize("threads", [1, 2, 3, 5])
+def test_cpu_thread_count_changes_nothing(threads):
+    """The CPU pass hands the cell indices out in 16384-point chunks computed by whichever thread
+    claims one first (docs/design.md §3): any thread count, a batch whose samples start and end
+    inside chunks, and caps that drop voxels give the reference's bits."""
+    clouds = [synthetic_lidar(1, seed=5, azimuth_steps=900)[:40001], synthetic_lidar(1, seed=6, azimuth_steps=300),
+              torch.empty(0, 5), synthetic_lidar(2, seed=7)[:20000]]
+    point_cloud_range = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for max_voxels in (20000, 700):
+            fused = ops.hard_voxelize(clouds, PAPER_VOXEL_SIZE, point_cloud_range, 8, max_voxels)
+            expected = reference.hard_voxelize(clouds, PAPER_VOXEL_SIZE, point_cloud_range, 8, max_voxels)
+            assert_voxelization_equal(fused, expected)
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_batch_of_one(seed):
     """A list of one cloud: same voxels, coors with a batch column of zeros."""
     points = random_points(600, SMALL_RANGE, seed=seed)

@@ -6,7 +6,15 @@
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
 
+#include <algorithm>
+#include <atomic>
+#include <functional>
+#include <memory>
 #include <vector>
+
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 #include "../hard_voxelize.h"
 
@@ -57,24 +65,51 @@ class CellTable {
   uint64_t mask_;
 };
 
-inline VoxelAssignment assign_voxels(const at::Tensor& points, const VoxelizeProblem& problem) {
-  const int64_t n = points.size(0);
-  const int64_t channels = points.size(1);
-  const int64_t max_points = problem.max_points;
-  std::vector<int64_t> cell(n);
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "assign_voxels", [&] {
-    using acc_t = at::opmath_type<scalar_t>;
-    const auto grid = problem.grid.as<acc_t>();
-    const scalar_t* p = points.const_data_ptr<scalar_t>();
-    at::parallel_for(0, n, 4096, [&](int64_t begin, int64_t end) {
-      for (int64_t i = begin; i < end; ++i) {
-        const scalar_t* q = p + i * channels;
-        cell[i] = grid.cell_of(static_cast<acc_t>(q[0]), static_cast<acc_t>(q[1]),
-                               static_cast<acc_t>(q[2]));
-      }
-    });
-  });
+// The points' cell indices, computed chunk by chunk by whichever thread claims a chunk first, so
+// that the first-come pass can start on chunk 0 while other threads compute the later ones (the
+// pass is sequential by definition; the cells were a parallel pass of their own before it).
+class CellChunks {
+ public:
+  static constexpr int64_t kPoints = 16384;
 
+  template <typename Compute>
+  CellChunks(int64_t n, Compute compute)
+      : n_(n), chunks_((n + kPoints - 1) / kPoints), cell_(new int64_t[std::max<int64_t>(n, 1)]),
+        state_(new std::atomic<int>[std::max<int64_t>(chunks_, 1)]), compute_(std::move(compute)) {
+    for (int64_t k = 0; k < chunks_; ++k) state_[k].store(kFree, std::memory_order_relaxed);
+  }
+  int64_t chunks() const { return chunks_; }
+  // Computes chunk k unless another thread has claimed it.
+  void try_compute(int64_t k) {
+    int expected = kFree;
+    if (!state_[k].compare_exchange_strong(expected, kClaimed, std::memory_order_acq_rel)) return;
+    const int64_t begin = k * kPoints;
+    compute_(begin, std::min(n_, begin + kPoints), cell_.get());
+    state_[k].store(kDone, std::memory_order_release);
+  }
+  // Chunk k's cells, computed here if no thread has claimed them, else waited for (the thread that
+  // claimed them is computing them: no deadlock, one thread alone computes every chunk itself).
+  const int64_t* ready(int64_t k) {
+    try_compute(k);
+    while (state_[k].load(std::memory_order_acquire) != kDone) {
+#if defined(__SSE2__)
+      _mm_pause();
+#endif
+    }
+    return cell_.get();
+  }
+
+ private:
+  static constexpr int kFree = 0, kClaimed = 1, kDone = 2;
+  const int64_t n_, chunks_;
+  std::unique_ptr<int64_t[]> cell_;
+  std::unique_ptr<std::atomic<int>[]> state_;
+  std::function<void(int64_t, int64_t, int64_t*)> compute_;
+};
+
+// The first-come pass over the points of every sample, in order (`chunks` hands out the cells).
+inline VoxelAssignment first_come(CellChunks& chunks, const VoxelizeProblem& problem, int64_t n) {
+  const int64_t max_points = problem.max_points;
   VoxelAssignment a;
   const int64_t capacity = std::min<int64_t>(problem.capacity(), n);
   a.slot_point.reserve(capacity * max_points);
@@ -85,6 +120,8 @@ inline VoxelAssignment assign_voxels(const at::Tensor& points, const VoxelizePro
   for (int64_t b = 0; b < problem.num_samples(); ++b)
     largest_sample = std::max(largest_sample, problem.offsets[b + 1] - problem.offsets[b]);
   CellTable table(std::min(largest_sample, problem.max_voxels));
+  const int64_t* cell = nullptr;
+  int64_t ready_end = 0;  // cell[i] is ready for i < ready_end
   for (int64_t b = 0; b < problem.num_samples(); ++b) {
     if (b > 0) table.clear();
     const int64_t first_row = a.num_rows;
@@ -92,7 +129,11 @@ inline VoxelAssignment assign_voxels(const at::Tensor& points, const VoxelizePro
     constexpr int64_t kAhead = 16;           // points between a prefetch and its lookup
     const int64_t end = problem.offsets[b + 1];
     for (int64_t i = problem.offsets[b]; i < end; ++i) {
-      if (i + kAhead < end && cell[i + kAhead] >= 0) table.prefetch(cell[i + kAhead]);
+      if (i >= ready_end) {
+        cell = chunks.ready(i / CellChunks::kPoints);
+        ready_end = std::min(n, (i / CellChunks::kPoints + 1) * CellChunks::kPoints);
+      }
+      if (i + kAhead < std::min(end, ready_end) && cell[i + kAhead] >= 0) table.prefetch(cell[i + kAhead]);
       const int64_t c = cell[i];
       if (c < 0) continue;
       int64_t row = last_row;
@@ -116,6 +157,34 @@ inline VoxelAssignment assign_voxels(const at::Tensor& points, const VoxelizePro
     }
     a.sample_voxels.push_back(static_cast<int32_t>(a.num_rows - first_row));
   }
+  return a;
+}
+
+inline VoxelAssignment assign_voxels(const at::Tensor& points, const VoxelizeProblem& problem) {
+  const int64_t n = points.size(0);
+  const int64_t channels = points.size(1);
+  VoxelAssignment a;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "assign_voxels", [&] {
+    using acc_t = at::opmath_type<scalar_t>;
+    const auto grid = problem.grid.as<acc_t>();
+    const scalar_t* p = points.const_data_ptr<scalar_t>();
+    CellChunks chunks(n, [&](int64_t begin, int64_t end, int64_t* cell) {
+      for (int64_t i = begin; i < end; ++i) {
+        const scalar_t* q = p + i * channels;
+        cell[i] = grid.cell_of(static_cast<acc_t>(q[0]), static_cast<acc_t>(q[1]), static_cast<acc_t>(q[2]));
+      }
+    });
+    // One thread runs the pass (the first to arrive); the others compute chunks ahead of it.
+    std::atomic<bool> pass_taken{false};
+    const int64_t workers = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), chunks.chunks()));
+    at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
+      if (!pass_taken.exchange(true)) {
+        a = first_come(chunks, problem, n);
+      } else {
+        for (int64_t k = 1; k < chunks.chunks(); ++k) chunks.try_compute(k);
+      }
+    });
+  });
   return a;
 }
 
