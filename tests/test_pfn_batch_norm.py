@@ -227,11 +227,11 @@ def test_cuda_low_precision_against_float64(dtype):
 
 @pytest.mark.cuda
 def test_cuda_deterministic():
-    """No atomics: forward and backward bitwise equal run to run, under deterministic mode too."""
+    """No atomics: forward and backward bitwise equal run to run (20 repeats), under deterministic mode too."""
     x, weight, gamma, beta, g = (t.float().cuda() for t in _paper_case(2, m=8000))
     first = _run_op(x, weight, gamma, beta, g)
     with _deterministic():
-        for _ in range(5):
+        for _ in range(20):
             again = _run_op(x, weight, gamma, beta, g)
             for a, b in zip(first, again):
                 assert torch.equal(a, b)
