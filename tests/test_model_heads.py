@@ -70,6 +70,14 @@ def test_memory_attention_without_host_sync_matches_per_query():
     out.sum().backward()
     assert torch.isfinite(embedding.grad).all()
     assert all(p.grad is None or torch.isfinite(p.grad).all() for p in attention.parameters())
+    # a NaN embedding of a query without memory stays its own: the weights' gradients stay finite
+    attention.zero_grad()
+    broken = embedding.detach().clone()
+    broken[3] = float("nan")
+    out = attention(broken, memory, valid)
+    assert out[3].isnan().all() and torch.isfinite(out[[0, 1, 2, 4]]).all()
+    out[[0, 1, 2, 4]].sum().backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in attention.parameters())
     with _CountNonzero() as count:
         attention(embedding, memory, valid)
     assert count.calls == 0

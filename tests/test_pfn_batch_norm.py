@@ -257,3 +257,30 @@ def test_cuda_non_finite_like_cpu():
         cuda = _run_op(*(t.cuda() for t in (bad, weight, gamma, beta, g)))
         for a, b in zip(cpu, cuda):
             assert torch.equal(a.isnan(), b.cpu().isnan()) and torch.equal(a.isinf(), b.cpu().isinf())
+
+
+@pytest.mark.parametrize("device", devices)
+def test_beta_in_another_dtype(device):
+    """gamma and beta need not share x's dtype (the ATen version casts them; on CUDA such a call
+    takes it instead of the kernels): float32 x and gamma, float64 beta."""
+    x, weight, gamma, beta, g = _paper_case(4, m=300, dtype=torch.float32)
+    args = [t.to(device) for t in (x, weight, gamma)] + [beta.double().to(device)]
+    got = _run_op(*args, g.to(device))
+    want = _run_op(x, weight, gamma, beta.double(), g)
+    for a, b in zip(want, got):
+        torch.testing.assert_close(b.cpu(), a, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("device", devices)
+def test_backward_op_takes_strided_statistics(device):
+    """The backward op reads mean, invstd and scale through views as well as fresh tensors."""
+    x, weight, gamma, beta, g = (t.to(device) for t in _paper_case(5, m=200))
+    out, mean, var, selected, index, mean_x, cov, invstd, scale = torch.ops.livip3d._pfn_batch_norm_max_forward(
+        x, weight, gamma, beta, 1e-3)
+    args = [g, x, weight, gamma, out, selected, index, mean_x, cov]
+    dense = torch.ops.livip3d._pfn_batch_norm_max_backward(*args, mean, invstd, scale, [True, True])
+    strided = [torch.stack([t, t], dim=1)[:, 0] for t in (mean, invstd, scale)]
+    assert not strided[0].is_contiguous()
+    viewed = torch.ops.livip3d._pfn_batch_norm_max_backward(*args, *strided, [True, True])
+    for a, b in zip(dense, viewed):
+        assert torch.equal(a, b)

@@ -29,8 +29,10 @@ struct VoxelGrid {
 LIVIP3D_UNROLL
     for (int d = 0; d < 3; ++d) {
       if (!(p[d] >= lo[d] && p[d] < hi[d])) return false;  // false for NaN as well
-      // p >= lo makes the quotient >= +0 and finite, where truncation is floor (and, unlike
-      // ::floor without SSE4.1, no library call per axis on the CPU)
+      // p >= lo makes the quotient >= 0, where truncation is floor (and, unlike ::floor without
+      // SSE4.1, no library call per axis on the CPU); it is finite unless the grid, rounded to
+      // acc_t, is extreme (a size near acc_t's smallest or a range near its largest), where the
+      // conversion was as undefined with floor
       const int64_t q = static_cast<int64_t>((p[d] - lo[d]) / size[d]);
       c[d] = static_cast<int32_t>(q < dims[d] ? q : dims[d] - 1);
     }

@@ -12,7 +12,8 @@
 //           finalize_grads    (one block) the gamma, beta and weight gradients; A = W^T diag(b) W, a W
 //           input_grad        one warp per pillar: dx = a W + x A + the selected slots' rows of W
 // Shapes past the kernels' shared-memory bounds, and gamma / beta in another dtype than x, take the
-// ATen implementation (csrc/pfn_batch_norm.cpp) instead.
+// ATen implementation (csrc/pfn_batch_norm.cpp) instead. The backward trusts `index` to be the
+// forward's (slots in [0, P)): _pfn_batch_norm_max_backward is internal, called by the autograd.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -423,8 +424,10 @@ bool kernels_apply(const at::Tensor& x, const at::Tensor& weight, const std::opt
     return false;
   }
   const bool wide = x.scalar_type() == at::kDouble;  // acc_t is double, else float
-  const size_t select = wide ? select_shared_bytes<double>(slots, c, channels) : select_shared_bytes<float>(slots, c, channels);
-  const size_t input = wide ? input_shared_bytes<double>(slots, c, channels) : input_shared_bytes<float>(slots, c, channels);
+  const size_t select =
+      wide ? select_shared_bytes<double>(slots, c, channels) : select_shared_bytes<float>(slots, c, channels);
+  const size_t input =
+      wide ? input_shared_bytes<double>(slots, c, channels) : input_shared_bytes<float>(slots, c, channels);
   return gram_shared_bytes(c) <= kSharedLimit && stats_shared_bytes(c) <= kSharedLimit && select <= kSharedLimit &&
          input <= kSharedLimit && channel_shared_bytes(channels) <= kSharedLimit &&
          grads_shared_bytes(c, channels) <= kSharedLimit;
@@ -439,7 +442,7 @@ PfnBatchNormForwardTuple forward_cuda(const at::Tensor& x_in, const at::Tensor& 
                                       const std::optional<at::Tensor>& gamma, const std::optional<at::Tensor>& beta,
                                       double eps) {
   check_pfn_batch_norm(x_in, weight_in, gamma, beta);
-  if (!kernels_apply(x_in, weight_in, gamma)) {
+  if (!kernels_apply(x_in, weight_in, gamma) || (beta.has_value() && beta->scalar_type() != x_in.scalar_type())) {
     return pfn_batch_norm_max_forward_aten(x_in, weight_in, gamma, beta, eps).as_tuple();
   }
   const c10::cuda::CUDAGuard guard(x_in.device());
@@ -496,14 +499,15 @@ PfnBatchNormGrads backward_cuda(const at::Tensor& grad_in, const at::Tensor& x_i
                                 const at::Tensor& scale, std::array<bool, 2> output_mask) {
   check_pfn_batch_norm_backward(grad_in, x_in, weight_in, gamma, out_in, selected_in, index_in, mean_x, cov, mean,
                                 invstd, scale);
-  if (!kernels_apply(x_in, weight_in, gamma) || grad_in.scalar_type() != x_in.scalar_type()) {
+  if (!kernels_apply(x_in, weight_in, gamma)) {
     return pfn_batch_norm_max_backward_aten(grad_in, x_in, weight_in, gamma, out_in, selected_in, index_in, mean_x, cov,
                                             mean, invstd, scale, output_mask);
   }
   const c10::cuda::CUDAGuard guard(x_in.device());
   const at::Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), grad = grad_in.contiguous();
   const at::Tensor out = out_in.contiguous(), selected = selected_in.contiguous(), index = index_in.contiguous();
-  const at::Tensor mx = mean_x.contiguous(), cv = cov.contiguous();
+  const at::Tensor mx = mean_x.contiguous(), cv = cov.contiguous(), mu = mean.contiguous(),
+                   inv = invstd.contiguous(), sc = scale.contiguous();
   const int64_t m = x.size(0), p = x.size(1), c = x.size(2), channels = weight.size(0);
   at::Tensor grad_x, grad_weight, grad_gamma, grad_beta;
   if (output_mask[0]) grad_x = at::empty_like(x);
@@ -522,14 +526,14 @@ PfnBatchNormGrads backward_cuda(const at::Tensor& grad_in, const at::Tensor& x_i
     using acc_t = at::opmath_type<scalar_t>;
     channel_partials<scalar_t><<<blocks, kReduceThreads, channel_shared_bytes(channels), stream>>>(
         grad.const_data_ptr<scalar_t>(), out.const_data_ptr<scalar_t>(), selected.const_data_ptr<scalar_t>(),
-        index.const_data_ptr<int64_t>(), x.const_data_ptr<scalar_t>(), mean.const_data_ptr<double>(),
-        invstd.const_data_ptr<double>(), m, static_cast<int>(p), static_cast<int>(c), static_cast<int>(channels),
+        index.const_data_ptr<int64_t>(), x.const_data_ptr<scalar_t>(), mu.const_data_ptr<double>(),
+        inv.const_data_ptr<double>(), m, static_cast<int>(p), static_cast<int>(c), static_cast<int>(channels),
         partials);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
     finalize_grads<scalar_t><<<1, kFinalizeThreads, grads_shared_bytes(c, channels), stream>>>(
         partials, blocks, m * p, static_cast<int>(c), static_cast<int>(channels), weight.const_data_ptr<scalar_t>(),
-        mx.const_data_ptr<double>(), cv.const_data_ptr<double>(), mean.const_data_ptr<double>(),
-        invstd.const_data_ptr<double>(), scale.const_data_ptr<double>(),
+        mx.const_data_ptr<double>(), cv.const_data_ptr<double>(), mu.const_data_ptr<double>(),
+        inv.const_data_ptr<double>(), sc.const_data_ptr<double>(),
         grad_weight.defined() ? grad_weight.mutable_data_ptr<scalar_t>() : nullptr,
         grad_gamma.defined() ? grad_gamma.mutable_data_ptr<scalar_t>() : nullptr,
         grad_beta.defined() ? grad_beta.mutable_data_ptr<scalar_t>() : nullptr, output_mask[0] ? dx_terms : nullptr);
@@ -538,7 +542,7 @@ PfnBatchNormGrads backward_cuda(const at::Tensor& grad_in, const at::Tensor& x_i
       input_grad<scalar_t><<<blocks_for(m, kSlotWarps), kSlotWarps * 32, input_shared_bytes<acc_t>(p, c, channels),
                              stream>>>(grad.const_data_ptr<scalar_t>(), out.const_data_ptr<scalar_t>(),
                                        index.const_data_ptr<int64_t>(), x.const_data_ptr<scalar_t>(),
-                                       weight.const_data_ptr<scalar_t>(), scale.const_data_ptr<double>(), dx_terms, m,
+                                       weight.const_data_ptr<scalar_t>(), sc.const_data_ptr<double>(), dx_terms, m,
                                        static_cast<int>(p), static_cast<int>(c), static_cast<int>(channels),
                                        grad_x.mutable_data_ptr<scalar_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();

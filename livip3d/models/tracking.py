@@ -165,11 +165,13 @@ class TemporalMemoryAttention(nn.Module):
         # slot gets its slot 0 unmasked, so that its softmax stays finite (and its gradient too),
         # and keeps its embedding. Invalid slots are zeroed: a masked key gets no weight, but a
         # NaN in its value would still reach the output through 0 * NaN.
+        # The rows of the queries without a memory enter as zeros too: their result is dropped, but
+        # a NaN in them would reach every weight's gradient (LayerNorm's backward takes 0 * NaN).
         has_memory = memory_valid.any(dim=1)
         invalid = ~memory_valid
         memory = memory.masked_fill(invalid[:, :, None], 0)
         padding = torch.cat([invalid[:, :1] & has_memory[:, None], invalid[:, 1:]], dim=1)
-        target = embedding[:, None]  # (T, 1, E): batch = query, so no attention across queries
+        target = embedding.masked_fill(~has_memory[:, None], 0)[:, None]  # (T, 1, E): batch = query
         attended = self.attention(target, memory, memory, key_padding_mask=padding, need_weights=False)[0]
         x = self.norm1(target + attended)
         x = self.norm2(x + self.ffn(x)).squeeze(1)
