@@ -267,7 +267,11 @@ class LiViP3D(nn.Module):
         decoded = (self.decoder_graphs or self.decoder)(query, query_pos, reference, sensors)
         hidden = decoded["hidden"][-1, 0]  # (Nq, E)
         memory, memory_valid = self.tracker.memory_of_queries(state, hidden.shape[0])
-        embedding = self.tracker.memory_attention(hidden, memory, memory_valid)
+        # Only the tracks (the first len(state) queries, a size known on the host) can have a
+        # memory; the learned queries pass through.
+        tracks = len(state)
+        embedding = torch.cat([self.tracker.memory_attention(hidden[:tracks], state.memory, state.memory_valid),
+                               hidden[tracks:]]) if tracks else hidden
         agents = self.interaction(embedding, memory, memory_valid)
         relative, mode_logits = self.trajectory(agents)
         cls_logits, box_code = decoded["cls_logits"][:, 0], decoded["box_code"][:, 0]
