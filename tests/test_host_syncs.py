@@ -1,7 +1,7 @@
 """Host synchronizations of the model, counted on the CPU: the data-dependent calls a GPU has to
 wait for (``.item()`` / ``bool()`` / ``int()`` on a tensor, ``nonzero``, boolean-mask indexing),
 seen through a dispatch mode; on CUDA each of them is a sync. docs/design.md §12.5 lists them:
-one per frame at inference and four in a training step that show here, plus one device-to-host
+one per frame at inference and three in a training step that show here, plus one device-to-host
 copy each (the birth suppression's, the cost matrix's), which a CPU run cannot see."""
 from __future__ import annotations
 
@@ -47,10 +47,10 @@ def test_inference_syncs_once_per_frame():
     assert mode.calls["boolean-mask indexing"] == 0, mode.calls
 
 
-def test_training_step_syncs_four_times_per_frame():
+def test_training_step_syncs_three_times_per_frame():
     frames = _scene()
     model = build_model("tiny", backend="fused").train()
     with _CountSyncs() as mode:
         clip_loss(model(frames), frames, model.pc_range)["total"].backward()
-    assert sum(mode.calls.values()) <= 4 * len(frames), mode.calls
+    assert sum(mode.calls.values()) <= 3 * len(frames), mode.calls
     assert mode.calls["boolean-mask indexing"] == 0, mode.calls

@@ -111,7 +111,7 @@ def test_decoder_makes_no_host_sync(frames):
 def test_host_syncs_per_frame_on_cuda(frames):
     """The model's host syncs per frame on CUDA, docs/design.md §12.5: at inference the tracker's
     one and the birth suppression's copy (tiny: radius 3 m; the image size stays on the CPU);
-    a training step adds the losses' four."""
+    a training step adds the losses' three."""
     torch.manual_seed(0)
     clip_frames = on_cuda(frames)
     model = build_model("tiny").cuda()
@@ -124,7 +124,7 @@ def test_host_syncs_per_frame_on_cuda(frames):
     clip_loss(model(clip_frames), clip_frames, model.pc_range)["total"].backward()
     training = sync_sites(lambda: clip_loss(model(clip_frames), clip_frames, model.pc_range)["total"].backward(),
                           torch.device("cuda"))
-    assert sum(training.values()) <= 6 * len(clip_frames), training
+    assert sum(training.values()) <= 5 * len(clip_frames), training
 
 
 def test_decoder_cuda_graphs_match_eager(frames):

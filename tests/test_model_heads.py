@@ -259,3 +259,45 @@ def test_matching_and_box_loss_care_about_position_in_metres():
                box_code=encode_boxes(shifted, big)[None], relative_trajectories=torch.zeros(1, 6, 12, 2),
                mode_logits=torch.zeros(1, 6))
     torch.testing.assert_close(frame_loss(out, frame, big)["box"], torch.tensor(1.0))
+
+
+def _trajectory_loss_indexed(trajectories, mode_logits, future, future_valid):
+    """The loss of the agents with a valid step, selected by index (the obvious form)."""
+    import torch.nn.functional as F
+    agents = future_valid.any(dim=1).nonzero().squeeze(1)
+    t, m, f, v = trajectories[agents], mode_logits[agents], future[agents], future_valid[agents].to(trajectories.dtype)
+    steps = v.sum(1).clamp(min=1)
+    ade = (torch.linalg.vector_norm(t - f[:, None], dim=-1) * v[:, None]).sum(-1) / steps[:, None]
+    best = ade.detach().argmin(dim=1)
+    chosen = t[torch.arange(best.shape[0]), best]
+    return ((chosen - f).abs().sum(-1) * v).sum(-1).div(2 * steps).sum(), F.cross_entropy(m, best, reduction="sum")
+
+
+def test_trajectory_loss_masks_agents_without_future():
+    """Masked instead of selected (no host sync): the same losses and gradients as selecting the
+    agents with a valid step, and nothing from the others even when they hold NaN."""
+    from livip3d.models.losses import trajectory_loss
+    torch.manual_seed(2)
+    a, k, t = 7, 6, 12
+    trajectories = torch.randn(a, k, t, 2, dtype=torch.float64)
+    logits = torch.randn(a, k, dtype=torch.float64)
+    future = torch.randn(a, t, 2, dtype=torch.float64)
+    valid = torch.rand(a, t) > 0.4
+    valid[[1, 4]] = False  # two agents without a valid step
+    future[~valid] = float("nan")  # never read
+    clean = [trajectories.clone().requires_grad_(), logits.clone().requires_grad_()]
+    want = _trajectory_loss_indexed(*clean, torch.where(valid[..., None], future, 0), valid)
+    want_grads = torch.autograd.grad(sum(want), clean)
+    broken_t, broken_l = trajectories.clone(), logits.clone()
+    broken_t[[1, 4]] = float("nan")
+    broken_l[[1, 4]] = float("nan")
+    leaves = [broken_t.requires_grad_(), broken_l.requires_grad_()]
+    got = trajectory_loss(*leaves, future, valid)
+    got_grads = torch.autograd.grad(sum(got), leaves)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12)
+    for g, w in zip(got_grads, want_grads):
+        torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12)
+    assert not got_grads[0][[1, 4]].any() and not got_grads[1][[1, 4]].any()
+    none = trajectory_loss(trajectories[:0], logits[:0], future[:0], valid[:0])
+    assert all(float(x) == 0.0 for x in none)

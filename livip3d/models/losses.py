@@ -113,22 +113,23 @@ def trajectory_loss(trajectories: torch.Tensor, mode_logits: torch.Tensor, futur
     gets an L1 loss (mean over valid steps and xy), and the mode logits a cross entropy toward it.
 
     Args: trajectories (A, K, T, 2) m, mode_logits (A, K), future (A, T, 2) m, future_valid (A, T)
-    bool, all in one frame. Agents without a valid step are skipped.
+    bool, all in one frame. Agents without a valid step add nothing (their rows are masked, not
+    selected: no host sync; whatever they hold, NaN included, reaches neither loss nor gradient).
     Returns: (regression sum over agents, classification sum over agents).
     """
-    agents = future_valid.any(dim=1).nonzero().squeeze(1)  # one host sync; integer indexing below
-    if agents.numel() == 0:
-        zero = trajectories.sum() * 0
-        return zero, zero
-    trajectories, mode_logits = trajectories[agents], mode_logits[agents]
-    future, valid = future[agents], future_valid[agents].to(trajectories.dtype)
+    has_future = future_valid.any(dim=1)  # (A,)
+    trajectories = torch.where(has_future[:, None, None, None], trajectories, 0)
+    mode_logits = torch.where(has_future[:, None], mode_logits, 0)
+    future = torch.where(future_valid[..., None], future, 0)  # an invalid step's value is never read
+    valid = future_valid.to(trajectories.dtype)
     steps = valid.sum(dim=1).clamp(min=1)
     l2 = torch.linalg.vector_norm(trajectories - future[:, None], dim=-1)  # (A, K, T)
     ade = (l2 * valid[:, None]).sum(-1) / steps[:, None]
     best = ade.detach().argmin(dim=1)
     chosen = trajectories[torch.arange(best.shape[0], device=best.device), best]  # (A, T, 2)
-    regression = ((chosen - future).abs().sum(-1) * valid).sum(-1) / (2 * steps)
-    return regression.sum(), F.cross_entropy(mode_logits, best, reduction="sum")
+    regression = ((chosen - future).abs().sum(-1) * valid).sum(-1) / (2 * steps)  # 0 without a valid step
+    mode = torch.where(has_future, F.cross_entropy(mode_logits, best, reduction="none"), 0)
+    return regression.sum(), mode.sum()
 
 
 class LossWeights:
