@@ -35,7 +35,7 @@ void check_pfn_batch_norm_backward(const at::Tensor& grad, const at::Tensor& x, 
                                    const at::Tensor& selected, const at::Tensor& index, const at::Tensor& mean_x,
                                    const at::Tensor& cov, const at::Tensor& mean, const at::Tensor& invstd,
                                    const at::Tensor& scale) {
-  check_pfn_batch_norm(x, weight, gamma, gamma);
+  check_pfn_batch_norm(x, weight, gamma, gamma);  // gamma twice: the backward has no beta, only gamma's checks
   const int64_t m = x.size(0), c = x.size(2), f = weight.size(0);
   for (const at::Tensor* t : {&grad, &out, &selected, &index}) {
     TORCH_CHECK_VALUE(t->sizes() == at::IntArrayRef({m, f}), "grad, out, selected and index must have shape (", m,

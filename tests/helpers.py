@@ -13,18 +13,21 @@ module never imports another test module or conftest.py. Sections:
   ``random_camera_problem``, ``camera_problem`` (one of ``CAMERA_CONFIGS``), the exact-edge cameras,
   ``camera_gradcheck_problem``, the bad-argument table ``CAMERA_BAD``, tolerances, ``reference_gather``;
 * BEV problems: ``bev_attention_inputs`` / ``bev_smooth_inputs`` (bev_deformable_attention),
-  ``bev_sample_inputs`` (bev_sample).
+  ``bev_sample_inputs`` (bev_sample);
+* host syncs: ``CountSyncs``, a dispatch mode counting the calls that would synchronize on a GPU.
 """
 from __future__ import annotations
 
 import math
 import zlib
+from collections import Counter
 from typing import Iterable, Sequence
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from livip3d.reference.bev_deformable import bev_deformable_grid, bev_sample
 from livip3d.reference.multi_camera import project_reference_points
@@ -576,3 +579,26 @@ def bev_sample_inputs(shape, spread=1.5, dtype=torch.float64, device="cpu", gen=
     edge = torch.rand(grid.shape, generator=gen) < 0.1
     grid = torch.where(edge, torch.sign(grid), grid)
     return value.to(device, dtype), grid.to(device, dtype)
+
+
+# -------------------------------------------------------------------------------- host syncs
+SYNCING = {"_local_scalar_dense", "nonzero", "masked_select", "unique", "equal", "is_nonzero"}
+
+
+class CountSyncs(TorchDispatchMode):
+    """Counts, by name, the calls that synchronize with the host on CUDA (``.item()`` / ``bool()`` /
+    ``int()`` on a tensor, ``nonzero``, boolean-mask indexing), seen on any device; ``calls`` is a
+    Counter."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = Counter()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = func.__name__.split(".")[0]
+        if name in SYNCING:
+            self.calls[name] += 1
+        elif name in ("index", "index_put", "index_put_", "_index_put_impl_") and len(args) > 1:
+            if any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1] or ()):
+                self.calls["boolean-mask indexing"] += 1
+        return func(*args, **(kwargs or {}))

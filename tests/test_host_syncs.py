@@ -5,30 +5,11 @@ one per frame at inference and three in a training step that show here, plus one
 copy each (the birth suppression's, the cost matrix's), which a CPU run cannot see."""
 from __future__ import annotations
 
-from collections import Counter
-
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
 
+from helpers import CountSyncs
 from livip3d.data import make_scene, tiny_config
 from livip3d.models import build_model, clip_loss
-
-SYNCING = {"_local_scalar_dense", "nonzero", "masked_select", "unique", "equal", "is_nonzero"}
-
-
-class _CountSyncs(TorchDispatchMode):
-    def __init__(self):
-        super().__init__()
-        self.calls = Counter()
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        name = func.__name__.split(".")[0]
-        if name in SYNCING:
-            self.calls[name] += 1
-        elif name in ("index", "index_put", "index_put_", "_index_put_impl_") and len(args) > 1:
-            if any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1] or ()):
-                self.calls["boolean-mask indexing"] += 1
-        return func(*args, **(kwargs or {}))
 
 
 def _scene(num_frames=3):
@@ -41,7 +22,7 @@ def test_inference_syncs_once_per_frame():
     model = build_model("tiny", backend="fused").eval()
     with torch.no_grad():
         model(frames)  # the first call builds caches
-        with _CountSyncs() as mode:
+        with CountSyncs() as mode:
             model(frames)
     assert sum(mode.calls.values()) <= 1 * len(frames), mode.calls
     assert mode.calls["boolean-mask indexing"] == 0, mode.calls
@@ -50,7 +31,7 @@ def test_inference_syncs_once_per_frame():
 def test_training_step_syncs_three_times_per_frame():
     frames = _scene()
     model = build_model("tiny", backend="fused").train()
-    with _CountSyncs() as mode:
+    with CountSyncs() as mode:
         clip_loss(model(frames), frames, model.pc_range)["total"].backward()
     assert sum(mode.calls.values()) <= 3 * len(frames), mode.calls
     assert mode.calls["boolean-mask indexing"] == 0, mode.calls

@@ -2,8 +2,8 @@
 import math
 
 import torch
-import torch.utils._python_dispatch
 
+from helpers import CountSyncs
 from livip3d.models.decoder import Decoder, decode_boxes, encode_boxes
 from livip3d.models.prediction import MapFreeInteraction, TrajectoryDecoder
 from livip3d.models.qgdf import QGDF
@@ -78,20 +78,9 @@ def test_memory_attention_without_host_sync_matches_per_query():
     assert out[3].isnan().all() and torch.isfinite(out[[0, 1, 2, 4]]).all()
     out[[0, 1, 2, 4]].sum().backward()
     assert all(p.grad is None or torch.isfinite(p.grad).all() for p in attention.parameters())
-    with _CountNonzero() as count:
+    with CountSyncs() as count:
         attention(embedding, memory, valid)
-    assert count.calls == 0
-
-
-class _CountNonzero(torch.utils._python_dispatch.TorchDispatchMode):
-    def __init__(self):
-        super().__init__()
-        self.calls = 0
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        if func.__name__.split(".")[0] in ("nonzero", "_local_scalar_dense", "masked_select"):
-            self.calls += 1
-        return func(*args, **(kwargs or {}))
+    assert not count.calls, count.calls
 
 
 def test_tracker_birth_death_and_fifo():
