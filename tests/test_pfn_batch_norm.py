@@ -259,6 +259,46 @@ def test_cuda_non_finite_like_cpu():
             assert torch.equal(a.isnan(), b.cpu().isnan()) and torch.equal(a.isinf(), b.cpu().isinf())
 
 
+@pytest.mark.cuda
+def test_cuda_tiny_float16_scale_like_cpu():
+    """float16 scales below 2^-25 round to 0 in float16: the kernel still takes the sign and the
+    zero test from the float64 scale, so it selects the slots the ATen version does and gives
+    gamma the same gradient (the output alone cannot tell: it is the shift there)."""
+    x, weight, gamma, beta, g = (t.half() for t in _paper_case(6, m=400))
+    weight *= 8  # y's spread ~10: invstd ~0.1
+    gamma[:8] = torch.tensor([6e-8, -6e-8, 1.2e-7, -1.2e-7, 6e-8, -6e-8, 1.8e-7, -1.8e-7], dtype=torch.float16)
+    fwd = [torch.ops.livip3d._pfn_batch_norm_max_forward(*(t.to(d) for t in (x, weight, gamma, beta)), 1e-3)
+           for d in ("cpu", "cuda")]
+    tiny = fwd[0][8][:8]
+    assert (tiny != 0).all() and (tiny.abs() < 2.0 ** -25).all() and (tiny.half() == 0).all(), tiny
+    want, got = fwd[0][4][:, :8], fwd[1][4][:, :8].cpu()
+    assert (want != 0).float().mean() > 0.5  # a scale taken as 0 would select slot 0 everywhere
+    # float16 rounding of y may break a near-tie differently (another summation order): a few
+    assert (got != want).float().mean() < 0.01, "selected slots differ"
+    truth = _run_op(*(t.double() for t in (x, weight, gamma, beta, g)))[5][:8]
+    cpu = _run_op(x, weight, gamma, beta, g)[5][:8].double()
+    cuda = _run_op(*(t.cuda() for t in (x, weight, gamma, beta, g)))[5][:8].double().cpu()
+    scale = truth.abs().max()
+    err_cpu, err_cuda = ((r - truth).abs().max() / scale for r in (cpu, cuda))
+    assert err_cuda <= 4 * max(err_cpu, torch.finfo(torch.float16).eps), (err_cpu, err_cuda)
+
+
+@pytest.mark.cuda
+def test_cuda_inf_in_row_zero_like_cpu():
+    """An inf in the first row (the kernels' shift): mean_x is inf where the CPU's is, not NaN."""
+    x, weight, gamma, beta, _ = _paper_case(7, m=100)
+    x[0, 0, 2] = float("inf")
+    x[0, 0, 4] = -float("inf")
+    cpu, cuda = (torch.ops.livip3d._pfn_batch_norm_max_forward(*(t.to(d) for t in (x, weight, gamma, beta)), 1e-3)
+                 for d in ("cpu", "cuda"))
+    mean_x = cuda[5].cpu()
+    torch.testing.assert_close(mean_x, cpu[5], rtol=1e-12, atol=1e-12)  # inf compares equal to inf
+    assert mean_x[2] == float("inf") and mean_x[4] == -float("inf")
+    for a, b in zip(cpu, cuda):
+        if a.is_floating_point():
+            assert torch.equal(a.isnan(), b.cpu().isnan()) and torch.equal(a.isinf(), b.cpu().isinf())
+
+
 @pytest.mark.parametrize("device", devices)
 def test_beta_in_another_dtype(device):
     """gamma and beta need not share x's dtype (the ATen version casts them; on CUDA such a call

@@ -12,8 +12,9 @@
 //           finalize_grads    (one block) the gamma, beta and weight gradients; A = W^T diag(b) W, a W
 //           input_grad        one warp per pillar: dx = a W + x A + the selected slots' rows of W
 // Shapes past the kernels' shared-memory bounds, and gamma / beta in another dtype than x, take the
-// ATen implementation (csrc/pfn_batch_norm.cpp) instead. The backward trusts `index` to be the
-// forward's (slots in [0, P)): _pfn_batch_norm_max_backward is internal, called by the autograd.
+// ATen implementation (csrc/pfn_batch_norm.cpp) instead. The backward expects `index` to be the
+// forward's (slots in [0, P)): _pfn_batch_norm_max_backward is internal, called by the autograd;
+// another index stops the kernel with a device-side assert (checking it on the host would sync).
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -48,6 +49,14 @@ __device__ inline void pair_of(int q, int c, int& i, int& j) {  // q-th upper-tr
     ++i;
   }
   j = i + q;
+}
+
+// The shift of the Gram kernel: row 0 of x, or 0 in a column where row 0 is not finite (an inf
+// shift would turn the column's sum into inf - inf = NaN where the unshifted mean is inf).
+template <typename scalar_t>
+__device__ inline double row_shift(const scalar_t* x, int64_t rows, int k) {
+  const double v = rows > 0 ? static_cast<double>(x[k]) : 0.0;
+  return isfinite(v) ? v : 0.0;
 }
 
 // Fixed-order warp sum: every lane ends with the same value, the same bits every run.
@@ -101,7 +110,7 @@ __global__ void __launch_bounds__(kReduceThreads)
   double* tile = gram_shared;              // (kTileRows, c)
   double* shift = tile + kTileRows * c;    // (c,): row 0
   double* scratch = shift + c;             // (blockDim,)
-  for (int k = threadIdx.x; k < c; k += blockDim.x) shift[k] = rows > 0 ? static_cast<double>(x[k]) : 0.0;
+  for (int k = threadIdx.x; k < c; k += blockDim.x) shift[k] = row_shift(x, rows, k);
   int first_of[kMaxPerThread], second_of[kMaxPerThread];  // -1: a column sum
 #pragma unroll
   for (int k = 0; k < kMaxPerThread; ++k) {
@@ -154,7 +163,7 @@ __global__ void __launch_bounds__(kFinalizeThreads)
   const double n = static_cast<double>(std::max<int64_t>(rows, 1));
   for (int i = threadIdx.x; i < c; i += blockDim.x) {
     const double d = totals[i] / n;  // the mean of the shifted rows
-    mx[i] = (rows > 0 ? static_cast<double>(x[i]) : 0.0) + d;
+    mx[i] = row_shift(x, rows, i) + d;
     mean_x[i] = mx[i];
   }
   for (int q = threadIdx.x; q < entries - c; q += blockDim.x) {
@@ -190,8 +199,9 @@ __global__ void __launch_bounds__(kFinalizeThreads)
 }
 
 // One warp per pillar. A channel with scale < 0 takes the max of -y (the min of y), one with
-// scale == 0 slot 0; ties take the first slot and NaN wins, as torch.max. The comparisons are on
-// y rounded to scalar_t, as the ATen version's max over its scalar_t product is.
+// scale == 0 slot 0; ties take the first slot and NaN wins, as torch.max. The sign and zero tests
+// are on the float64 scale (a tiny scale rounds to 0 in float16), the comparisons on y rounded to
+// scalar_t, as the ATen version's are.
 template <typename scalar_t>
 __global__ void __launch_bounds__(kSlotWarps * 32)
     select_slots(const scalar_t* __restrict__ x, int64_t pillars, int slots, int c, const scalar_t* __restrict__ weight,
@@ -202,11 +212,13 @@ __global__ void __launch_bounds__(kSlotWarps * 32)
   acc_t* w = reinterpret_cast<acc_t*>(slots_shared);   // (channels, c)
   acc_t* s = w + channels * c;                          // (channels,): scale in scalar_t
   acc_t* t = s + channels;                              // (channels,): shift in scalar_t
-  acc_t* rows = t + channels + (threadIdx.x / 32) * slots * c;  // this warp's (slots, c)
+  acc_t* g = t + channels;                              // (channels,): -1, 0 or +1, the float64 scale's sign
+  acc_t* rows = g + channels + (threadIdx.x / 32) * slots * c;  // this warp's (slots, c)
   for (int i = threadIdx.x; i < channels * c; i += blockDim.x) w[i] = static_cast<acc_t>(weight[i]);
   for (int f = threadIdx.x; f < channels; f += blockDim.x) {
     s[f] = static_cast<acc_t>(static_cast<scalar_t>(scale[f]));
     t[f] = static_cast<acc_t>(static_cast<scalar_t>(shift[f]));
+    g[f] = scale[f] < 0 ? acc_t(-1) : (scale[f] == 0 ? acc_t(0) : acc_t(1));  // NaN: +1, as ATen's lt / eq
   }
   __syncthreads();
   const int lane = threadIdx.x % 32;
@@ -218,8 +230,8 @@ __global__ void __launch_bounds__(kSlotWarps * 32)
     for (int f = lane; f < channels; f += 32) {
       const acc_t* wf = w + f * c;
       const acc_t sf = s[f];
-      const int last = sf == acc_t(0) ? 1 : slots;  // scale 0: slot 0
-      const acc_t sign = sf < acc_t(0) ? acc_t(-1) : acc_t(1);
+      const int last = g[f] == acc_t(0) ? 1 : slots;  // scale 0: slot 0
+      const acc_t sign = g[f] < acc_t(0) ? acc_t(-1) : acc_t(1);
       acc_t best = 0;
       int64_t at = 0;
       for (int p = 0; p < last; ++p) {
@@ -270,6 +282,7 @@ __global__ void __launch_bounds__(kReduceThreads)
       const double d = out[o] > scalar_t(0) ? static_cast<double>(grad[o]) : 0.0;
       dz[k] = d;
       dzy[k] = d * ((static_cast<double>(selected[o]) - mean[f]) * invstd[f]);
+      CUDA_KERNEL_ASSERT(index[o] >= 0 && index[o] < slots);
       at[k] = static_cast<int>(index[o]);
     }
     __syncthreads();
@@ -380,6 +393,7 @@ __global__ void __launch_bounds__(kSlotWarps * 32)
     for (int f = lane; f < channels; f += 32) {
       const int64_t o = r * channels + f;
       sparse[f] = out[o] > scalar_t(0) ? static_cast<acc_t>(scale[f] * static_cast<double>(grad[o])) : acc_t(0);
+      CUDA_KERNEL_ASSERT(index[o] >= 0 && index[o] < slots);
       at[f] = static_cast<int>(index[o]);
     }
     __syncwarp();
@@ -399,7 +413,7 @@ __global__ void __launch_bounds__(kSlotWarps * 32)
 // ------------------------------------------------------------------------------------ launchers
 template <typename acc_t>
 size_t select_shared_bytes(int64_t slots, int64_t c, int64_t channels) {
-  return sizeof(acc_t) * (channels * (c + 2) + kSlotWarps * slots * c);
+  return sizeof(acc_t) * (channels * (c + 3) + kSlotWarps * slots * c);
 }
 
 template <typename acc_t>
