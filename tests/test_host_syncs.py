@@ -35,3 +35,15 @@ def test_training_step_syncs_three_times_per_frame():
         clip_loss(model(frames), frames, model.pc_range)["total"].backward()
     assert sum(mode.calls.values()) <= 3 * len(frames), mode.calls
     assert mode.calls["boolean-mask indexing"] == 0, mode.calls
+
+
+def test_inference_with_a_track_capacity_syncs_once_per_clip():
+    """With fixed track slots (and the score rule alone for births) no frame waits for the host:
+    the one sync left is the clip's count of refused births, read after its last frame."""
+    frames = _scene()
+    model = build_model("tiny", backend="fused", track_capacity=64, birth_nms_radius=0.0).eval()
+    with torch.no_grad():
+        model(frames)
+        with CountSyncs() as mode:
+            model(frames)
+    assert sum(mode.calls.values()) <= 1, mode.calls

@@ -8,6 +8,7 @@ One sample at a time (batch 1): the number of tracks differs per sample.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from typing import Sequence
 
@@ -37,7 +38,10 @@ class ModelConfig:
     code do) or "padded" (the padded input the features come from). ``channels_last``: on CUDA,
     the image and BEV backbones run on ``torch.channels_last`` (NHWC) maps, the layout cuDNN's
     tensor-core convolutions and the fused sampling ops read fastest; the outputs are the same
-    values (ignored on the CPU, where the fused ops read contiguous maps).
+    values (ignored on the CPU, where the fused ops read contiguous maps). ``track_capacity``:
+    0, or in inference a fixed number of track slots (docs/design.md §12.5): every frame then
+    has Nq = track_capacity + num_queries queries and the same shapes, the empty slots masked
+    out, so that the whole frame can be replayed from CUDA graphs (`LiViP3D.use_cuda_graphs`).
     """
 
     embed_dims: int = 256
@@ -80,6 +84,7 @@ class ModelConfig:
     num_steps: int = 12
     frame_interval: float = 0.5
     channels_last: bool = True
+    track_capacity: int = 0
 
 
 PAPER = ModelConfig()
@@ -110,7 +115,15 @@ class LiViP3D(nn.Module):
       centre), trajectory_probs (Nq, K), mode_logits (Nq, K),
     * gates (layers, Nq, 2) modality weights (camera, LiDAR) of every decoder layer,
     * cls_logits (layers, Nq, C), box_code (layers, Nq, 10): per-layer head outputs for the loss,
-    * gt_index (Nq,) when ground truth is used: the row of the matched agent in ``frame.boxes``.
+    * gt_index (Nq,) when ground truth is used: the row of the matched agent in ``frame.boxes``,
+    * query_valid (Nq,) bool: False for the empty track slots of a fixed track capacity (their
+      rows hold no detection; `detections` leaves them out), True everywhere without one.
+
+    With ``config.track_capacity`` > 0 and no ground truth (inference), the tracks live in that
+    many fixed slots (`TrackState`): the first ``track_capacity`` rows of every output are the
+    slots, the tracks first, then ``num_queries`` rows of learned queries. The valid rows hold
+    the same values as without a capacity (to rounding) unless a frame has more births than free
+    slots: then the highest-scored are born, and the clip warns with the count refused.
 
     ``state``: a `TrackState` to continue from (default: no tracks); the state after the last
     frame is kept in ``self.last_state``, so a long sequence can be run clip by clip.
@@ -128,6 +141,9 @@ class LiViP3D(nn.Module):
     def __init__(self, config: ModelConfig = PAPER, backend: str = "fused") -> None:
         super().__init__()
         c = config
+        if isinstance(c.track_capacity, bool) or not isinstance(c.track_capacity, int) or c.track_capacity < 0:
+            raise ValueError(f"track_capacity must be an int >= 0 (0: as many tracks as there are), got "
+                             f"{c.track_capacity!r}")
         if c.image_size_mode not in ("unpadded", "padded"):
             raise ValueError(f"image_size_mode must be 'unpadded' or 'padded', got {c.image_size_mode!r}")
         if sum(c.neck_channels) != c.embed_dims:
@@ -264,7 +280,10 @@ class LiViP3D(nn.Module):
         """One frame: (output dict, see the class docstring; the next `TrackState`)."""
         sensors = self.sensors(frame, modalities)
         query, query_pos, reference = self.tracker.queries(state)
-        decoded = (self.decoder_graphs or self.decoder)(query, query_pos, reference, sensors)
+        query_valid = self.tracker.query_valid(state)
+        # empty track slots are never attended to (a track capacity); None: every query is valid
+        attn_mask = None if state.valid is None else (~query_valid)[None].expand(len(query_valid), -1)
+        decoded = (self.decoder_graphs or self.decoder)(query, query_pos, reference, sensors, attn_mask)
         hidden = decoded["hidden"][-1, 0]  # (Nq, E)
         memory, memory_valid = self.tracker.memory_of_queries(state, hidden.shape[0])
         # Only the tracks (the first len(state) queries, a size known on the host) can have a
@@ -272,7 +291,7 @@ class LiViP3D(nn.Module):
         tracks = len(state)
         embedding = torch.cat([self.tracker.memory_attention(hidden[:tracks], state.memory, state.memory_valid),
                                hidden[tracks:]]) if tracks else hidden
-        agents = self.interaction(embedding, memory, memory_valid)
+        agents = self.interaction(embedding, memory, memory_valid, None if state.valid is None else query_valid)
         relative, mode_logits = self.trajectory(agents)
         cls_logits, box_code = decoded["cls_logits"][:, 0], decoded["box_code"][:, 0]
         boxes = decode_boxes(box_code[-1], self.pc_range)
@@ -282,7 +301,7 @@ class LiViP3D(nn.Module):
         out = dict(boxes=boxes, labels=labels, scores=scores, trajectories=trajectories,
                    relative_trajectories=relative,
                    trajectory_probs=torch.softmax(mode_logits, dim=-1), mode_logits=mode_logits,
-                   gates=decoded["gates"][:, 0], cls_logits=cls_logits, box_code=box_code)
+                   gates=decoded["gates"][:, 0], cls_logits=cls_logits, box_code=box_code, query_valid=query_valid)
         assigned = false_tracks = None
         if use_ground_truth:
             gt_index = assign_queries(cls_logits[-1], box_code[-1], state.gt_ids, frame.boxes, frame.labels,
@@ -312,13 +331,22 @@ class LiViP3D(nn.Module):
         use_ground_truth = self.training if use_ground_truth is None else use_ground_truth
         dtype = self.decoder.reg_branches[0][0].weight.dtype
         device = self.decoder.reg_branches[0][0].weight.device
-        state = self.tracker.empty_state(device, dtype) if state is None else state
+        if state is None:  # a track capacity in inference only: training follows the ground truth
+            capacity = 0 if use_ground_truth else self.config.track_capacity
+            state = self.tracker.empty_state(device, dtype, capacity)
+        dropped_before = state.dropped
         outputs = []
         for index, frame in enumerate(frames):
             next_pose = frames[index + 1].ego_pose if index + 1 < len(frames) else None
             out, state = self.forward_frame(frame, state, next_pose, use_ground_truth, modalities)
             outputs.append(out)
         self.last_state = state
+        if state.valid is not None:
+            refused = int(state.dropped - dropped_before)  # one host sync per clip, not per frame
+            if refused:
+                warnings.warn(f"{refused} births in this clip found every one of the {state.capacity} track slots "
+                              "taken and were not born (the lowest-scored of their frames); raise "
+                              "ModelConfig.track_capacity", RuntimeWarning, stacklevel=2)
         return outputs
 
 
@@ -326,7 +354,8 @@ def detections(output: dict, tracks_only: bool = True) -> dict:
     """One frame's output in the input format of `livip3d.metrics.end_to_end_metrics`:
     centers (N, 2) m, scores (N,), labels (N,), trajs (N, K, T, 2) m, traj_scores (N, K) as numpy,
     keeping the queries that are tracks after the frame (or all queries)."""
-    keep = output["track_ids"] >= 0 if tracks_only else torch.ones_like(output["scores"], dtype=torch.bool)
+    keep = output["track_ids"] >= 0 if tracks_only else output.get(
+        "query_valid", torch.ones_like(output["scores"], dtype=torch.bool))
     return dict(centers=output["boxes"][keep, :2].detach().cpu().numpy(),
                 scores=output["scores"][keep].detach().cpu().numpy(),
                 labels=output["labels"][keep].cpu().numpy(),
@@ -338,7 +367,8 @@ def mean_lidar_weight(outputs: Sequence[dict], tracks_only: bool = True) -> floa
     """The mean LiDAR weight of the modality gate (last decoder layer) over the queries of a
     clip's frame outputs that are tracks (or over all queries): the paper's modality-reliance
     figure (about 0.46 for the trained model). NaN when there is no such query."""
-    weights = [o["gates"][-1, :, 1][o["track_ids"] >= 0] if tracks_only else o["gates"][-1, :, 1] for o in outputs]
+    weights = [o["gates"][-1, :, 1][o["track_ids"] >= 0 if tracks_only else o.get(
+        "query_valid", torch.ones_like(o["track_ids"], dtype=torch.bool))] for o in outputs]
     flat = torch.cat(weights).detach() if weights else torch.zeros(0)
     return float(flat.mean()) if flat.numel() else float("nan")
 

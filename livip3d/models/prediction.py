@@ -14,7 +14,8 @@ class MapFreeInteraction(nn.Module):
     other (global self-attention across agents).
 
     Forward: current (A, E) the agents' embeddings now; history (A, M, E) past embeddings, oldest
-    first; history_valid (A, M) bool. Returns (A, E).
+    first; history_valid (A, M) bool; agent_valid: optional (A,) bool, the agents the others may
+    attend to (None: all; the empty slots of a fixed track capacity are not). Returns (A, E).
     """
 
     def __init__(self, embed_dims: int = 256, num_heads: int = 8, ffn_dims: int = 512, dropout: float = 0.1,
@@ -25,13 +26,15 @@ class MapFreeInteraction(nn.Module):
         self.history_encoder = nn.TransformerEncoderLayer(embed_dims, num_heads, ffn_dims, dropout, batch_first=True)
         self.agent_interaction = nn.TransformerEncoderLayer(embed_dims, num_heads, ffn_dims, dropout, batch_first=True)
 
-    def forward(self, current: torch.Tensor, history: torch.Tensor, history_valid: torch.Tensor) -> torch.Tensor:
+    def forward(self, current: torch.Tensor, history: torch.Tensor, history_valid: torch.Tensor,
+                agent_valid: torch.Tensor | None = None) -> torch.Tensor:
         if current.shape[0] == 0:
             return current
         tokens = torch.cat([history, current[:, None]], dim=1) + self.time_embedding[-(history.shape[1] + 1):]
         padding = torch.cat([~history_valid, history_valid.new_zeros(history_valid.shape[0], 1)], dim=1)
         per_agent = self.history_encoder(tokens, src_key_padding_mask=padding)[:, -1]  # the current token
-        return self.agent_interaction(per_agent[None])[0]
+        mask = None if agent_valid is None else ~agent_valid[None]
+        return self.agent_interaction(per_agent[None], src_key_padding_mask=mask)[0]
 
 
 class TrajectoryDecoder(nn.Module):

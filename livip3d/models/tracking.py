@@ -2,7 +2,10 @@
 active tracks, a per-track FIFO memory bank with temporal attention to each track's own history,
 and the birth / death rules.
 
-The state between frames is a `TrackState` (one sample; the model runs batch 1 per clip).
+The state between frames is a `TrackState` (one sample; the model runs batch 1 per clip). It
+holds as many rows as there are tracks, or, with a track capacity (`Tracker.empty_state`'s
+``capacity``), a fixed number of slots with a validity mask: then every frame has the same shapes
+and no step of the tracker needs the host, so a whole frame can be replayed from a CUDA graph.
 """
 from __future__ import annotations
 
@@ -33,6 +36,12 @@ class TrackState:
         next_id: the id the next new track gets: 0 for no tracks yet, then a 0-dim int64 tensor on
             the tracks' device (kept there: counting the births on the host would be a
             synchronization per frame).
+        valid: None (every row is a track), or with a track capacity (T,) bool: the slots that
+            hold a track. The tracks fill the first slots, in the order the variable-size state
+            keeps them; the other slots are zeros (track id -1, no memory).
+        dropped: with a track capacity, a 0-dim int64 tensor on the tracks' device: the births
+            refused so far because every slot was taken (0 without a capacity). Never silent:
+            `LiViP3D.forward` warns when a clip ends with a non-zero count.
     """
 
     query: torch.Tensor
@@ -44,18 +53,40 @@ class TrackState:
     memory_valid: torch.Tensor
     gt_ids: torch.Tensor
     next_id: int | torch.Tensor = 0
+    valid: torch.Tensor | None = None
+    dropped: int | torch.Tensor = 0
 
     @staticmethod
-    def empty(embed_dims: int, memory_length: int, device=None, dtype=torch.float32) -> "TrackState":
-        """No tracks."""
-        z = torch.zeros(0, embed_dims, device=device, dtype=dtype)
-        ids = torch.zeros(0, dtype=torch.int64, device=device)
-        return TrackState(z, z.clone(), torch.zeros(0, 3, device=device, dtype=dtype), ids, ids.clone(),
-                          torch.zeros(0, memory_length, embed_dims, device=device, dtype=dtype),
-                          torch.zeros(0, memory_length, dtype=torch.bool, device=device), ids.clone())
+    def empty(embed_dims: int, memory_length: int, device=None, dtype=torch.float32, capacity: int = 0) -> "TrackState":
+        """No tracks: no rows, or with ``capacity`` > 0 that many empty slots."""
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 0:
+            raise ValueError(f"capacity must be an int >= 0 (0: no fixed capacity), got {capacity!r}")
+        k = capacity
+        z = torch.zeros(k, embed_dims, device=device, dtype=dtype)
+        ids = torch.full((k,), -1, dtype=torch.int64, device=device)
+        state = TrackState(z, z.clone(), torch.zeros(k, 3, device=device, dtype=dtype), ids, torch.zeros_like(ids),
+                           torch.zeros(k, memory_length, embed_dims, device=device, dtype=dtype),
+                           torch.zeros(k, memory_length, dtype=torch.bool, device=device), ids.clone())
+        if capacity:
+            zero = torch.zeros((), dtype=torch.int64, device=device)
+            state = replace(state, next_id=zero, valid=torch.zeros(k, dtype=torch.bool, device=device),
+                            dropped=zero.clone())
+        return state
 
     def __len__(self) -> int:
+        """The rows: the tracks, or with a capacity the slots (valid or not)."""
         return int(self.track_ids.shape[0])
+
+    @property
+    def capacity(self) -> int:
+        """The number of slots of a fixed-capacity state; 0 for a variable-size one."""
+        return len(self) if self.valid is not None else 0
+
+    def row_valid(self) -> torch.Tensor:
+        """(T,) bool: the rows that are tracks (every row of a variable-size state)."""
+        if self.valid is not None:
+            return self.valid
+        return torch.ones(len(self), dtype=torch.bool, device=self.track_ids.device)
 
     def select(self, keep: torch.Tensor) -> "TrackState":
         """The tracks where `keep` (T,) bool is True (or the given indices)."""
@@ -65,6 +96,23 @@ class TrackState:
                        reference_points=self.reference_points[keep], track_ids=self.track_ids[keep],
                        misses=self.misses[keep], memory=self.memory[keep], memory_valid=self.memory_valid[keep],
                        gt_ids=self.gt_ids[keep])
+
+    def compact(self, keep: torch.Tensor, capacity: int) -> "TrackState":
+        """The rows where `keep` (T,) bool is True in the first slots of a `capacity`-slot state,
+        in their order (what `select` keeps, padded); the other slots zeroed. No host sync: a
+        stable sort puts the kept rows first. At most `capacity` rows may be kept (the caller
+        cuts them to size)."""
+        order = torch.argsort((~keep).to(torch.int8), stable=True)[:capacity]
+        valid = keep[order]
+
+        def slots(t: torch.Tensor, fill=0) -> torch.Tensor:
+            taken = t[order]
+            return taken.masked_fill(~valid.view(-1, *([1] * (taken.dim() - 1))), fill)
+
+        return replace(self, query=slots(self.query), query_pos=slots(self.query_pos),
+                       reference_points=slots(self.reference_points), track_ids=slots(self.track_ids, -1),
+                       misses=slots(self.misses), memory=slots(self.memory), memory_valid=slots(self.memory_valid),
+                       gt_ids=slots(self.gt_ids, -1), valid=valid)
 
 
 def propagate_reference_points(reference_points: torch.Tensor, velocity: torch.Tensor, dt: float,
@@ -216,9 +264,16 @@ class Tracker(nn.Module):
                                           nn.Linear(ffn_dims, embed_dims))
         self.query_norm = nn.LayerNorm(embed_dims)
 
-    def empty_state(self, device=None, dtype=torch.float32) -> TrackState:
-        """A `TrackState` without tracks (the start of a clip)."""
-        return TrackState.empty(self.embed_dims, self.memory_length, device, dtype)
+    def empty_state(self, device=None, dtype=torch.float32, capacity: int = 0) -> TrackState:
+        """A `TrackState` without tracks (the start of a clip); ``capacity`` > 0: with that many
+        fixed slots (see `TrackState`)."""
+        return TrackState.empty(self.embed_dims, self.memory_length, device, dtype, capacity)
+
+    def query_valid(self, state: TrackState) -> torch.Tensor:
+        """(Nq,) bool over the decoder queries of `queries`: False for the empty slots of a
+        fixed-capacity state (they must not be attended to), True for tracks and learned queries."""
+        learned = torch.ones(self.num_queries, dtype=torch.bool, device=state.track_ids.device)
+        return torch.cat([state.row_valid(), learned])
 
     def queries(self, state: TrackState) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The decoder input: tracks first, then the learned queries.
@@ -259,9 +314,16 @@ class Tracker(nn.Module):
                 frame, for the birth-time duplicate suppression (needed when birth_nms_radius > 0).
         Returns:
             the next `TrackState`, and (Nq,) int64 track ids (-1 for queries that are not tracks).
+
+        A fixed-capacity state (``state.valid`` set) gives one of the same capacity: its empty
+        slots take no part, and when more births qualify than there are free slots, those with
+        the highest scores are born (ties: lower query index) and the others counted in
+        ``dropped`` (and get track id -1). Otherwise it gives the same tracks as a variable-size
+        state, in the same order, in its first slots.
         """
         num_tracks, num_query = len(state), embedding.shape[0]
         is_track = torch.arange(num_query, device=embedding.device) < num_tracks
+        capacity = state.capacity
         misses = torch.cat([state.misses, state.misses.new_zeros(num_query - num_tracks)])
         if assigned_gt_ids is None:
             low = scores < self.death_score
@@ -280,6 +342,11 @@ class Tracker(nn.Module):
                 keep = keep | (false_tracks & ~is_track)
             misses = torch.zeros_like(misses)
             gt_ids = assigned_gt_ids
+        dropped = state.dropped
+        if capacity:
+            keep = keep & torch.cat([state.valid, state.valid.new_ones(num_query - num_tracks)])
+            keep, refused = self._births_that_fit(keep, is_track, scores, capacity)
+            dropped = dropped + refused
         ids = torch.full((num_query,), -1, dtype=torch.int64, device=embedding.device)
         ids[:num_tracks] = state.track_ids
         born = keep & ~is_track
@@ -290,5 +357,19 @@ class Tracker(nn.Module):
         valid = torch.cat([valid[:, 1:], valid.new_ones(num_query, 1)], dim=1)
         next_query = self.query_norm(embedding + self.query_update(embedding))
         full = TrackState(next_query, query_pos, next_reference_points, ids, misses, memory, valid, gt_ids,
-                          state.next_id + born.sum())  # on the device: no sync
-        return full.select(keep), ids
+                          state.next_id + born.sum(), dropped=dropped)  # on the device: no sync
+        return (full.compact(keep, capacity) if capacity else full.select(keep)), ids
+
+    @staticmethod
+    def _births_that_fit(keep: torch.Tensor, is_track: torch.Tensor, scores: torch.Tensor,
+                         capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """`keep` with the births beyond the free slots removed (the lowest-scored ones; ties: the
+        higher query index), and how many were removed (0-dim). No host sync."""
+        births = keep & ~is_track
+        free = capacity - (keep & is_track).sum()
+        ranked = torch.where(births, scores, torch.full_like(scores, -float("inf")))
+        order = torch.argsort(ranked, descending=True, stable=True)
+        rank = torch.empty_like(order)
+        rank[order] = torch.arange(order.shape[0], device=order.device)
+        fits = births & (rank < free)
+        return (keep & is_track) | fits, (births & ~fits).sum()
