@@ -45,7 +45,7 @@ import torch
 
 from livip3d.data import make_scene, paper_config, tiny_config
 from livip3d.models import build_model
-from livip3d.models.cuda_graphs import DecoderGraphs
+from livip3d.models.cuda_graphs import DecoderGraphs, HeadGraphs
 
 from .timing import OpBench, tensor_bytes
 
@@ -59,6 +59,8 @@ TARGET_SPEEDUP = 1.3
 FP32, BF16 = "fp32/TF32", "bf16 autocast"
 BF16_BACKBONES = "bf16 autocast, backbones only"  # image backbone + FPN and BEV backbone + neck; decoder fp32
 GRAPHS = "decoder as CUDA graphs"  # LiViP3D.use_cuda_graphs
+HEAD_GRAPHS = "decoder + tracking as CUDA graphs"  # use_cuda_graphs(scope="decoder_and_tracking"), a track capacity
+TRACK_CAPACITY = 128  # the fixed-slot rows: 100 tracks carried, room for births (Nq = 128 + 300)
 NCHW = "NCHW backbones"  # ModelConfig.channels_last = False: what channels-last buys, in the same run
 STAGES = {  # stage -> attribute paths of the model's modules / methods timed as that stage
     "image backbone + FPN": ["image_encoder"],
@@ -154,8 +156,10 @@ class _Case:
         torch.manual_seed(0)
         self.model = build_model(name, backend="fused").to(device).eval()
         self.graphs = DecoderGraphs(self.model.decoder)  # kept across calls: captured once per case
+        self.head_graphs = HeadGraphs(self.model)
         self.name, self.image_size, self.device = name, image_size, device
         self.state = self._carried_state(N_TRACKS[name])
+        self.capacity_state = self.state.with_capacity(max(TRACK_CAPACITY, len(self.state)))
         frame = self.frames[1]
         self.input_bytes = tensor_bytes(frame.images, frame.points, frame.lidar2img)
         self.label = f"{name}, {image_size[1]}x{image_size[0]}, {len(frame.points)} pts, Nq {len(self.state) + self.model.config.num_queries}"
@@ -175,13 +179,17 @@ class _Case:
         return state.select(keep)
 
     def frame_fn(self, backend: str, precision: str, graphs: bool = False,
-                 channels_last: bool = True) -> Callable[[], dict]:
-        model, frame, state, device = self.model, self.frames[1], self.state, self.device
+                 channels_last: bool = True, head_graphs: bool = False) -> Callable[[], dict]:
+        """One frame; head_graphs: from the state in fixed slots, the decoder to the tracker's
+        update replayed as one CUDA graph."""
+        model, frame, device = self.model, self.frames[1], self.device
+        state = self.capacity_state if head_graphs else self.state
         config = replace(model.config, channels_last=channels_last)
 
         def step() -> dict:
             model.set_backend(backend)
-            model.config, model.decoder_graphs = config, (self.graphs if graphs else None)
+            model.config, model.decoder_graphs = config, (self.graphs if graphs or head_graphs else None)
+            model.head_graphs = self.head_graphs if head_graphs else None
             mixed = _backbones_in_bf16(model, device) if precision == BF16_BACKBONES else contextlib.nullcontext()
             with torch.no_grad(), _autocast(device, precision), mixed:
                 return model.forward_frame(frame, state, frame.ego_pose, False)[0]
@@ -392,6 +400,10 @@ def _bench_frame(case: _Case, quick: bool) -> list[dict[str, Any]]:
         _safe_add(bench, f"fused, {FP32}, {GRAPHS}", case.frame_fn("fused", FP32, graphs=True), check_graphs)
         _safe_add(bench, f"fused, {BF16_BACKBONES}, {GRAPHS}", case.frame_fn("fused", BF16_BACKBONES, graphs=True),
                   lambda out: (None, None))
+        _safe_add(bench, f"fused, {FP32}, {HEAD_GRAPHS}", case.frame_fn("fused", FP32, head_graphs=True),
+                  lambda out: (None, f"Nq {TRACK_CAPACITY} + {case.model.config.num_queries} (fixed slots)"))
+        _safe_add(bench, f"fused, {BF16_BACKBONES}, {HEAD_GRAPHS}",
+                  case.frame_fn("fused", BF16_BACKBONES, head_graphs=True), lambda out: (None, None))
         _safe_add(bench, f"fused, {FP32}, {NCHW}", case.frame_fn("fused", FP32, channels_last=False),
                   lambda out: (None, None))
     if not cuda:
@@ -487,7 +499,8 @@ def _targets(rows: list[dict[str, Any]], case: _Case) -> None:
     for row in frame_rows:
         # the bf16 target goes on both bf16 variants: full-model autocast and bf16 backbones
         for precision, key in ((FP32, "fp32"), (BF16, "bf16"), (BF16_BACKBONES, "bf16")):
-            if row["variant"] in (f"fused, {precision}", f"fused, {precision}, {GRAPHS}") and (case.image_size, key) in TARGET_MS:
+            variants = (f"fused, {precision}", f"fused, {precision}, {GRAPHS}", f"fused, {precision}, {HEAD_GRAPHS}")
+            if row["variant"] in variants and (case.image_size, key) in TARGET_MS:
                 limit = TARGET_MS[(case.image_size, key)]
                 row["target"] = f"<= {limit:g} ms per frame on H100{on}"
                 row["target_met"] = row["median_ms"] <= limit

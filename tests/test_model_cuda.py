@@ -157,3 +157,68 @@ def test_decoder_cuda_graphs_match_eager(frames):
     for a, b in zip(outputs, eager):
         torch.testing.assert_close(a["boxes"], b["boxes"], rtol=1e-5, atol=1e-5)
     assert model.decoder_graphs is None
+
+
+def _capacity_model(**overrides):
+    """Tiny, with fixed track slots and births by the score rule alone; every learned query
+    scoring above 0 is born and no track dies, so that every frame has births and tracks."""
+    torch.manual_seed(0)
+    settings = dict(num_queries=12, track_capacity=40, birth_nms_radius=0.0, birth_score=0.0, death_score=0.0)
+    settings.update(overrides)
+    return build_model("tiny", **settings).cuda().eval()
+
+
+def test_decoder_and_tracking_graphs_match_eager(frames):
+    """use_cuda_graphs(scope="decoder_and_tracking") with a track capacity: the decoder, memory
+    attention, prediction and the tracker's update replayed as one graph per signature (the
+    last frame of a clip, without a next pose, is another) give the eager frames' outputs and
+    the same tracks, clip after clip."""
+    model = _capacity_model()
+    clip_frames = on_cuda(frames)
+    with torch.no_grad():
+        eager = model(clip_frames)
+        eager_state = model.last_state
+        model.use_cuda_graphs(scope="decoder_and_tracking")
+        for run in range(3):  # eager (first sight of each signature), captured, replayed
+            graphed = model(clip_frames)
+            for index, (a, b) in enumerate(zip(eager, graphed)):
+                assert torch.equal(a["track_ids"], b["track_ids"]), (run, index)
+                assert torch.equal(a["query_valid"], b["query_valid"])
+                for key in ("boxes", "scores", "trajectories", "trajectory_probs", "gates"):
+                    torch.testing.assert_close(b[key], a[key], rtol=1e-5, atol=1e-5, msg=f"run {run}, frame {index}: {key}")
+            assert torch.equal(model.last_state.track_ids, eager_state.track_ids)
+            assert int(model.last_state.next_id) == int(eager_state.next_id)
+        assert len(model.head_graphs.graphs) == 2
+    with pytest.raises(ValueError, match="scope"):
+        model.use_cuda_graphs(scope="frame")
+
+
+def test_decoder_and_tracking_graphs_need_a_capacity(frames):
+    """Without a track capacity (or with the birth suppression on) the head is not captured: the
+    decoder alone is, and the outputs are the eager ones."""
+    for overrides in (dict(track_capacity=0), dict(birth_nms_radius=3.0)):
+        model = _capacity_model(**overrides)
+        clip_frames = on_cuda(frames)
+        with torch.no_grad():
+            eager = model(clip_frames)
+            model.use_cuda_graphs(scope="decoder_and_tracking")
+            for _ in range(3):
+                graphed = model(clip_frames)
+        assert not model.head_graphs.graphs and model.decoder_graphs.graphs, overrides
+        for a, b in zip(eager, graphed):
+            assert torch.equal(a["track_ids"], b["track_ids"])
+            torch.testing.assert_close(b["boxes"], a["boxes"], rtol=1e-5, atol=1e-5)
+
+
+def test_a_track_capacity_leaves_one_sync_per_clip(frames):
+    """Fixed track slots and the score rule: no frame waits for the host, eagerly or replayed
+    from graphs; the one sync is the clip's count of refused births, after its last frame."""
+    model = _capacity_model()
+    clip_frames = on_cuda(frames)
+    with torch.no_grad():
+        for graphs in (False, True):
+            model.use_cuda_graphs(graphs, scope="decoder_and_tracking")
+            for _ in range(2):  # warm-up, and the captures
+                model(clip_frames)
+            syncs = sync_sites(lambda: model(clip_frames), torch.device("cuda"))
+            assert sum(syncs.values()) <= 1, (graphs, syncs)

@@ -122,3 +122,32 @@ def test_births_that_fit():
     scores = torch.tensor([0.9, 0.1, 0.5, 0.7, 0.7, 0.2])
     fits, refused = Tracker._births_that_fit(keep, is_track, scores, capacity=3)
     assert fits.tolist() == [True, False, False, True, True, False] and int(refused) == 2
+
+
+def test_with_capacity_continues_a_variable_size_state():
+    """A variable-size state moved into fixed slots continues the clip as the variable one does."""
+    frames = _frames(3)
+    variable, fixed = _model(0).float(), _model(40).float()
+    with torch.no_grad():
+        variable(frames[:1])
+        state = variable.last_state
+        a = variable(frames[1:], state=state)
+        b = fixed(frames[1:], state=state.with_capacity(40))
+    tracks = len(state)
+    rows = torch.cat([torch.arange(tracks), torch.arange(40, 52)])
+    torch.testing.assert_close(b[0]["boxes"][rows], a[0]["boxes"], rtol=1e-5, atol=1e-5)
+    assert torch.equal(b[0]["track_ids"][rows], a[0]["track_ids"])
+    with pytest.raises(ValueError, match="capacity"):
+        state.with_capacity(tracks - 1)
+
+
+def test_graph_scope_on_the_cpu_runs_eagerly():
+    frames = _frames(2)
+    model = _model(40).float()
+    with torch.no_grad():
+        want = model(frames)
+        model.use_cuda_graphs(scope="decoder_and_tracking")
+        got = model(frames)
+    assert not model.head_graphs.graphs
+    for a, b in zip(want, got):
+        assert torch.equal(a["boxes"], b["boxes"]) and torch.equal(a["track_ids"], b["track_ids"])

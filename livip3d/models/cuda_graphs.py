@@ -1,18 +1,24 @@
-"""The decoder replayed as CUDA graphs in inference (docs/design.md §12.4; latency targets: §14).
+"""The decoder, or the decoder with the tracking and prediction after it, replayed as CUDA graphs
+in inference (docs/design.md §12.4; latency targets: §14).
 
-Six decoder layers launch about a thousand small kernels per frame; eagerly, the host's launch
-overhead, not the GPU, sets the decoder's time. A CUDA graph launches them all at once. The
-decoder has no host sync (a test checks it), so it can be captured as it is.
+Six decoder layers launch about a thousand small kernels per frame, the memory attention, the
+prediction heads and the tracker's update a few hundred more; eagerly, the host's launch
+overhead, not the GPU, sets their time. A CUDA graph launches them all at once. None of them
+syncs with the host (tests check it; the tracker only with a fixed track capacity and the score
+rule for births), so they can be captured as they are.
 """
 from __future__ import annotations
 
+import dataclasses
 from collections import OrderedDict, defaultdict
 from typing import Any
 
 import torch
 from torch import nn
 
-__all__ = ["DecoderGraphs"]
+from .tracking import TrackState
+
+__all__ = ["DecoderGraphs", "GraphCache", "HeadGraphs"]
 
 
 def _signature(x: Any) -> Any:
@@ -48,70 +54,67 @@ def _like(x: Any) -> Any:
     return x
 
 
+def _clone(x: Any) -> Any:
+    if isinstance(x, torch.Tensor):
+        return x.clone()
+    if isinstance(x, (list, tuple)):
+        return type(x)(_clone(v) for v in x)
+    if isinstance(x, dict):
+        return {k: _clone(v) for k, v in x.items()}
+    return x
+
+
 class _Graph:
-    def __init__(self, decoder: nn.Module, args: tuple, pool) -> None:
+    def __init__(self, fn, args: tuple, pool) -> None:
         self.inputs = _like(args)
         for static, value in zip(_tensors(self.inputs), _tensors(args)):
             static.copy_(value)
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(side):  # warm-up on a side stream, as torch.cuda.graphs asks
-            decoder(*self.inputs)
+            fn(*self.inputs)
         torch.cuda.current_stream().wait_stream(side)
         self.graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(self.graph, pool=pool):
-            self.outputs = decoder(*self.inputs)
+            self.outputs = fn(*self.inputs)
 
-    def __call__(self, args: tuple) -> dict:
+    def __call__(self, args: tuple) -> Any:
         for static, value in zip(_tensors(self.inputs), _tensors(args)):
             static.copy_(value)
         self.graph.replay()
-        return {k: v.clone() for k, v in self.outputs.items()}  # the next replay overwrites them
+        return _clone(self.outputs)  # the next replay overwrites them
 
 
-class DecoderGraphs:
-    """Runs `decoder` as CUDA graphs where it can, else eagerly (same outputs).
+class GraphCache:
+    """Runs ``fn(*args)`` (CUDA tensors, and Python values, in lists, tuples and dicts) replayed
+    from CUDA graphs: one captured per input signature (shapes, strides, dtypes, devices, the
+    Python values, the autocast and TF32 settings, the addresses of `module`'s parameters and
+    buffers, which a graph reads in place) on the signature's second call, so a signature seen
+    once costs no capture; at most `max_graphs` are kept (least recently used dropped), sharing
+    one memory pool. Each replay copies the inputs into the graph's own tensors and returns copies
+    of its outputs. The caller decides what may be captured: `fn` must not sync with the host."""
 
-    A call is replayed from a graph when the decoder is in eval mode, autograd is off, the inputs
-    are on a CUDA device, every layer uses the "fused" backend (the reference ops copy Python
-    numbers to the device, which a capture forbids) and no attention mask is given. A graph is
-    captured per input signature (Nq, the sensor shapes and strides, dtypes, image_size, the
-    autocast and TF32 settings, the parameters' addresses) on the signature's second call, so a track count seen once costs
-    no capture; at most `max_graphs` are kept (least recently used dropped), sharing one memory
-    pool. Each replay copies the inputs into the graph's own tensors (the sensors of a paper
-    frame: about 250 MB, a fraction of a millisecond on an H100) and returns copies of its
-    outputs.
-    """
-
-    def __init__(self, decoder: nn.Module, max_graphs: int = 4) -> None:
-        if max_graphs < 1:
-            raise ValueError(f"max_graphs must be >= 1, got {max_graphs}")
-        self.decoder, self.max_graphs = decoder, max_graphs
+    def __init__(self, fn, module: nn.Module, max_graphs: int = 4) -> None:
+        if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
+            raise ValueError(f"max_graphs must be an int >= 1, got {max_graphs!r}")
+        self.fn, self.module, self.max_graphs = fn, module, max_graphs
         self.graphs: OrderedDict[Any, _Graph] = OrderedDict()
         self.calls: defaultdict[Any, int] = defaultdict(int)
         self.pool = None
 
-    def eligible(self, query: torch.Tensor, attn_mask) -> bool:
-        return (query.is_cuda and attn_mask is None and not self.decoder.training and not torch.is_grad_enabled()
-                and all(layer.cross_attn.ops.fused for layer in self.decoder.layers))
-
-    def __call__(self, query, query_pos, reference_points, sensors: dict, attn_mask=None) -> dict:
-        if not self.eligible(query, attn_mask):
-            return self.decoder(query, query_pos, reference_points, sensors, attn_mask)
-        args = (query, query_pos, reference_points, sensors)
-        # the parameters' addresses too: a graph reads them in place, so one captured before
-        # `model.to(...)` or a parameter swap must not be replayed
+    def run(self, *args) -> Any:
         key = (_signature(args), torch.is_autocast_enabled("cuda"), torch.get_autocast_dtype("cuda"),
                torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32, torch.cuda.current_device(),
-               tuple(t.data_ptr() for t in self.decoder.parameters()), tuple(t.data_ptr() for t in self.decoder.buffers()))
+               tuple(t.data_ptr() for t in self.module.parameters()),
+               tuple(t.data_ptr() for t in self.module.buffers()))
         graph = self.graphs.get(key)
         if graph is None:
             self.calls[key] += 1
             if self.calls[key] < 2:
-                return self.decoder(*args)
+                return self.fn(*args)
             if self.pool is None:
                 self.pool = torch.cuda.graph_pool_handle()
-            graph = self.graphs[key] = _Graph(self.decoder, args, self.pool)
+            graph = self.graphs[key] = _Graph(self.fn, args, self.pool)
             del self.calls[key]
             while len(self.graphs) > self.max_graphs:
                 self.graphs.popitem(last=False)
@@ -123,3 +126,59 @@ class DecoderGraphs:
         self.graphs.clear()
         self.calls.clear()
         self.pool = None
+
+
+class DecoderGraphs(GraphCache):
+    """Runs `decoder` as CUDA graphs where it can, else eagerly (same outputs).
+
+    A call is replayed from a graph (`GraphCache`: one per input signature, e.g. per query count)
+    when the decoder is in eval mode, autograd is off, the inputs are on a CUDA device and every
+    layer uses the "fused" backend (the reference ops copy Python numbers to the device, which a
+    capture forbids). The sensors of a paper frame copied into the graph's inputs are about
+    250 MB, a fraction of a millisecond on an H100.
+    """
+
+    def __init__(self, decoder: nn.Module, max_graphs: int = 4) -> None:
+        super().__init__(decoder, decoder, max_graphs)
+        self.decoder = decoder
+
+    def eligible(self, query: torch.Tensor) -> bool:
+        return (query.is_cuda and not self.decoder.training and not torch.is_grad_enabled()
+                and all(layer.cross_attn.ops.fused for layer in self.decoder.layers))
+
+    def __call__(self, query, query_pos, reference_points, sensors: dict, attn_mask=None) -> dict:
+        if not self.eligible(query):
+            return self.decoder(query, query_pos, reference_points, sensors, attn_mask)
+        return self.run(query, query_pos, reference_points, sensors, attn_mask)
+
+
+class HeadGraphs(GraphCache):
+    """Everything of a frame after the sensor encoders (the decoder, the memory attention, the
+    prediction heads, the box decoding and the tracker's update) replayed as one CUDA graph per
+    signature, where a frame qualifies (`eligible`): inference on CUDA with the fused backend, a
+    fixed track capacity (the state's shapes never change) and births by the score rule alone
+    (the birth suppression runs on the host). `model` is the `LiViP3D`; ``run(sensors, state,
+    transform)`` gives ``(output dict, next TrackState)`` as `LiViP3D.decode_and_track` does."""
+
+    def __init__(self, model: nn.Module, max_graphs: int = 4) -> None:
+        def head(sensors: dict, state: dict, transform):
+            out, after = model.decode_and_track(sensors, TrackState(**state), transform, decoder=model.decoder)
+            return out, _fields(after)
+
+        super().__init__(head, model, max_graphs)
+        self.model = model
+
+    def eligible(self, state: TrackState) -> bool:
+        model = self.model
+        device = state.track_ids.device
+        return (device.type == "cuda" and state.valid is not None and not model.training
+                and not torch.is_grad_enabled() and model.ops.fused and model.tracker.birth_nms_radius <= 0)
+
+    def __call__(self, sensors: dict, state: TrackState, transform):
+        out, after = self.run(sensors, _fields(state), transform)
+        return out, TrackState(**after)
+
+
+def _fields(state: TrackState) -> dict:
+    """A TrackState's fields by name (its tensors themselves, not copies)."""
+    return {f.name: getattr(state, f.name) for f in dataclasses.fields(state)}

@@ -17,13 +17,13 @@ from torch import nn
 
 from .backbones import BEVBackbone, BEVNeck, ImageEncoder
 from .backend import OpSet
-from .cuda_graphs import DecoderGraphs
+from .cuda_graphs import DecoderGraphs, HeadGraphs
 from .decoder import Decoder, decode_boxes
 from .losses import assign_queries
 from .pillar_encoder import PillarEncoder
 from .prediction import MapFreeInteraction, TrajectoryDecoder
 from .qgdf import QGDF, GateSchedule
-from .tracking import Tracker, propagate_reference_points
+from .tracking import Tracker, move_reference_points, relative_transform
 
 __all__ = ["ModelConfig", "LiViP3D", "build_model", "detections", "mean_lidar_weight", "TINY", "PAPER"]
 
@@ -163,6 +163,7 @@ class LiViP3D(nn.Module):
                     use_offsets=c.use_offsets, dropout=c.dropout, gate_schedule=self.gate_schedule, backend=self.ops)
         self.decoder = Decoder(qgdf, c.num_layers, c.num_heads, c.ffn_dims, c.dropout, c.num_classes)
         self.decoder_graphs: DecoderGraphs | None = None  # see use_cuda_graphs
+        self.head_graphs: HeadGraphs | None = None
         self.tracker = Tracker(c.embed_dims, c.num_queries, c.memory_length, c.num_heads, c.ffn_dims, c.dropout,
                                c.birth_score, c.death_score, c.max_misses, c.birth_nms_radius,
                                c.birth_nms_class_aware)
@@ -178,14 +179,23 @@ class LiViP3D(nn.Module):
         """Switches every op of the model to "fused" or "reference" (the shared `OpSet`)."""
         self.ops.select(backend)
 
-    def use_cuda_graphs(self, enabled: bool = True, max_graphs: int = 4) -> None:
+    def use_cuda_graphs(self, enabled: bool = True, max_graphs: int = 4, scope: str = "decoder") -> None:
         """Replays the decoder from CUDA graphs in inference on CUDA (eval, no grad, fused
         backend), where eagerly the host's kernel launches set its time; same outputs. See
         `livip3d.models.cuda_graphs.DecoderGraphs` (a graph per query count, captured on its second
-        use, at most `max_graphs` kept). ``enabled=False`` drops the graphs."""
-        if self.decoder_graphs is not None:
-            self.decoder_graphs.clear()
+        use, at most `max_graphs` kept). ``scope="decoder_and_tracking"``: with a fixed track
+        capacity (``ModelConfig.track_capacity``) and births by the score rule alone
+        (``birth_nms_radius`` 0), everything after the sensor encoders, the decoder, memory
+        attention, prediction, box decoding and the tracker's update, as one graph
+        (`livip3d.models.cuda_graphs.HeadGraphs`); frames that do not qualify replay the decoder
+        alone. ``enabled=False`` drops the graphs."""
+        if scope not in ("decoder", "decoder_and_tracking"):
+            raise ValueError(f"scope must be 'decoder' or 'decoder_and_tracking', got {scope!r}")
+        for graphs in (self.decoder_graphs, self.head_graphs):
+            if graphs is not None:
+                graphs.clear()
         self.decoder_graphs = DecoderGraphs(self.decoder, max_graphs) if enabled else None
+        self.head_graphs = HeadGraphs(self, max_graphs) if enabled and scope == "decoder_and_tracking" else None
 
     def set_training_step(self, step: int) -> None:
         """Sets the step the modality gate's temperature / floor schedule reads (saved in state_dict)."""
@@ -279,11 +289,27 @@ class LiViP3D(nn.Module):
                       modalities: Sequence[str] = ("camera", "lidar")):
         """One frame: (output dict, see the class docstring; the next `TrackState`)."""
         sensors = self.sensors(frame, modalities)
+        transform = None if next_pose is None else relative_transform(frame.ego_pose, next_pose)
+        if not use_ground_truth and self.head_graphs is not None and self.head_graphs.eligible(state):
+            return self.head_graphs(sensors, state, transform)
+        return self.decode_and_track(sensors, state, transform, frame if use_ground_truth else None)
+
+    def decode_and_track(self, sensors: dict, state, transform: torch.Tensor | None, truth=None,
+                         decoder: nn.Module | None = None):
+        """A frame after its sensor encoders: the decoder on the tracks and learned queries, the
+        memory attention, prediction and the tracker's update. sensors: of `sensors`; state: the
+        `TrackState` entering the frame; transform: (4, 4) from this frame's LiDAR frame to the
+        next one's (`relative_transform`), None for a clip's last frame; truth: the `Frame` whose
+        ground truth the tracks follow (training), None for the inference rules; decoder: the
+        module to run the decoder with (default: its CUDA graphs if on, else the decoder).
+        Returns (output dict, the next `TrackState`)."""
+        use_ground_truth = truth is not None
         query, query_pos, reference = self.tracker.queries(state)
         query_valid = self.tracker.query_valid(state)
         # empty track slots are never attended to (a track capacity); None: every query is valid
         attn_mask = None if state.valid is None else (~query_valid)[None].expand(len(query_valid), -1)
-        decoded = (self.decoder_graphs or self.decoder)(query, query_pos, reference, sensors, attn_mask)
+        decoder = decoder or self.decoder_graphs or self.decoder
+        decoded = decoder(query, query_pos, reference, sensors, attn_mask)
         hidden = decoded["hidden"][-1, 0]  # (Nq, E)
         memory, memory_valid = self.tracker.memory_of_queries(state, hidden.shape[0])
         # Only the tracks (the first len(state) queries, a size known on the host) can have a
@@ -304,19 +330,18 @@ class LiViP3D(nn.Module):
                    gates=decoded["gates"][:, 0], cls_logits=cls_logits, box_code=box_code, query_valid=query_valid)
         assigned = false_tracks = None
         if use_ground_truth:
-            gt_index = assign_queries(cls_logits[-1], box_code[-1], state.gt_ids, frame.boxes, frame.labels,
-                                      frame.track_ids, self.pc_range)
+            gt_index = assign_queries(cls_logits[-1], box_code[-1], state.gt_ids, truth.boxes, truth.labels,
+                                      truth.track_ids, self.pc_range)
             out["gt_index"] = gt_index
-            assigned = torch.where(gt_index >= 0, frame.track_ids[gt_index.clamp(min=0)] if len(frame.track_ids)
+            assigned = torch.where(gt_index >= 0, truth.track_ids[gt_index.clamp(min=0)] if len(truth.track_ids)
                                    else gt_index, torch.full_like(gt_index, -1))
             # unmatched learned queries that inference would make tracks: false tracks for a frame
             learned = torch.arange(gt_index.shape[0], device=gt_index.device) >= len(state)
             false_tracks = learned & (gt_index < 0) & (scores.detach() >= self.tracker.birth_score)
         next_reference = decoded["reference_points"][0]
-        if next_pose is not None:
-            next_reference = propagate_reference_points(next_reference, boxes[:, 7:9].detach(),
-                                                        self.config.frame_interval, frame.ego_pose, next_pose,
-                                                        self.pc_range)
+        if transform is not None:
+            next_reference = move_reference_points(next_reference, boxes[:, 7:9].detach(), self.config.frame_interval,
+                                                   transform, self.pc_range)
         state, track_ids = self.tracker.update(state, embedding, query_pos[:, 0], next_reference, scores.detach(),
                                                assigned, false_tracks, centers=boxes[:, :2].detach(),
                                                labels=labels)

@@ -97,6 +97,26 @@ class TrackState:
                        misses=self.misses[keep], memory=self.memory[keep], memory_valid=self.memory_valid[keep],
                        gt_ids=self.gt_ids[keep])
 
+    def with_capacity(self, capacity: int) -> "TrackState":
+        """This state's tracks in the first of `capacity` fixed slots (to continue a clip with a
+        track capacity); ValueError if they do not fit."""
+        tracks = self.row_valid()
+        count = int(tracks.sum())  # a host sync, once
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < max(count, 1):
+            raise ValueError(f"capacity must be an int >= the {count} tracks (and >= 1), got {capacity!r}")
+        if len(self) < capacity:  # room to compact into: append empty rows
+            pad = capacity - len(self)
+            grow = lambda t, fill=0: torch.cat([t, t.new_full((pad, *t.shape[1:]), fill)])
+            self = replace(self, query=grow(self.query), query_pos=grow(self.query_pos),
+                           reference_points=grow(self.reference_points), track_ids=grow(self.track_ids, -1),
+                           misses=grow(self.misses), memory=grow(self.memory), memory_valid=grow(self.memory_valid),
+                           gt_ids=grow(self.gt_ids, -1))
+            tracks = torch.cat([tracks, tracks.new_zeros(pad)])
+        device = self.track_ids.device
+        next_id = torch.as_tensor(self.next_id, dtype=torch.int64, device=device)
+        dropped = torch.as_tensor(self.dropped, dtype=torch.int64, device=device)
+        return replace(self.compact(tracks, capacity), next_id=next_id, dropped=dropped)
+
     def compact(self, keep: torch.Tensor, capacity: int) -> "TrackState":
         """The rows where `keep` (T,) bool is True in the first slots of a `capacity`-slot state,
         in their order (what `select` keeps, padded); the other slots zeroed. No host sync: a
@@ -126,12 +146,24 @@ def propagate_reference_points(reference_points: torch.Tensor, velocity: torch.T
         pose_from, pose_to: (4, 4) LiDAR-to-global poses of the two frames.
     Returns: (T, 3) in [0, 1] (clamped), same dtype.
     """
-    # Python-number range and inv_ex (no error check): no host-to-device copy, no host sync.
+    return move_reference_points(reference_points, velocity, dt, relative_transform(pose_from, pose_to), pc_range)
+
+
+def relative_transform(pose_from: torch.Tensor, pose_to: torch.Tensor) -> torch.Tensor:
+    """(4, 4) float64: the LiDAR frame of `pose_from` to that of `pose_to` (both LiDAR-to-global).
+    inv_ex (no error check): no host sync."""
+    return torch.linalg.inv_ex(pose_to.double()).inverse @ pose_from.double()
+
+
+def move_reference_points(reference_points: torch.Tensor, velocity: torch.Tensor, dt: float,
+                          transform: torch.Tensor, pc_range: Sequence[float]) -> torch.Tensor:
+    """`propagate_reference_points` with the frame-to-frame `transform` (4, 4) of `relative_transform`."""
+    # Python-number range: no host-to-device copy.
     low = [float(v) for v in pc_range[:3]]
     extent = [float(pc_range[i + 3]) - low[i] for i in range(3)]
     xyz = scale_axes(reference_points, extent, low)
     xyz = torch.cat([xyz[:, :2] + velocity * dt, xyz[:, 2:]], dim=-1)
-    transform = (torch.linalg.inv_ex(pose_to.double()).inverse @ pose_from.double()).to(xyz.dtype)
+    transform = transform.to(xyz.dtype)
     moved = xyz @ transform[:3, :3].T + transform[:3, 3]
     return torch.stack([(moved[:, i] - low[i]) / extent[i] for i in range(3)], dim=-1).clamp(0, 1)
 
