@@ -1,7 +1,8 @@
 """One training step of the Li-ViP3D++ model: time, peak memory and where the GPU time goes.
 
 A step is what ``livip3d.train`` does per clip: the model in training mode on a clip of key
-frames (tracks follow the ground-truth assignment), `clip_loss`, ``backward``, one AdamW step.
+frames (tracks follow the ground-truth assignment), `clip_loss`, ``backward``, one AdamW step
+(``livip3d.train.make_optimizer``: fused on CUDA).
 CUDA: the paper model (``build_model("paper")``) on a 3-frame clip of a synthetic paper-shaped
 scene (6 cameras at ``--size``, 10-sweep LiDAR), fused backend against the reference backend,
 each under ``torch.autocast("cuda", torch.bfloat16)`` and in fp32 with TF32 on, timed
@@ -28,6 +29,7 @@ import torch
 
 from livip3d.data import make_scene, paper_config, tiny_config
 from livip3d.models import build_model, clip_loss
+from livip3d.train import make_optimizer
 
 VARIANTS = (("fused", "bf16"), ("reference", "bf16"), ("fused", "fp32"), ("reference", "fp32"))
 TARGET_SPEEDUP, TARGET_MEMORY = 2.0, 0.6  # fused bf16 against reference bf16: >= 2x faster, <= 0.6x memory
@@ -50,7 +52,7 @@ class _Case:
         self.frames = [f.to(device) for f in make_scene(config, seed=0).frames[:clip_length]]
         torch.manual_seed(0)
         self.model = build_model(name, backend="fused").to(device).train()
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=1e-4, weight_decay=0.01)
+        self.optimizer = make_optimizer(self.model, lr=1e-4, weight_decay=0.01)  # livip3d.train's: fused on CUDA
         self.device, self.name = device, name
         points = sum(len(f.points) for f in self.frames) // len(self.frames)
         self.label = (f"{name}, {clip_length}-frame clip, 6 cameras {image_size[1]}x{image_size[0]}, "

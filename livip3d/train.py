@@ -195,11 +195,18 @@ def _resolve(args: argparse.Namespace, checkpoint: dict | None) -> dict:
     return settings
 
 
+def make_optimizer(model: torch.nn.Module, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """The training's AdamW. On CUDA its fused form: every parameter's update in a few kernels
+    (the paper model has 722 parameter tensors; the multi-tensor form launches a few kernels per
+    operation and chunk of them, and a training step is bound by the host's launches)."""
+    cuda = all(p.is_cuda for p in model.parameters())
+    return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, fused=cuda or None)
+
+
 def _build(settings: dict, device: torch.device) -> tuple[LiViP3D, torch.optim.Optimizer]:
     model = build_model(settings["config"], backend=settings["backend"], **parse_overrides(settings["model_set"]))
     model = model.to(device).train()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=settings["lr"], weight_decay=settings["weight_decay"])
-    return model, optimizer
+    return model, make_optimizer(model, settings["lr"], settings["weight_decay"])
 
 
 def train(argv: Sequence[str] | None = None) -> TrainResult:
@@ -242,7 +249,7 @@ def _run(args, settings: dict, checkpoint: dict | None, info: distributed.DistIn
         start = 0
     else:
         model = model_from_checkpoint(checkpoint, settings["backend"]).to(info.device).train()
-        optimizer = torch.optim.AdamW(model.parameters(), lr=settings["lr"], weight_decay=settings["weight_decay"])
+        optimizer = make_optimizer(model, settings["lr"], settings["weight_decay"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         start = int(checkpoint["step"])
         set_rng_state(checkpoint["rng"])
