@@ -308,7 +308,8 @@ class LiViP3D(nn.Module):
         query_valid = self.tracker.query_valid(state)
         # empty track slots are never attended to (a track capacity); None: every query is valid
         attn_mask = None if state.valid is None else (~query_valid)[None].expand(len(query_valid), -1)
-        decoder = decoder or self.decoder_graphs or self.decoder
+        if decoder is None:
+            decoder = self.decoder if self.decoder_graphs is None else self.decoder_graphs
         decoded = decoder(query, query_pos, reference, sensors, attn_mask)
         hidden = decoded["hidden"][-1, 0]  # (Nq, E)
         memory, memory_valid = self.tracker.memory_of_queries(state, hidden.shape[0])

@@ -401,7 +401,6 @@ class Tracker(nn.Module):
         free = capacity - (keep & is_track).sum()
         ranked = torch.where(births, scores, torch.full_like(scores, -float("inf")))
         order = torch.argsort(ranked, descending=True, stable=True)
-        rank = torch.empty_like(order)
-        rank[order] = torch.arange(order.shape[0], device=order.device)
+        rank = torch.empty_like(order).scatter_(0, order, torch.arange(order.shape[0], device=order.device))
         fits = births & (rank < free)
         return (keep & is_track) | fits, (births & ~fits).sum()
