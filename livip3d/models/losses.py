@@ -99,7 +99,8 @@ def assign_queries(cls_logits: torch.Tensor, box_code: torch.Tensor, track_gt_id
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0) -> torch.Tensor:
-    """Sum over all entries of the sigmoid focal loss (RetinaNet); logits and 0/1 targets (N, C)."""
+    """Sum over all entries of the sigmoid focal loss (RetinaNet); logits and 0/1 targets of one
+    shape ((N, C), or (layers, N, C))."""
     p = torch.sigmoid(logits)
     ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
     p_t = p * targets + (1 - p) * (1 - targets)
@@ -159,9 +160,9 @@ def frame_loss(output: dict, frame, pc_range: Sequence[float], weights: LossWeig
     targets.index_put_((matched, frame.labels[rows]), targets.new_ones(()))  # a device 1: no copy from the host
     box_target = metric_box_code(encode_boxes(frame.boxes[rows].to(box_code.dtype), pc_range), pc_range)
     code_weights = _box_code_weights(box_code.dtype, box_code.device)
-    classification = sum(sigmoid_focal_loss(layer, targets) for layer in cls_logits) / num_matched
-    box = sum((torch.abs(metric_box_code(layer[matched], pc_range) - box_target) * code_weights).sum()
-              for layer in box_code) / num_matched
+    # every layer at once (one set of kernels, not one per layer: the step is bound by its launches)
+    classification = sigmoid_focal_loss(cls_logits, targets.expand_as(cls_logits)) / num_matched
+    box = (torch.abs(metric_box_code(box_code[:, matched], pc_range) - box_target) * code_weights).sum() / num_matched
     # relative to the agent (prediction: the detected centre; truth: the annotated one), so that
     # trajectory errors are not box errors
     future = frame.future[rows].to(box_code.dtype) - frame.boxes[rows, None, :2].to(box_code.dtype)
