@@ -4,7 +4,9 @@ import pickle
 
 import pytest
 import torch
+import torch.nn.functional as F
 
+from helpers import devices
 from livip3d import ops, reference
 from livip3d.models.backbones import BEVBackbone, BEVNeck, FPN, ImageEncoder
 from livip3d.models.backend import OpSet, as_opset
@@ -72,3 +74,24 @@ def test_resnet50_backbone_when_torchvision():
     encoder = ImageEncoder("resnet50", out_channels=32)
     levels, _ = encoder(torch.rand(1, 1, 3, 64, 64))
     assert [tuple(lvl.shape[-2:]) for lvl in levels] == [(8, 8), (4, 4), (2, 2), (1, 1)]
+
+
+@pytest.mark.parametrize("device", devices)
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("pad", [(0, 0), (28, 0), (0, 16), (28, 16)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16])
+def test_normalize_and_pad_is_the_plain_ops_bitwise(device, channels_last, pad, dtype):
+    from livip3d.models.backbones import normalize_and_pad
+
+    images = torch.rand(4, 3, 36, 50, device=device).to(dtype)
+    images[1, 2, 3, 4] = float("nan")
+    mean = torch.tensor([0.485, 0.456, 0.406], device=device).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225], device=device).view(1, 3, 1, 1)
+    want = F.pad((images - mean.to(dtype)) / std.to(dtype), (0, pad[1], 0, pad[0]))
+    got = normalize_and_pad(images, mean, std, *pad, channels_last)
+    assert torch.equal(got.isnan(), want.isnan()) and torch.equal(got.nan_to_num(), want.nan_to_num())
+    assert got.is_contiguous(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+    leaf = images.clone().requires_grad_(dtype != torch.bfloat16)
+    if leaf.requires_grad:  # the plain ops, so that a gradient reaches the images
+        normalize_and_pad(leaf, mean, std, *pad, channels_last).nan_to_num().sum().backward()
+        assert leaf.grad is not None

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = ["BEVBackbone", "BEVNeck", "Bottleneck", "FPN", "SmallImageBackbone", "ResNet50Backbone", "ImageEncoder",
-           "build_image_backbone"]
+           "build_image_backbone", "normalize_and_pad"]
 
 
 def _conv_bn_relu(in_channels: int, out_channels: int, stride: int, eps: float = 1e-3) -> list[nn.Module]:
@@ -267,12 +267,34 @@ class ImageEncoder(nn.Module):
         if images.dim() != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be (B, Ncam, 3, H, W), got shape {tuple(images.shape)}")
         batch, cams, _, height, width = images.shape
-        x = (images.reshape(batch * cams, 3, height, width) - self.mean.to(images.dtype)) / self.std.to(images.dtype)
         pad_h = -height % self.pad_divisor
         pad_w = -width % self.pad_divisor
-        if pad_h or pad_w:
-            x = F.pad(x, (0, pad_w, 0, pad_h))
-        if channels_last:
-            x = x.contiguous(memory_format=torch.channels_last)
+        x = normalize_and_pad(images.reshape(batch * cams, 3, height, width), self.mean, self.std, pad_h, pad_w,
+                              channels_last)
         levels = self.neck(self.backbone(x))
         return [lvl.reshape(batch, cams, *lvl.shape[1:]) for lvl in levels], (height + pad_h, width + pad_w)
+
+
+def normalize_and_pad(images: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, pad_h: int, pad_w: int,
+                      channels_last: bool) -> torch.Tensor:
+    """``F.pad((images - mean) / std, (0, pad_w, 0, pad_h))`` in the memory format asked for,
+    bitwise the same, written straight into the padded output: two passes over the images (the
+    subtraction into the output's interior, the division in place) and the padding strips
+    zeroed, instead of four full passes (subtract, divide, pad, layout). images (N, 3, H, W);
+    mean, std (1, 3, 1, 1). With autograd on for images that need a gradient, the plain ops."""
+    mean, std = mean.to(images.dtype), std.to(images.dtype)
+    if images.requires_grad and torch.is_grad_enabled():  # out= arguments do not record a graph
+        x = F.pad((images - mean) / std, (0, pad_w, 0, pad_h))
+        return x.contiguous(memory_format=torch.channels_last) if channels_last else x
+    n, c, height, width = images.shape
+    layout = torch.channels_last if channels_last else torch.contiguous_format
+    out = torch.empty((n, c, height + pad_h, width + pad_w), dtype=images.dtype, device=images.device,
+                      memory_format=layout)
+    if pad_h:
+        out[:, :, height:].zero_()
+    if pad_w:
+        out[:, :, :height, width:].zero_()
+    interior = out[:, :, :height, :width]
+    torch.sub(images, mean, out=interior)
+    interior.div_(std)
+    return out
