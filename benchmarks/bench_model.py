@@ -400,10 +400,13 @@ def _bench_frame(case: _Case, quick: bool) -> list[dict[str, Any]]:
         _safe_add(bench, f"fused, {FP32}, {GRAPHS}", case.frame_fn("fused", FP32, graphs=True), check_graphs)
         _safe_add(bench, f"fused, {BF16_BACKBONES}, {GRAPHS}", case.frame_fn("fused", BF16_BACKBONES, graphs=True),
                   lambda out: (None, None))
-        _safe_add(bench, f"fused, {FP32}, {HEAD_GRAPHS}", case.frame_fn("fused", FP32, head_graphs=True),
-                  lambda out: (None, f"Nq {TRACK_CAPACITY} + {case.model.config.num_queries} (fixed slots)"))
-        _safe_add(bench, f"fused, {BF16_BACKBONES}, {HEAD_GRAPHS}",
-                  case.frame_fn("fused", BF16_BACKBONES, head_graphs=True), lambda out: (None, None))
+        if case.model.config.birth_nms_radius <= 0:  # the birth suppression runs on the host
+            _safe_add(bench, f"fused, {FP32}, {HEAD_GRAPHS}", case.frame_fn("fused", FP32, head_graphs=True),
+                      lambda out: (None, f"Nq {TRACK_CAPACITY} + {case.model.config.num_queries} (fixed slots)"))
+            _safe_add(bench, f"fused, {BF16_BACKBONES}, {HEAD_GRAPHS}",
+                      case.frame_fn("fused", BF16_BACKBONES, head_graphs=True), lambda out: (None, None))
+        else:
+            bench.skip(f"fused, {FP32}, {HEAD_GRAPHS}", "needs birth_nms_radius 0 (the suppression runs on the host)")
         _safe_add(bench, f"fused, {FP32}, {NCHW}", case.frame_fn("fused", FP32, channels_last=False),
                   lambda out: (None, None))
     if not cuda:

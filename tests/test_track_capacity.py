@@ -151,3 +151,24 @@ def test_graph_scope_on_the_cpu_runs_eagerly():
     assert not model.head_graphs.graphs
     for a, b in zip(want, got):
         assert torch.equal(a["boxes"], b["boxes"]) and torch.equal(a["track_ids"], b["track_ids"])
+
+
+def test_empty_slots_do_not_suppress_births():
+    """The birth suppression anchors on the tracks that live on, never on an empty slot (whose
+    decoded centre is wherever a zero query lands): the same births as without a capacity."""
+    torch.manual_seed(0)
+    tracker = Tracker(embed_dims=8, num_queries=3, memory_length=2, num_heads=2, ffn_dims=16, dropout=0.0,
+                      birth_nms_radius=2.0).eval()
+
+    def births(state):
+        n = len(state) + 3
+        scores = torch.zeros(n)
+        scores[-3:] = torch.tensor([0.9, 0.8, 0.1])
+        centers = torch.zeros(n, 2)  # the empty slots' centres at the origin, next to the first birth
+        centers[-3:] = torch.tensor([[0.5, 0.0], [30.0, 0.0], [0.0, 0.0]])
+        with torch.no_grad():
+            _, ids = tracker.update(state, torch.randn(n, 8), torch.randn(n, 8), torch.rand(n, 3), scores,
+                                    centers=centers, labels=torch.zeros(n, dtype=torch.long))
+        return ids[-3:].tolist()
+
+    assert births(tracker.empty_state()) == births(tracker.empty_state(capacity=4)) == [0, 1, -1]

@@ -44,8 +44,12 @@ def _tensors(x: Any) -> list[torch.Tensor]:
 
 
 def _like(x: Any) -> Any:
-    """The same structure with every tensor replaced by an empty one of the same strides."""
+    """The same structure with every tensor replaced by an empty one of the same strides (of the
+    same shape, contiguous, for an expanded view: a copy into memory its elements share is an
+    error)."""
     if isinstance(x, torch.Tensor):
+        if any(stride == 0 and size > 1 for stride, size in zip(x.stride(), x.shape)):
+            return torch.empty(x.shape, dtype=x.dtype, device=x.device)
         return torch.empty_strided(x.shape, x.stride(), dtype=x.dtype, device=x.device)
     if isinstance(x, (list, tuple)):
         return type(x)(_like(v) for v in x)

@@ -307,7 +307,7 @@ class LiViP3D(nn.Module):
         query, query_pos, reference = self.tracker.queries(state)
         query_valid = self.tracker.query_valid(state)
         # empty track slots are never attended to (a track capacity); None: every query is valid
-        attn_mask = None if state.valid is None else (~query_valid)[None].expand(len(query_valid), -1)
+        attn_mask = None if state.valid is None else (~query_valid)[None].expand(len(query_valid), -1).contiguous()
         if decoder is None:
             decoder = self.decoder if self.decoder_graphs is None else self.decoder_graphs
         decoded = decoder(query, query_pos, reference, sensors, attn_mask)

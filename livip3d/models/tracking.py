@@ -356,11 +356,13 @@ class Tracker(nn.Module):
         num_tracks, num_query = len(state), embedding.shape[0]
         is_track = torch.arange(num_query, device=embedding.device) < num_tracks
         capacity = state.capacity
+        # the empty slots of a fixed capacity are no tracks: never kept, never a birth's anchor
+        slot_valid = torch.cat([state.row_valid(), is_track.new_ones(num_query - num_tracks)])
         misses = torch.cat([state.misses, state.misses.new_zeros(num_query - num_tracks)])
         if assigned_gt_ids is None:
             low = scores < self.death_score
             misses = torch.where(low, misses + 1, torch.zeros_like(misses))
-            keep = torch.where(is_track, misses < self.max_misses, scores >= self.birth_score)
+            keep = torch.where(is_track, misses < self.max_misses, scores >= self.birth_score) & slot_valid
             if self.birth_nms_radius > 0:
                 if centers is None:
                     raise ValueError("birth_nms_radius > 0 needs the queries' centers")
@@ -369,14 +371,13 @@ class Tracker(nn.Module):
                 keep = (keep & is_track) | births
             gt_ids = torch.full((num_query,), -1, dtype=torch.int64, device=embedding.device)
         else:
-            keep = assigned_gt_ids >= 0
+            keep = (assigned_gt_ids >= 0) & slot_valid
             if false_tracks is not None:
                 keep = keep | (false_tracks & ~is_track)
             misses = torch.zeros_like(misses)
             gt_ids = assigned_gt_ids
         dropped = state.dropped
         if capacity:
-            keep = keep & torch.cat([state.valid, state.valid.new_ones(num_query - num_tracks)])
             keep, refused = self._births_that_fit(keep, is_track, scores, capacity)
             dropped = dropped + refused
         ids = torch.full((num_query,), -1, dtype=torch.int64, device=embedding.device)
