@@ -338,7 +338,7 @@ def _evaluate_nuscenes(args, model: LiViP3D, scenes: SceneConfig, modalities, de
             torch.cuda.synchronize(device)
         seconds += time.perf_counter() - began
         for out, frame, token in zip(result, frames, clip.sample_tokens):
-            keep = out["track_ids"] >= 0 if not args.all_queries else torch.ones_like(out["scores"], dtype=torch.bool)
+            keep = out["track_ids"] >= 0 if not args.all_queries else out["query_valid"]  # not a track capacity's empty slots
             predictions.append(detections(out, tracks_only=not args.all_queries))
             truths.append(ground_truth(frame))
             outputs.append(out)

@@ -326,7 +326,7 @@ def visualize(argv: Sequence[str] | None = None) -> dict:
     if not 0 <= index < len(frames):
         raise ValueError(f"--frame must be in [-{len(frames)}, {len(frames)}), got {args.frame}")
     output = outputs[index]
-    keep = (output["scores"] >= args.score_threshold) if args.all_queries else output["track_ids"] >= 0
+    keep = (output["scores"] >= args.score_threshold) & output["query_valid"] if args.all_queries else output["track_ids"] >= 0
     extent = args.extent or (model.pc_range[3] - model.pc_range[0]) / 2
     title = (f"{where}, frame {index}: {int(frames[index].boxes.shape[0])} agents, "
              f"{int(keep.sum())} detections")

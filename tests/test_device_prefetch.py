@@ -54,21 +54,26 @@ def test_bad_depth(frames):
 
 @pytest.mark.cuda
 def test_cuda_copies_on_a_side_stream_from_pinned_memory(frames):
-    """The model's stream waits for a frame's copy only when it takes the frame; the values are
-    the host's, pinned or not, and memory freed on the model's stream is not reused early (the
-    frames are read after the next copies were issued)."""
-    frames = [frames[0]] * 6
-    pinned = frames[0].points.pin_memory()
-    frames[1] = type(frames[0])(**{**vars(frames[0]), "points": pinned})
+    """The model's stream waits for a frame's copy only when it takes the frame; each frame holds
+    its own host values, pinned or not, also when the model's stream is slow (a long kernel
+    queued before each frame is read) and the frames before it were freed: their memory is not
+    handed to a later copy while a read of it is still queued."""
+    base = frames[0]
+    frames = [type(base)(**{**vars(base), "images": base.images * (i + 1), "points": base.points + i})
+              for i in range(8)]
+    frames[1] = type(base)(**{**vars(frames[1]), "points": frames[1].points.pin_memory()})
     model_stream = torch.cuda.Stream()
+    busy = torch.randn(2048, 2048, device="cuda")
     with torch.cuda.stream(model_stream):
         prefetcher = FramePrefetcher(frames, "cuda", depth=2)
         assert prefetcher._stream != model_stream
         totals = []
         for frame in prefetcher:
             assert frame.images.is_cuda and frame.points.is_cuda
+            for _ in range(20):
+                busy = busy @ busy / 2048  # keeps the model's stream behind the copies
             totals.append((frame.images.double().sum(), frame.points.double().sum()))
+            del frame  # freed while its reads are still queued
     torch.cuda.synchronize()
-    want = (frames[0].images.double().sum(), frames[0].points.double().sum())
-    for images, points in totals:
-        assert float(images) == float(want[0]) and float(points) == float(want[1])
+    for (images, points), host in zip(totals, frames):
+        assert float(images) == float(host.images.double().sum()) and float(points) == float(host.points.double().sum())

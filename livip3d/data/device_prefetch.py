@@ -47,7 +47,9 @@ class FramePrefetcher:
     def _issue(self, frame: Frame) -> tuple[Frame, torch.cuda.Event | None]:
         if self._stream is None:
             return frame.to(self.device), None
-        self._stream.wait_stream(torch.cuda.current_stream(self.device))  # tensors the caller made before
+        tensors = [v for v in vars(frame).values() if isinstance(v, torch.Tensor)]
+        if any(t.is_cuda for t in tensors):  # made on the GPU by work queued before: wait for it
+            self._stream.wait_stream(torch.cuda.current_stream(self.device))
         moved = {}
         with torch.cuda.stream(self._stream):
             for field in dataclasses.fields(frame):

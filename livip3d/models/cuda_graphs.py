@@ -93,7 +93,8 @@ class GraphCache:
     """Runs ``fn(*args)`` (CUDA tensors, and Python values, in lists, tuples and dicts) replayed
     from CUDA graphs: one captured per input signature (shapes, strides, dtypes, devices, the
     Python values, the autocast and TF32 settings, the addresses of `module`'s parameters and
-    buffers, which a graph reads in place) on the signature's second call, so a signature seen
+    buffers, which a graph reads in place; `settings`, the Python values it bakes in) on the
+    signature's second call, so a signature seen
     once costs no capture; at most `max_graphs` are kept (least recently used dropped), sharing
     one memory pool. Each replay copies the inputs into the graph's own tensors and returns copies
     of its outputs. The caller decides what may be captured: `fn` must not sync with the host."""
@@ -106,8 +107,12 @@ class GraphCache:
         self.calls: defaultdict[Any, int] = defaultdict(int)
         self.pool = None
 
+    def settings(self) -> tuple:
+        """Python values a captured graph bakes in besides its inputs (part of the key)."""
+        return ()
+
     def run(self, *args) -> Any:
-        key = (_signature(args), torch.is_autocast_enabled("cuda"), torch.get_autocast_dtype("cuda"),
+        key = (self.settings(), _signature(args), torch.is_autocast_enabled("cuda"), torch.get_autocast_dtype("cuda"),
                torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32, torch.cuda.current_device(),
                tuple(t.data_ptr() for t in self.module.parameters()),
                tuple(t.data_ptr() for t in self.module.buffers()))
@@ -171,6 +176,11 @@ class HeadGraphs(GraphCache):
 
         super().__init__(head, model, max_graphs)
         self.model = model
+
+    def settings(self) -> tuple:
+        tracker, config = self.model.tracker, self.model.config
+        return (tracker.birth_score, tracker.death_score, tracker.max_misses, config.frame_interval,
+                self.model.pc_range, self.model.backend)
 
     def eligible(self, state: TrackState) -> bool:
         model = self.model

@@ -372,7 +372,7 @@ class LiViP3D(nn.Module):
             if refused:
                 warnings.warn(f"{refused} births in this clip found every one of the {state.capacity} track slots "
                               "taken and were not born (the lowest-scored of their frames); raise "
-                              "ModelConfig.track_capacity", RuntimeWarning, stacklevel=2)
+                              "ModelConfig.track_capacity", RuntimeWarning, stacklevel=4)  # via Module.__call__
         return outputs
 
 
