@@ -172,3 +172,9 @@ def test_empty_slots_do_not_suppress_births():
         return ids[-3:].tolist()
 
     assert births(tracker.empty_state()) == births(tracker.empty_state(capacity=4)) == [0, 1, -1]
+
+
+def test_training_refuses_a_capacity_state():
+    model = _model(0).float().train()
+    with pytest.raises(ValueError, match="track capacity is for inference"):
+        model(_frames(2), state=model.tracker.empty_state(capacity=8))

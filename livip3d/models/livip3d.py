@@ -360,6 +360,9 @@ class LiViP3D(nn.Module):
         if state is None:  # a track capacity in inference only: training follows the ground truth
             capacity = 0 if use_ground_truth else self.config.track_capacity
             state = self.tracker.empty_state(device, dtype, capacity)
+        if use_ground_truth and state.valid is not None:
+            raise ValueError("a TrackState with a track capacity is for inference: training follows the ground truth "
+                             "with a variable-size state (pass state=None or one without a capacity)")
         dropped_before = state.dropped
         outputs = []
         for index, frame in enumerate(frames):
