@@ -60,7 +60,8 @@ TABLE_ROWS = (("minADE", "minADE_k (m)", "m"), ("minFDE", "minFDE_k (m)", "m"), 
               ("precision", "Precision", ""), ("mAP", "mAP", ""))
 #: Li-ViP3D++ on nuScenes val, as the paper reports it (docs/design.md §14).
 #: ModelConfig fields `--set` may change on a trained checkpoint: the track life cycle at inference.
-INFERENCE_FIELDS = ("birth_score", "death_score", "max_misses", "birth_nms_radius", "birth_nms_class_aware")
+INFERENCE_FIELDS = ("birth_score", "death_score", "max_misses", "birth_nms_radius", "birth_nms_class_aware",
+                    "track_capacity")
 PAPER_RESULTS = dict(minADE=1.11, minFDE=1.80, MR=0.209, EPA=0.505, fp_ratio=0.069, recall=0.571, precision=0.931,
                      mAP=0.616)
 
@@ -111,6 +112,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="evaluate every decoder query, not only the live tracks")
     p.add_argument("--json", metavar="PATH", help="also write the metrics (and per-class results) as JSON here")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--cuda-graphs", action="store_true",
+                   help="on CUDA, replay the decoder from CUDA graphs; with --set track_capacity=K and births by "
+                        "score alone (birth_nms_radius=0), the decoder to the tracker's update as one graph "
+                        "(LiViP3D.use_cuda_graphs(scope='decoder_and_tracking')); same metrics")
     return p
 
 
@@ -221,7 +226,8 @@ def evaluate(argv: Sequence[str] | None = None, stream=None) -> dict:
             raise ValueError(f"--set with --checkpoint may only change {INFERENCE_FIELDS}, got "
                              f"{sorted(set(overrides) - set(INFERENCE_FIELDS))}")
         for key, value in overrides.items():
-            setattr(model.tracker, key, value)
+            if hasattr(model.tracker, key):  # the thresholds the tracker reads (track_capacity: the config)
+                setattr(model.tracker, key, value)
         model.config = dataclasses.replace(model.config, **overrides)
         scenes = SceneConfig(**payload["config"]["scene"])
         name, step = payload["config"]["name"], int(payload["step"])
@@ -234,6 +240,10 @@ def evaluate(argv: Sequence[str] | None = None, stream=None) -> dict:
         scenes, name, step, title = scene_config(args.config), args.config, 0, "untrained"
         run_seed = 0
     scenes = dataclasses.replace(scenes, **parse_overrides(args.scene_set))
+    if args.cuda_graphs:
+        if torch.device(device).type != "cuda":
+            raise ValueError(f"--cuda-graphs needs a CUDA --device, got {device!r}")
+        model.use_cuda_graphs(scope="decoder_and_tracking")
     dropped = sorted(set(args.drop or ()))
     modalities = tuple(m for m in ("camera", "lidar") if m not in dropped)
     if args.dataset == "nuscenes":

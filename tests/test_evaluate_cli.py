@@ -43,6 +43,12 @@ def test_table_for_one_step_checkpoint(checkpoint, tmp_path):
                                     "--set", "birth_score=0.0", "--set", "birth_nms_radius=0.0"], stream=io.StringIO())
     assert no_nms["counts"]["num_pred"] >= every["counts"]["num_pred"]
     assert evaluate_cli.main(["--checkpoint", str(checkpoint), "--set", "embed_dims=8"]) == 2
+    # a fixed track capacity at inference: the same tracks while the slots suffice
+    slots = evaluate_cli.evaluate(["--checkpoint", str(checkpoint), "--scenes", "1", "--threads", "1",
+                                   "--set", "birth_score=0.0", "--set", "track_capacity=64"], stream=io.StringIO())
+    for key in ("num_pred", "num_gt"):
+        assert slots["counts"][key] == every["counts"][key], key
+    assert evaluate_cli.main(["--checkpoint", str(checkpoint), "--cuda-graphs", "--device", "cpu"]) == 2
     saved = json.loads((tmp_path / "m.json").read_text())
     for key in ("minADE", "minFDE", "MR", "EPA", "precision", "recall", "fp_ratio", "mAP", "per_class"):
         assert key in saved, key
