@@ -57,7 +57,7 @@ TARGET_MS = {((900, 1600), "fp32"): 30.0, ((900, 1600), "bf16"): 15.0, ((544, 90
              ((544, 900), "bf16"): 12.0}
 TARGET_SPEEDUP = 1.3
 FP32, BF16 = "fp32/TF32", "bf16 autocast"
-BF16_BACKBONES = "bf16 autocast, backbones only"  # image backbone + FPN and BEV backbone + neck; decoder fp32
+BF16_BACKBONES = "bf16 autocast, backbones only"  # ModelConfig.backbone_precision="bfloat16"; decoder fp32
 GRAPHS = "decoder as CUDA graphs"  # LiViP3D.use_cuda_graphs
 HEAD_GRAPHS = "decoder + tracking as CUDA graphs"  # use_cuda_graphs(scope="decoder_and_tracking"), a track capacity
 TRACK_CAPACITY = 128  # the fixed-slot rows: 100 tracks carried, room for births (Nq = 128 + 300)
@@ -84,42 +84,6 @@ def _autocast(device: torch.device, precision: str):
     if precision == BF16:
         return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
-
-
-def _to_float(value: Any) -> Any:
-    if isinstance(value, torch.Tensor):
-        return value.float() if value.is_floating_point() else value
-    if isinstance(value, (list, tuple)):
-        return type(value)(_to_float(v) for v in value)
-    return value
-
-
-@contextlib.contextmanager
-def _backbones_in_bf16(model: torch.nn.Module, device: torch.device):
-    """Runs the image encoder and the BEV backbone + neck under bf16 autocast (their outputs cast
-    back to fp32), the rest of the model in fp32: the bf16 variant that works while the decoder's
-    fused ops refuse the mixed dtypes full-model autocast gives them (see the skipped row)."""
-    patched = []
-
-    def wrap(module: torch.nn.Module, cast: bool) -> None:
-        forward = module.forward
-
-        def run(*args, **kwargs):
-            with torch.autocast(device.type, dtype=torch.bfloat16):
-                out = forward(*args, **kwargs)
-            return _to_float(out) if cast else out
-
-        module.forward = run
-        patched.append(module)
-
-    wrap(model.image_encoder, True)
-    wrap(model.bev_backbone, False)
-    wrap(model.bev_neck, True)
-    try:
-        yield
-    finally:
-        for module in patched:
-            del module.forward  # the instance attribute shadowed the class's forward
 
 
 @contextlib.contextmanager
@@ -184,14 +148,14 @@ class _Case:
         update replayed as one CUDA graph."""
         model, frame, device = self.model, self.frames[1], self.device
         state = self.capacity_state if head_graphs else self.state
-        config = replace(model.config, channels_last=channels_last)
+        config = replace(model.config, channels_last=channels_last,
+                         backbone_precision="bfloat16" if precision == BF16_BACKBONES else "float32")
 
         def step() -> dict:
             model.set_backend(backend)
             model.config, model.decoder_graphs = config, (self.graphs if graphs or head_graphs else None)
             model.head_graphs = self.head_graphs if head_graphs else None
-            mixed = _backbones_in_bf16(model, device) if precision == BF16_BACKBONES else contextlib.nullcontext()
-            with torch.no_grad(), _autocast(device, precision), mixed:
+            with torch.no_grad(), _autocast(device, precision):
                 return model.forward_frame(frame, state, frame.ego_pose, False)[0]
 
         return step

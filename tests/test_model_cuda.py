@@ -222,3 +222,35 @@ def test_a_track_capacity_leaves_one_sync_per_clip(frames):
                 model(clip_frames)
             syncs = sync_sites(lambda: model(clip_frames), torch.device("cuda"))
             assert sum(syncs.values()) <= 1, (graphs, syncs)
+
+
+def test_frame_graphs_match_eager(frames):
+    """use_cuda_graphs(scope="frame"): the encoders' graphs (image backbone + FPN, BEV backbone +
+    neck) and the head's give the eager frames' outputs, in float32 and with bf16 backbones
+    (against the eager bf16-backbone model: the same casts, replayed)."""
+    clip_frames = on_cuda(frames)
+    for precision in ("float32", "bfloat16"):
+        model = _capacity_model(backbone_precision=precision)
+        with torch.no_grad():
+            eager = model(clip_frames)
+            model.use_cuda_graphs(scope="frame")
+            for _ in range(3):
+                graphed = model(clip_frames)
+        assert len(model.encoder_graphs.graphs) == 2 and model.head_graphs.graphs, precision
+        for a, b in zip(eager, graphed):
+            assert torch.equal(a["track_ids"], b["track_ids"])
+            torch.testing.assert_close(b["boxes"], a["boxes"], rtol=1e-4, atol=1e-4, msg=precision)
+
+
+def test_bf16_backbones_close_to_float32(frames):
+    """backbone_precision="bfloat16": the backbones under bf16 autocast, the heads in float32;
+    the boxes within bf16's resolution of the float32 model's (an untrained tiny model)."""
+    clip_frames = on_cuda(frames[:1])
+    with torch.no_grad():
+        full = _capacity_model()(clip_frames)[0]
+        mixed = _capacity_model(backbone_precision="bfloat16")
+        bf16 = mixed(clip_frames)[0]
+        levels, _ = mixed.encode_images(clip_frames[0].images)
+    assert all(level.dtype == torch.float32 for level in levels)
+    err = (bf16["boxes"] - full["boxes"]).abs().max() / full["boxes"].abs().max()
+    assert 0 < err < 0.05, err

@@ -178,3 +178,20 @@ def test_training_refuses_a_capacity_state():
     model = _model(0).float().train()
     with pytest.raises(ValueError, match="track capacity is for inference"):
         model(_frames(2), state=model.tracker.empty_state(capacity=8))
+
+
+def test_frame_scope_and_backbone_precision_on_the_cpu():
+    """scope="frame" and backbone_precision="bfloat16" are CUDA features: on the CPU the same
+    outputs as without them; bad values are refused."""
+    frames = _frames(2)
+    want = _run(_model(40).float(), frames)
+    model = _model(40, backbone_precision="bfloat16").float()
+    model.use_cuda_graphs(scope="frame")
+    got = _run(model, frames)
+    assert not model.encoder_graphs.graphs
+    for a, b in zip(want, got):
+        assert torch.equal(a["boxes"], b["boxes"])
+    with pytest.raises(ValueError, match="scope"):
+        model.use_cuda_graphs(scope="everything")
+    with pytest.raises(ValueError, match="backbone_precision"):
+        build_model("tiny", backbone_precision="fp16")

@@ -18,7 +18,7 @@ from torch import nn
 
 from .tracking import TrackState
 
-__all__ = ["DecoderGraphs", "GraphCache", "HeadGraphs"]
+__all__ = ["DecoderGraphs", "EncoderGraphs", "GraphCache", "HeadGraphs"]
 
 
 def _signature(x: Any) -> Any:
@@ -191,6 +191,44 @@ class HeadGraphs(GraphCache):
     def __call__(self, sensors: dict, state: TrackState, transform):
         out, after = self.run(sensors, _fields(state), transform)
         return out, TrackState(**after)
+
+
+class EncoderGraphs:
+    """The sensor encoders' fixed-shape parts replayed as CUDA graphs in inference: the image
+    backbone + FPN (`LiViP3D.image_features`) and the BEV backbone + neck
+    (`LiViP3D.bev_from_canvas`), each a `GraphCache` (a graph per input shape, captured on its
+    second use), keyed also by the model's backbone precision and memory layout."""
+
+    def __init__(self, model: nn.Module, max_graphs: int = 4) -> None:
+        self.model = model
+        self._images = _ModelGraphs(model, model.image_features, max_graphs)
+        self._bev = _ModelGraphs(model, model.bev_from_canvas, max_graphs)
+
+    def eligible(self, x: torch.Tensor) -> bool:
+        return x.is_cuda and not self.model.training and not torch.is_grad_enabled()
+
+    def images(self, images: torch.Tensor, channels_last: bool):
+        return self._images.run(images, channels_last)
+
+    def bev(self, canvas: torch.Tensor) -> torch.Tensor:
+        return self._bev.run(canvas)
+
+    @property
+    def graphs(self) -> list:
+        return [*self._images.graphs.values(), *self._bev.graphs.values()]
+
+    def clear(self) -> None:
+        self._images.clear()
+        self._bev.clear()
+
+
+class _ModelGraphs(GraphCache):
+    def __init__(self, model: nn.Module, fn, max_graphs: int) -> None:
+        super().__init__(fn, model, max_graphs)
+        self.model = model
+
+    def settings(self) -> tuple:
+        return (self.model.config.backbone_precision, self.model.config.channels_last)
 
 
 def _fields(state: TrackState) -> dict:

@@ -17,7 +17,7 @@ from torch import nn
 
 from .backbones import BEVBackbone, BEVNeck, ImageEncoder
 from .backend import OpSet
-from .cuda_graphs import DecoderGraphs, HeadGraphs
+from .cuda_graphs import DecoderGraphs, EncoderGraphs, HeadGraphs
 from .decoder import Decoder, decode_boxes
 from .losses import assign_queries
 from .pillar_encoder import PillarEncoder
@@ -42,6 +42,10 @@ class ModelConfig:
     0, or in inference a fixed number of track slots (docs/design.md §12.5): every frame then
     has Nq = track_capacity + num_queries queries and the same shapes, the empty slots masked
     out, so that the whole frame can be replayed from CUDA graphs (`LiViP3D.use_cuda_graphs`).
+    ``backbone_precision``: "float32", or "bfloat16": on CUDA the image backbone + FPN and the
+    BEV backbone + neck run under bf16 autocast, their outputs cast back to float32, and the
+    decoder and heads stay in float32 (ignored on the CPU; full-model autocast also casts
+    around the fused ops of the decoder).
     """
 
     embed_dims: int = 256
@@ -85,6 +89,7 @@ class ModelConfig:
     frame_interval: float = 0.5
     channels_last: bool = True
     track_capacity: int = 0
+    backbone_precision: str = "float32"
 
 
 PAPER = ModelConfig()
@@ -144,6 +149,8 @@ class LiViP3D(nn.Module):
         if isinstance(c.track_capacity, bool) or not isinstance(c.track_capacity, int) or c.track_capacity < 0:
             raise ValueError(f"track_capacity must be an int >= 0 (0: as many tracks as there are), got "
                              f"{c.track_capacity!r}")
+        if c.backbone_precision not in ("float32", "bfloat16"):
+            raise ValueError(f"backbone_precision must be 'float32' or 'bfloat16', got {c.backbone_precision!r}")
         if c.image_size_mode not in ("unpadded", "padded"):
             raise ValueError(f"image_size_mode must be 'unpadded' or 'padded', got {c.image_size_mode!r}")
         if sum(c.neck_channels) != c.embed_dims:
@@ -164,6 +171,7 @@ class LiViP3D(nn.Module):
         self.decoder = Decoder(qgdf, c.num_layers, c.num_heads, c.ffn_dims, c.dropout, c.num_classes)
         self.decoder_graphs: DecoderGraphs | None = None  # see use_cuda_graphs
         self.head_graphs: HeadGraphs | None = None
+        self.encoder_graphs: EncoderGraphs | None = None
         self.tracker = Tracker(c.embed_dims, c.num_queries, c.memory_length, c.num_heads, c.ffn_dims, c.dropout,
                                c.birth_score, c.death_score, c.max_misses, c.birth_nms_radius,
                                c.birth_nms_class_aware)
@@ -188,14 +196,19 @@ class LiViP3D(nn.Module):
         (``birth_nms_radius`` 0), everything after the sensor encoders, the decoder, memory
         attention, prediction, box decoding and the tracker's update, as one graph
         (`livip3d.models.cuda_graphs.HeadGraphs`); frames that do not qualify replay the decoder
-        alone. ``enabled=False`` drops the graphs."""
-        if scope not in ("decoder", "decoder_and_tracking"):
-            raise ValueError(f"scope must be 'decoder' or 'decoder_and_tracking', got {scope!r}")
-        for graphs in (self.decoder_graphs, self.head_graphs):
+        alone. ``scope="frame"``: also the image backbone + FPN and the BEV backbone + neck, each as
+        a graph per input shape (`livip3d.models.cuda_graphs.EncoderGraphs`): of a frame, only the
+        pillar encoding (its point count changes every frame), the missing-camera mask and the
+        copies into the graphs' inputs run eagerly. ``enabled=False`` drops the graphs."""
+        scopes = ("decoder", "decoder_and_tracking", "frame")
+        if scope not in scopes:
+            raise ValueError(f"scope must be one of {scopes}, got {scope!r}")
+        for graphs in (self.decoder_graphs, self.head_graphs, self.encoder_graphs):
             if graphs is not None:
                 graphs.clear()
         self.decoder_graphs = DecoderGraphs(self.decoder, max_graphs) if enabled else None
-        self.head_graphs = HeadGraphs(self, max_graphs) if enabled and scope == "decoder_and_tracking" else None
+        self.head_graphs = HeadGraphs(self, max_graphs) if enabled and scope != "decoder" else None
+        self.encoder_graphs = EncoderGraphs(self, max_graphs) if enabled and scope == "frame" else None
 
     def set_training_step(self, step: int) -> None:
         """Sets the step the modality gate's temperature / floor schedule reads (saved in state_dict)."""
@@ -210,7 +223,21 @@ class LiViP3D(nn.Module):
         canvas = self.pillars(points.to(dtype))
         if self._channels_last(canvas):
             canvas = canvas.contiguous(memory_format=torch.channels_last)
-        return self.bev_neck(self.bev_backbone(canvas))
+        if self.encoder_graphs is not None and self.encoder_graphs.eligible(canvas):
+            return self.encoder_graphs.bev(canvas)
+        return self.bev_from_canvas(canvas)
+
+    def bev_from_canvas(self, canvas: torch.Tensor) -> torch.Tensor:
+        """The BEV backbone + neck: pillar canvas (1, C, H, W) -> BEV map (1, E, H', W'), under
+        bf16 autocast with ``backbone_precision="bfloat16"`` on CUDA (the map cast back)."""
+        with self._backbone_autocast(canvas) as autocast:
+            bev = self.bev_neck(self.bev_backbone(canvas))
+        return bev.to(canvas.dtype) if autocast else bev
+
+    def _backbone_autocast(self, x: torch.Tensor):
+        """A context in which the backbones run, yielding whether it is bf16 autocast."""
+        enabled = self.config.backbone_precision == "bfloat16" and x.is_cuda
+        return _Autocast(x.device.type, enabled)
 
     def _channels_last(self, x: torch.Tensor) -> bool:
         return self.config.channels_last and x.is_cuda
@@ -231,7 +258,18 @@ class LiViP3D(nn.Module):
         """(Ncam, 3, H, W) images in [0, 1] -> L levels (1, Ncam, E, H_l, W_l) and the padded (H, W)."""
         self._check_images(images)
         dtype = self.decoder.reg_branches[0][0].weight.dtype
-        return self.image_encoder(images[None].to(dtype), channels_last=self._channels_last(images))
+        images = images[None].to(dtype)
+        channels_last = self._channels_last(images)
+        if self.encoder_graphs is not None and self.encoder_graphs.eligible(images):
+            return self.encoder_graphs.images(images, channels_last)
+        return self.image_features(images, channels_last)
+
+    def image_features(self, images: torch.Tensor, channels_last: bool) -> tuple[list[torch.Tensor], tuple[int, int]]:
+        """`ImageEncoder` on (1, Ncam, 3, H, W) images, under bf16 autocast with
+        ``backbone_precision="bfloat16"`` on CUDA (the levels cast back to the images' dtype)."""
+        with self._backbone_autocast(images) as autocast:
+            levels, padded = self.image_encoder(images, channels_last=channels_last)
+        return ([lvl.to(images.dtype) for lvl in levels] if autocast else levels), padded
 
     def sensors(self, frame, modalities: Sequence[str]) -> dict:
         """The QGDF sensor inputs of one frame (None for a dropped modality).
@@ -377,6 +415,25 @@ class LiViP3D(nn.Module):
                               "taken and were not born (the lowest-scored of their frames); raise "
                               "ModelConfig.track_capacity", RuntimeWarning, stacklevel=4)  # via Module.__call__
         return outputs
+
+
+class _Autocast:
+    """torch.autocast(device_type, bfloat16) when enabled, else nothing; ``with`` yields enabled.
+    Without the cast cache (each weight is cast where it is used, once per call anyway), so that
+    no cached cast outlives a CUDA graph's capture."""
+
+    def __init__(self, device_type: str, enabled: bool) -> None:
+        self.enabled = enabled
+        self.context = torch.autocast(device_type, dtype=torch.bfloat16, cache_enabled=False) if enabled else None
+
+    def __enter__(self) -> bool:
+        if self.context is not None:
+            self.context.__enter__()
+        return self.enabled
+
+    def __exit__(self, *exc) -> None:
+        if self.context is not None:
+            self.context.__exit__(*exc)
 
 
 def detections(output: dict, tracks_only: bool = True) -> dict:
