@@ -45,7 +45,7 @@ import torch
 
 from livip3d.data import make_scene, paper_config, tiny_config
 from livip3d.models import build_model
-from livip3d.models.cuda_graphs import DecoderGraphs, HeadGraphs
+from livip3d.models.cuda_graphs import DecoderGraphs, EncoderGraphs, HeadGraphs
 
 from .timing import OpBench, tensor_bytes
 
@@ -60,6 +60,7 @@ FP32, BF16 = "fp32/TF32", "bf16 autocast"
 BF16_BACKBONES = "bf16 autocast, backbones only"  # ModelConfig.backbone_precision="bfloat16"; decoder fp32
 GRAPHS = "decoder as CUDA graphs"  # LiViP3D.use_cuda_graphs
 HEAD_GRAPHS = "decoder + tracking as CUDA graphs"  # use_cuda_graphs(scope="decoder_and_tracking"), a track capacity
+FRAME_GRAPHS = "frame as CUDA graphs"  # use_cuda_graphs(scope="frame"): the encoders too (the pillars eager)
 TRACK_CAPACITY = 128  # the fixed-slot rows: 100 tracks carried, room for births (Nq = 128 + 300)
 NCHW = "NCHW backbones"  # ModelConfig.channels_last = False: what channels-last buys, in the same run
 STAGES = {  # stage -> attribute paths of the model's modules / methods timed as that stage
@@ -121,6 +122,7 @@ class _Case:
         self.model = build_model(name, backend="fused").to(device).eval()
         self.graphs = DecoderGraphs(self.model.decoder)  # kept across calls: captured once per case
         self.head_graphs = HeadGraphs(self.model)
+        self.encoder_graphs = EncoderGraphs(self.model)
         self.name, self.image_size, self.device = name, image_size, device
         self.state = self._carried_state(N_TRACKS[name])
         self.capacity_state = self.state.with_capacity(max(TRACK_CAPACITY, len(self.state)))
@@ -143,9 +145,10 @@ class _Case:
         return state.select(keep)
 
     def frame_fn(self, backend: str, precision: str, graphs: bool = False,
-                 channels_last: bool = True, head_graphs: bool = False) -> Callable[[], dict]:
+                 channels_last: bool = True, head_graphs: bool = False,
+                 encoder_graphs: bool = False) -> Callable[[], dict]:
         """One frame; head_graphs: from the state in fixed slots, the decoder to the tracker's
-        update replayed as one CUDA graph."""
+        update replayed as one CUDA graph; encoder_graphs: the backbones as graphs too."""
         model, frame, device = self.model, self.frames[1], self.device
         state = self.capacity_state if head_graphs else self.state
         config = replace(model.config, channels_last=channels_last,
@@ -155,6 +158,7 @@ class _Case:
             model.set_backend(backend)
             model.config, model.decoder_graphs = config, (self.graphs if graphs or head_graphs else None)
             model.head_graphs = self.head_graphs if head_graphs else None
+            model.encoder_graphs = self.encoder_graphs if encoder_graphs else None
             with torch.no_grad(), _autocast(device, precision):
                 return model.forward_frame(frame, state, frame.ego_pose, False)[0]
 
@@ -369,6 +373,9 @@ def _bench_frame(case: _Case, quick: bool) -> list[dict[str, Any]]:
                       lambda out: (None, f"Nq {TRACK_CAPACITY} + {case.model.config.num_queries} (fixed slots)"))
             _safe_add(bench, f"fused, {BF16_BACKBONES}, {HEAD_GRAPHS}",
                       case.frame_fn("fused", BF16_BACKBONES, head_graphs=True), lambda out: (None, None))
+            _safe_add(bench, f"fused, {BF16_BACKBONES}, {FRAME_GRAPHS}",
+                      case.frame_fn("fused", BF16_BACKBONES, head_graphs=True, encoder_graphs=True),
+                      lambda out: (None, None))
         else:
             bench.skip(f"fused, {FP32}, {HEAD_GRAPHS}", "needs birth_nms_radius 0 (the suppression runs on the host)")
         _safe_add(bench, f"fused, {FP32}, {NCHW}", case.frame_fn("fused", FP32, channels_last=False),
@@ -466,7 +473,8 @@ def _targets(rows: list[dict[str, Any]], case: _Case) -> None:
     for row in frame_rows:
         # the bf16 target goes on both bf16 variants: full-model autocast and bf16 backbones
         for precision, key in ((FP32, "fp32"), (BF16, "bf16"), (BF16_BACKBONES, "bf16")):
-            variants = (f"fused, {precision}", f"fused, {precision}, {GRAPHS}", f"fused, {precision}, {HEAD_GRAPHS}")
+            variants = tuple(f"fused, {precision}{suffix}"
+                             for suffix in ("", f", {GRAPHS}", f", {HEAD_GRAPHS}", f", {FRAME_GRAPHS}"))
             if row["variant"] in variants and (case.image_size, key) in TARGET_MS:
                 limit = TARGET_MS[(case.image_size, key)]
                 row["target"] = f"<= {limit:g} ms per frame on H100{on}"
