@@ -377,7 +377,9 @@ def _bench_frame(case: _Case, quick: bool) -> list[dict[str, Any]]:
                       case.frame_fn("fused", BF16_BACKBONES, head_graphs=True, encoder_graphs=True),
                       lambda out: (None, None))
         else:
-            bench.skip(f"fused, {FP32}, {HEAD_GRAPHS}", "needs birth_nms_radius 0 (the suppression runs on the host)")
+            for name in (f"fused, {FP32}, {HEAD_GRAPHS}", f"fused, {BF16_BACKBONES}, {HEAD_GRAPHS}",
+                         f"fused, {BF16_BACKBONES}, {FRAME_GRAPHS}"):
+                bench.skip(name, "needs birth_nms_radius 0 (the suppression runs on the host)")
         _safe_add(bench, f"fused, {FP32}, {NCHW}", case.frame_fn("fused", FP32, channels_last=False),
                   lambda out: (None, None))
     if not cuda:

@@ -60,8 +60,8 @@ TABLE_ROWS = (("minADE", "minADE_k (m)", "m"), ("minFDE", "minFDE_k (m)", "m"), 
               ("precision", "Precision", ""), ("mAP", "mAP", ""))
 #: Li-ViP3D++ on nuScenes val, as the paper reports it (docs/design.md §14).
 #: ModelConfig fields `--set` may change on a trained checkpoint: the track life cycle at inference.
-INFERENCE_FIELDS = ("birth_score", "death_score", "max_misses", "birth_nms_radius", "birth_nms_class_aware",
-                    "track_capacity")
+TRACKER_FIELDS = ("birth_score", "death_score", "max_misses", "birth_nms_radius", "birth_nms_class_aware")
+INFERENCE_FIELDS = (*TRACKER_FIELDS, "track_capacity")
 PAPER_RESULTS = dict(minADE=1.11, minFDE=1.80, MR=0.209, EPA=0.505, fp_ratio=0.069, recall=0.571, precision=0.931,
                      mAP=0.616)
 
@@ -115,7 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cuda-graphs", action="store_true",
                    help="on CUDA, replay the decoder from CUDA graphs; with --set track_capacity=K and births by "
                         "score alone (birth_nms_radius=0), the decoder to the tracker's update as one graph "
-                        "(LiViP3D.use_cuda_graphs(scope='decoder_and_tracking')); same metrics")
+                        "(LiViP3D.use_cuda_graphs(scope='frame'), the backbones too); same metrics. Without a "
+                        "capacity the decoder's graphs are per track count, which changes from frame to frame")
     return p
 
 
@@ -225,8 +226,12 @@ def evaluate(argv: Sequence[str] | None = None, stream=None) -> dict:
         if set(overrides) - set(INFERENCE_FIELDS):
             raise ValueError(f"--set with --checkpoint may only change {INFERENCE_FIELDS}, got "
                              f"{sorted(set(overrides) - set(INFERENCE_FIELDS))}")
+        if "track_capacity" in overrides:
+            capacity = overrides["track_capacity"]
+            if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 0:
+                raise ValueError(f"--set track_capacity must be an int >= 0, got {capacity!r}")
         for key, value in overrides.items():
-            if hasattr(model.tracker, key):  # the thresholds the tracker reads (track_capacity: the config)
+            if key in TRACKER_FIELDS:  # the thresholds the tracker reads; track_capacity is the config's
                 setattr(model.tracker, key, value)
         model.config = dataclasses.replace(model.config, **overrides)
         scenes = SceneConfig(**payload["config"]["scene"])
@@ -243,7 +248,10 @@ def evaluate(argv: Sequence[str] | None = None, stream=None) -> dict:
     if args.cuda_graphs:
         if torch.device(device).type != "cuda":
             raise ValueError(f"--cuda-graphs needs a CUDA --device, got {device!r}")
-        model.use_cuda_graphs(scope="decoder_and_tracking")
+        model.use_cuda_graphs(scope="frame")
+        if model.config.track_capacity == 0:
+            print("--cuda-graphs without --set track_capacity=K: a graph per track count, captured as counts "
+                  "recur (at most 4 kept), so the first frames run eagerly", file=sys.stderr)
     dropped = sorted(set(args.drop or ()))
     modalities = tuple(m for m in ("camera", "lidar") if m not in dropped)
     if args.dataset == "nuscenes":

@@ -46,9 +46,14 @@ def test_table_for_one_step_checkpoint(checkpoint, tmp_path):
     # a fixed track capacity at inference: the same tracks while the slots suffice
     slots = evaluate_cli.evaluate(["--checkpoint", str(checkpoint), "--scenes", "1", "--threads", "1",
                                    "--set", "birth_score=0.0", "--set", "track_capacity=64"], stream=io.StringIO())
-    for key in ("num_pred", "num_gt"):
-        assert slots["counts"][key] == every["counts"][key], key
-    assert evaluate_cli.main(["--checkpoint", str(checkpoint), "--cuda-graphs", "--device", "cpu"]) == 2
+    for key in ("mAP", "EPA", "minADE", "recall", "precision"):
+        assert slots[key] == pytest.approx(every[key], rel=1e-5, abs=1e-6, nan_ok=True), key
+    for key, value in every["counts"].items():  # the integer counts equal, the sums to float32 rounding
+        assert slots["counts"][key] == pytest.approx(value, rel=1e-5), key
+    with pytest.raises(ValueError, match="--cuda-graphs needs a CUDA"):
+        evaluate_cli.evaluate(["--checkpoint", str(checkpoint), "--cuda-graphs", "--device", "cpu"])
+    with pytest.raises(ValueError, match="track_capacity"):
+        evaluate_cli.evaluate(["--checkpoint", str(checkpoint), "--set", "track_capacity=-1", "--scenes", "1"])
     saved = json.loads((tmp_path / "m.json").read_text())
     for key in ("minADE", "minFDE", "MR", "EPA", "precision", "recall", "fp_ratio", "mAP", "per_class"):
         assert key in saved, key

@@ -190,7 +190,7 @@ def test_decoder_and_tracking_graphs_match_eager(frames):
             assert int(model.last_state.next_id) == int(eager_state.next_id)
         assert len(model.head_graphs.graphs) == 2
     with pytest.raises(ValueError, match="scope"):
-        model.use_cuda_graphs(scope="frame")
+        model.use_cuda_graphs(scope="everything")
 
 
 def test_decoder_and_tracking_graphs_need_a_capacity(frames):
@@ -216,12 +216,12 @@ def test_a_track_capacity_leaves_one_sync_per_clip(frames):
     model = _capacity_model()
     clip_frames = on_cuda(frames)
     with torch.no_grad():
-        for graphs in (False, True):
-            model.use_cuda_graphs(graphs, scope="decoder_and_tracking")
+        for graphs, scope in ((False, "decoder"), (True, "decoder_and_tracking"), (True, "frame")):
+            model.use_cuda_graphs(graphs, scope=scope)
             for _ in range(2):  # warm-up, and the captures
                 model(clip_frames)
             syncs = sync_sites(lambda: model(clip_frames), torch.device("cuda"))
-            assert sum(syncs.values()) <= 1, (graphs, syncs)
+            assert sum(syncs.values()) <= 1, (scope, syncs)
 
 
 def test_frame_graphs_match_eager(frames):
@@ -236,7 +236,16 @@ def test_frame_graphs_match_eager(frames):
             model.use_cuda_graphs(scope="frame")
             for _ in range(3):
                 graphed = model(clip_frames)
-        assert len(model.encoder_graphs.graphs) == 2 and model.head_graphs.graphs, precision
+            assert len(model.encoder_graphs.graphs) == 2 and model.head_graphs.graphs, precision
+            for frame in clip_frames:  # the encoders' replays against their eager calls, frame by frame
+                images = frame.images[None].float()
+                got, _ = model.encoder_graphs.images(images, True)
+                want, _ = model.image_features(images, True)
+                for a, b in zip(want, got):
+                    torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5, msg=precision)
+                canvas = model.pillars(frame.points).contiguous(memory_format=torch.channels_last)
+                torch.testing.assert_close(model.encoder_graphs.bev(canvas), model.bev_from_canvas(canvas),
+                                           rtol=1e-5, atol=1e-5, msg=precision)
         for a, b in zip(eager, graphed):
             assert torch.equal(a["track_ids"], b["track_ids"])
             torch.testing.assert_close(b["boxes"], a["boxes"], rtol=1e-4, atol=1e-4, msg=precision)
@@ -252,5 +261,7 @@ def test_bf16_backbones_close_to_float32(frames):
         bf16 = mixed(clip_frames)[0]
         levels, _ = mixed.encode_images(clip_frames[0].images)
     assert all(level.dtype == torch.float32 for level in levels)
-    err = (bf16["boxes"] - full["boxes"]).abs().max() / full["boxes"].abs().max()
-    assert 0 < err < 0.05, err
+    for column in range(full["boxes"].shape[1]):  # each box entry within bf16's reach of its own scale
+        a, b = full["boxes"][:, column], bf16["boxes"][:, column]
+        assert (b - a).abs().max() <= 0.05 * a.abs().max() + 1e-3, column
+    assert not torch.equal(bf16["boxes"], full["boxes"])  # the backbones did run in bf16

@@ -10,8 +10,9 @@ rule for births), so they can be captured as they are.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections import OrderedDict, defaultdict
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 from torch import nn
@@ -92,17 +93,18 @@ class _Graph:
 class GraphCache:
     """Runs ``fn(*args)`` (CUDA tensors, and Python values, in lists, tuples and dicts) replayed
     from CUDA graphs: one captured per input signature (shapes, strides, dtypes, devices, the
-    Python values, the autocast and TF32 settings, the addresses of `module`'s parameters and
-    buffers, which a graph reads in place; `settings`, the Python values it bakes in) on the
-    signature's second call, so a signature seen
+    Python values, the autocast, TF32 and inference-mode settings, the addresses of the parameters
+    and buffers of `modules` (those `fn` runs: a graph reads them in place); `settings`, the
+    Python values it bakes in) on the signature's second call, so a signature seen
     once costs no capture; at most `max_graphs` are kept (least recently used dropped), sharing
     one memory pool. Each replay copies the inputs into the graph's own tensors and returns copies
     of its outputs. The caller decides what may be captured: `fn` must not sync with the host."""
 
-    def __init__(self, fn, module: nn.Module, max_graphs: int = 4) -> None:
+    def __init__(self, fn, modules: nn.Module | Sequence[nn.Module], max_graphs: int = 4) -> None:
         if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
             raise ValueError(f"max_graphs must be an int >= 1, got {max_graphs!r}")
-        self.fn, self.module, self.max_graphs = fn, module, max_graphs
+        self.fn, self.max_graphs = fn, max_graphs
+        self.modules = [modules] if isinstance(modules, nn.Module) else list(modules)
         self.graphs: OrderedDict[Any, _Graph] = OrderedDict()
         self.calls: defaultdict[Any, int] = defaultdict(int)
         self.pool = None
@@ -112,10 +114,11 @@ class GraphCache:
         return ()
 
     def run(self, *args) -> Any:
+        # the tensors are walked every call (~0.1 us each): `model.to(...)` replaces buffers
         key = (self.settings(), _signature(args), torch.is_autocast_enabled("cuda"), torch.get_autocast_dtype("cuda"),
                torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32, torch.cuda.current_device(),
-               tuple(t.data_ptr() for t in self.module.parameters()),
-               tuple(t.data_ptr() for t in self.module.buffers()))
+               torch.is_inference_mode_enabled(),
+               tuple(t.data_ptr() for m in self.modules for t in itertools.chain(m.parameters(), m.buffers())))
         graph = self.graphs.get(key)
         if graph is None:
             self.calls[key] += 1
@@ -174,7 +177,8 @@ class HeadGraphs(GraphCache):
             out, after = model.decode_and_track(sensors, TrackState(**state), transform, decoder=model.decoder)
             return out, _fields(after)
 
-        super().__init__(head, model, max_graphs)
+        # what decode_and_track runs (the encoders' parameters are not read)
+        super().__init__(head, [model.decoder, model.tracker, model.interaction, model.trajectory], max_graphs)
         self.model = model
 
     def settings(self) -> tuple:
@@ -201,8 +205,8 @@ class EncoderGraphs:
 
     def __init__(self, model: nn.Module, max_graphs: int = 4) -> None:
         self.model = model
-        self._images = _ModelGraphs(model, model.image_features, max_graphs)
-        self._bev = _ModelGraphs(model, model.bev_from_canvas, max_graphs)
+        self._images = _ModelGraphs(model, model.image_features, [model.image_encoder], max_graphs)
+        self._bev = _ModelGraphs(model, model.bev_from_canvas, [model.bev_backbone, model.bev_neck], max_graphs)
 
     def eligible(self, x: torch.Tensor) -> bool:
         return x.is_cuda and not self.model.training and not torch.is_grad_enabled()
@@ -223,8 +227,8 @@ class EncoderGraphs:
 
 
 class _ModelGraphs(GraphCache):
-    def __init__(self, model: nn.Module, fn, max_graphs: int) -> None:
-        super().__init__(fn, model, max_graphs)
+    def __init__(self, model: nn.Module, fn, modules: Sequence[nn.Module], max_graphs: int) -> None:
+        super().__init__(fn, modules, max_graphs)
         self.model = model
 
     def settings(self) -> tuple:

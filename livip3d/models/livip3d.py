@@ -8,6 +8,7 @@ One sample at a time (batch 1): the number of tracks differs per sample.
 """
 from __future__ import annotations
 
+import sys
 import warnings
 from dataclasses import asdict, dataclass, field, replace
 from typing import Sequence
@@ -413,8 +414,18 @@ class LiViP3D(nn.Module):
             if refused:
                 warnings.warn(f"{refused} births in this clip found every one of the {state.capacity} track slots "
                               "taken and were not born (the lowest-scored of their frames); raise "
-                              "ModelConfig.track_capacity", RuntimeWarning, stacklevel=4)  # via Module.__call__
+                              "ModelConfig.track_capacity", RuntimeWarning, stacklevel=_caller_stacklevel())
         return outputs
+
+
+def _caller_stacklevel() -> int:
+    """The `warnings.warn` stacklevel of the first frame outside this file and torch.nn's modules
+    (the user's call of the model, through Module.__call__ and any hooks)."""
+    frame, level = sys._getframe(1), 1
+    while frame is not None and (frame.f_code.co_filename == __file__
+                                 or "torch/nn/modules" in frame.f_code.co_filename.replace("\\", "/")):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 class _Autocast:
