@@ -8,6 +8,7 @@ One sample at a time (batch 1): the number of tracks differs per sample.
 """
 from __future__ import annotations
 
+import contextlib
 import sys
 import warnings
 from dataclasses import asdict, dataclass, field, replace
@@ -231,14 +232,22 @@ class LiViP3D(nn.Module):
     def bev_from_canvas(self, canvas: torch.Tensor) -> torch.Tensor:
         """The BEV backbone + neck: pillar canvas (1, C, H, W) -> BEV map (1, E, H', W'), under
         bf16 autocast with ``backbone_precision="bfloat16"`` on CUDA (the map cast back)."""
-        with self._backbone_autocast(canvas) as autocast:
+        bf16 = self._bf16_backbones(canvas)
+        with self._bf16_autocast(canvas, bf16):
             bev = self.bev_neck(self.bev_backbone(canvas))
-        return bev.to(canvas.dtype) if autocast else bev
+        return bev.to(canvas.dtype) if bf16 else bev
 
-    def _backbone_autocast(self, x: torch.Tensor):
-        """A context in which the backbones run, yielding whether it is bf16 autocast."""
-        enabled = self.config.backbone_precision == "bfloat16" and x.is_cuda
-        return _Autocast(x.device.type, enabled)
+    def _bf16_backbones(self, x: torch.Tensor) -> bool:
+        return self.config.backbone_precision == "bfloat16" and x.is_cuda
+
+    @staticmethod
+    def _bf16_autocast(x: torch.Tensor, enabled: bool):
+        """bf16 autocast where enabled (without the cast cache: each weight is cast where it is
+        used, once per call anyway, and no cached cast outlives a CUDA graph's capture); else
+        nothing (``autocast(enabled=False)`` would switch off an autocast around the call)."""
+        if not enabled:
+            return contextlib.nullcontext()
+        return torch.autocast(x.device.type, dtype=torch.bfloat16, cache_enabled=False)
 
     def _channels_last(self, x: torch.Tensor) -> bool:
         return self.config.channels_last and x.is_cuda
@@ -268,9 +277,10 @@ class LiViP3D(nn.Module):
     def image_features(self, images: torch.Tensor, channels_last: bool) -> tuple[list[torch.Tensor], tuple[int, int]]:
         """`ImageEncoder` on (1, Ncam, 3, H, W) images, under bf16 autocast with
         ``backbone_precision="bfloat16"`` on CUDA (the levels cast back to the images' dtype)."""
-        with self._backbone_autocast(images) as autocast:
+        bf16 = self._bf16_backbones(images)
+        with self._bf16_autocast(images, bf16):
             levels, padded = self.image_encoder(images, channels_last=channels_last)
-        return ([lvl.to(images.dtype) for lvl in levels] if autocast else levels), padded
+        return ([lvl.to(images.dtype) for lvl in levels] if bf16 else levels), padded
 
     def sensors(self, frame, modalities: Sequence[str]) -> dict:
         """The QGDF sensor inputs of one frame (None for a dropped modality).
@@ -426,25 +436,6 @@ def _caller_stacklevel() -> int:
                                  or "torch/nn/modules" in frame.f_code.co_filename.replace("\\", "/")):
         frame, level = frame.f_back, level + 1
     return level
-
-
-class _Autocast:
-    """torch.autocast(device_type, bfloat16) when enabled, else nothing; ``with`` yields enabled.
-    Without the cast cache (each weight is cast where it is used, once per call anyway), so that
-    no cached cast outlives a CUDA graph's capture."""
-
-    def __init__(self, device_type: str, enabled: bool) -> None:
-        self.enabled = enabled
-        self.context = torch.autocast(device_type, dtype=torch.bfloat16, cache_enabled=False) if enabled else None
-
-    def __enter__(self) -> bool:
-        if self.context is not None:
-            self.context.__enter__()
-        return self.enabled
-
-    def __exit__(self, *exc) -> None:
-        if self.context is not None:
-            self.context.__exit__(*exc)
 
 
 def detections(output: dict, tracks_only: bool = True) -> dict:

@@ -88,14 +88,18 @@ class TrackState:
             return self.valid
         return torch.ones(len(self), dtype=torch.bool, device=self.track_ids.device)
 
+    def map_rows(self, fn) -> "TrackState":
+        """A copy with ``fn(tensor, fill)`` applied to every per-track field (fill: the value of an
+        empty row, -1 for the ids, 0 else); next_id, valid and dropped are kept."""
+        return replace(self, **{name: fn(getattr(self, name), -1 if name in ("track_ids", "gt_ids") else 0)
+                                for name in ("query", "query_pos", "reference_points", "track_ids", "misses",
+                                             "memory", "memory_valid", "gt_ids")})
+
     def select(self, keep: torch.Tensor) -> "TrackState":
         """The tracks where `keep` (T,) bool is True (or the given indices)."""
         if keep.dtype == torch.bool:
             keep = keep.nonzero().squeeze(1)  # one host sync, not one per field's boolean indexing
-        return replace(self, query=self.query[keep], query_pos=self.query_pos[keep],
-                       reference_points=self.reference_points[keep], track_ids=self.track_ids[keep],
-                       misses=self.misses[keep], memory=self.memory[keep], memory_valid=self.memory_valid[keep],
-                       gt_ids=self.gt_ids[keep])
+        return self.map_rows(lambda t, fill: t[keep])
 
     def with_capacity(self, capacity: int) -> "TrackState":
         """This state's tracks in the first of `capacity` fixed slots (to continue a clip with a
@@ -106,11 +110,7 @@ class TrackState:
             raise ValueError(f"capacity must be an int >= the {count} tracks (and >= 1), got {capacity!r}")
         if len(self) < capacity:  # room to compact into: append empty rows
             pad = capacity - len(self)
-            grow = lambda t, fill=0: torch.cat([t, t.new_full((pad, *t.shape[1:]), fill)])
-            self = replace(self, query=grow(self.query), query_pos=grow(self.query_pos),
-                           reference_points=grow(self.reference_points), track_ids=grow(self.track_ids, -1),
-                           misses=grow(self.misses), memory=grow(self.memory), memory_valid=grow(self.memory_valid),
-                           gt_ids=grow(self.gt_ids, -1))
+            self = self.map_rows(lambda t, fill: torch.cat([t, t.new_full((pad, *t.shape[1:]), fill)]))
             tracks = torch.cat([tracks, tracks.new_zeros(pad)])
         device = self.track_ids.device
         next_id = torch.as_tensor(self.next_id, dtype=torch.int64, device=device)
@@ -125,14 +125,11 @@ class TrackState:
         order = torch.argsort((~keep).to(torch.int8), stable=True)[:capacity]
         valid = keep[order]
 
-        def slots(t: torch.Tensor, fill=0) -> torch.Tensor:
+        def slots(t: torch.Tensor, fill) -> torch.Tensor:
             taken = t[order]
             return taken.masked_fill(~valid.view(-1, *([1] * (taken.dim() - 1))), fill)
 
-        return replace(self, query=slots(self.query), query_pos=slots(self.query_pos),
-                       reference_points=slots(self.reference_points), track_ids=slots(self.track_ids, -1),
-                       misses=slots(self.misses), memory=slots(self.memory), memory_valid=slots(self.memory_valid),
-                       gt_ids=slots(self.gt_ids, -1), valid=valid)
+        return replace(self.map_rows(slots), valid=valid)
 
 
 def propagate_reference_points(reference_points: torch.Tensor, velocity: torch.Tensor, dt: float,
@@ -357,7 +354,7 @@ class Tracker(nn.Module):
         is_track = torch.arange(num_query, device=embedding.device) < num_tracks
         capacity = state.capacity
         # the empty slots of a fixed capacity are no tracks: never kept, never a birth's anchor
-        slot_valid = torch.cat([state.row_valid(), is_track.new_ones(num_query - num_tracks)])
+        slot_valid = self.query_valid(state)
         misses = torch.cat([state.misses, state.misses.new_zeros(num_query - num_tracks)])
         if assigned_gt_ids is None:
             low = scores < self.death_score
